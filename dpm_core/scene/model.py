@@ -1,0 +1,186 @@
+"""Scene model: the dataclasses a scene file is parsed into.
+
+World frame: right-handed, metres, y up in the procedural scenes. Colours are
+linear RGB. Angles in scene files are in degrees.
+
+Only what the DPM scenes need is modelled: diffuse, mirror and dielectric
+surfaces, quad area lights and a pinhole camera.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional, Union
+
+Vec3 = tuple[float, float, float]
+
+
+# ---------------------------------------------------------------- materials
+@dataclass(frozen=True)
+class Diffuse:
+    """Lambertian reflector; ``albedo`` in [0, 1] per channel."""
+
+    albedo: Vec3 = (0.8, 0.8, 0.8)
+    type: str = "diffuse"
+
+
+@dataclass(frozen=True)
+class Mirror:
+    """Perfect specular reflector with RGB ``reflectance`` in [0, 1]."""
+
+    reflectance: Vec3 = (1.0, 1.0, 1.0)
+    type: str = "mirror"
+
+
+@dataclass(frozen=True)
+class Dielectric:
+    """Smooth dielectric (glass, water): exact Fresnel, index of refraction
+    ``ior`` > 1 relative to the outside medium (air), RGB ``transmittance`` in
+    [0, 1] applied once per refraction event."""
+
+    ior: float = 1.5
+    transmittance: Vec3 = (1.0, 1.0, 1.0)
+    type: str = "dielectric"
+
+
+Material = Union[Diffuse, Mirror, Dielectric]
+MATERIALS = {"diffuse": Diffuse, "mirror": Mirror, "dielectric": Dielectric}
+
+
+@dataclass(frozen=True)
+class Bump:
+    """Procedural bump map: the shading normal is tilted by the gradient of a
+    height field ``amplitude * noise(frequency * p, seed)`` evaluated at the
+    object-space hit point ``p``; ``amplitude`` is a slope scale (dimensionless),
+    ``frequency`` in 1/m."""
+
+    amplitude: float = 0.1
+    frequency: float = 4.0
+    seed: int = 0
+
+
+# ------------------------------------------------------------------- shapes
+# Every shape carries a material and an optional bump map. ``rotation`` is an
+# XYZ Euler rotation in degrees about the shape's own centre.
+@dataclass(frozen=True)
+class Sphere:
+    center: Vec3
+    radius: float
+    material: Material = Diffuse()
+    bump: Optional[Bump] = None
+    type: str = "sphere"
+
+
+@dataclass(frozen=True)
+class Box:
+    """Axis-aligned box of edge lengths ``size`` centred on ``center``, then
+    rotated by ``rotation`` (degrees)."""
+
+    center: Vec3
+    size: Vec3
+    rotation: Vec3 = (0.0, 0.0, 0.0)
+    material: Material = Diffuse()
+    bump: Optional[Bump] = None
+    type: str = "box"
+
+
+@dataclass(frozen=True)
+class Quad:
+    """Parallelogram ``corner + u*edge_u + v*edge_v``, u, v in [0, 1]; its
+    geometric normal is ``normalize(cross(edge_u, edge_v))``. Two-sided."""
+
+    corner: Vec3
+    edge_u: Vec3
+    edge_v: Vec3
+    material: Material = Diffuse()
+    bump: Optional[Bump] = None
+    type: str = "quad"
+
+
+@dataclass(frozen=True)
+class Cylinder:
+    """Closed (capped) cylinder; axis along local y, rotated by ``rotation``."""
+
+    center: Vec3
+    radius: float
+    height: float
+    rotation: Vec3 = (0.0, 0.0, 0.0)
+    material: Material = Diffuse()
+    bump: Optional[Bump] = None
+    type: str = "cylinder"
+
+
+@dataclass(frozen=True)
+class Torus:
+    """Torus around local y: ``major_radius`` to the tube centre,
+    ``minor_radius`` of the tube; requires minor < major."""
+
+    center: Vec3
+    major_radius: float
+    minor_radius: float
+    rotation: Vec3 = (0.0, 0.0, 0.0)
+    material: Material = Diffuse()
+    bump: Optional[Bump] = None
+    type: str = "torus"
+
+
+@dataclass(frozen=True)
+class Mesh:
+    """Triangle mesh from an OBJ or PLY ``file`` (path relative to the scene
+    file's folder, which it may not leave), placed by ``scale``, then
+    ``rotation`` (degrees), then ``translate``."""
+
+    file: str
+    translate: Vec3 = (0.0, 0.0, 0.0)
+    rotation: Vec3 = (0.0, 0.0, 0.0)
+    scale: float = 1.0
+    material: Material = Diffuse()
+    bump: Optional[Bump] = None
+    type: str = "mesh"
+
+
+Shape = Union[Sphere, Box, Quad, Cylinder, Torus, Mesh]
+SHAPES = {"sphere": Sphere, "box": Box, "quad": Quad, "cylinder": Cylinder,
+          "torus": Torus, "mesh": Mesh}
+
+
+# ------------------------------------------------------------------- lights
+@dataclass(frozen=True)
+class QuadLight:
+    """One-sided Lambertian quad area light ``corner + u*edge_u + v*edge_v``,
+    emitting into the half-space of ``normalize(cross(edge_u, edge_v))``.
+
+    A file gives either ``power`` (total RGB flux, W) or ``radiance``
+    (W m^-2 sr^-1); the loader converts radiance to power with
+    ``Phi = L * pi * area``. The model always holds ``power``.
+    """
+
+    corner: Vec3
+    edge_u: Vec3
+    edge_v: Vec3
+    power: Vec3
+    type: str = "quad"
+
+
+# ------------------------------------------------------------------- camera
+@dataclass(frozen=True)
+class Camera:
+    """Pinhole camera. ``fov`` is the vertical field of view in degrees;
+    ``width`` x ``height`` pixels, one shading point per pixel."""
+
+    eye: Vec3
+    look_at: Vec3
+    up: Vec3 = (0.0, 1.0, 0.0)
+    fov: float = 45.0
+    width: int = 64
+    height: int = 64
+
+
+@dataclass(frozen=True)
+class Scene:
+    camera: Camera
+    shapes: tuple[Shape, ...]
+    lights: tuple[QuadLight, ...]
+    name: str = "scene"
+    # Folder that relative mesh paths resolve against (not part of the file).
+    root: Optional[str] = field(default=None, compare=False, repr=False)
