@@ -1,0 +1,38 @@
+# Two commands on a fresh machine: `make demo` and `make test` (both set up .venv first).
+# Per-stage targets take Hydra overrides: make scenes ARGS="scenes.count=20"
+PY := .venv/bin/python
+STAMP := .venv/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
+ARGS ?=
+
+.PHONY: setup demo test test-all bench scenes trace gt run clean
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || python3 -m venv .venv
+	@# The local CPU build of torch first, so the project's torch>=2.4 adds nothing.
+	$(PY) -m pip install -q --disable-pip-version-check torch==2.13.0
+	$(PY) -m pip install -q --disable-pip-version-check -e '.[dev]'
+	@rm -f .venv/.installed-* && touch $@
+
+setup: $(STAMP)
+
+demo: setup
+	$(PY) -m pipeline.run experiment=smoke $(ARGS)
+
+test: setup
+	$(PY) -m pytest -q -m "not slow" $(ARGS)
+
+test-all: setup
+	$(PY) -m pytest -q $(ARGS)
+
+scenes trace gt: setup
+	$(PY) -m pipeline.$@ $(ARGS)
+
+run: setup
+	$(PY) -m pipeline.run $(ARGS)
+
+bench: setup
+	$(PY) benchmarks/trace.py $(ARGS)
+	$(PY) benchmarks/density.py $(ARGS)
+
+clean:
+	rm -rf data/runs/smoke

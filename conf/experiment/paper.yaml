@@ -1,0 +1,11 @@
+# @package _global_
+# Paper scale (Zhu et al. 2020, Sec. 5): 500 procedural scenes, 512x512 shading
+# points each, ground truth from ~1e9 photon paths per scene. Meant for GPUs and
+# a cluster: combine with hydra/launcher=slurm and a scenes.shard sweep.
+name: paper
+device: cuda
+scenes:
+  count: 500
+  procedural:
+    width: 512
+    height: 512

@@ -1,0 +1,154 @@
+"""The machinery every stage shares: entry point, run folder, per-scene resume,
+manifests.
+
+Layout under the output root ``paths.out``::
+
+    scenes/<scene_id>/...              per-scene artifacts of every stage
+    scenes/<scene_id>/_manifest.json   per-scene record, one entry per stage
+    stages/<stage>/_manifest.json      the stage's manifest, written last
+    logs/<job>/                        Hydra's config copy and log of each run
+
+A scene's entry for a stage holds the stage's config hash, the hashes of the
+inputs it read and the names of the outputs it wrote. A scene whose entry
+matches the current config and inputs, and whose outputs exist, is skipped;
+``force=true`` redoes it. Because the entry is written after the outputs, a
+killed stage resumes at the first unfinished scene.
+"""
+
+from __future__ import annotations
+
+import functools
+import socket
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from omegaconf import DictConfig, OmegaConf
+
+from . import artifacts
+from .errors import UserError, exit_on_user_error
+
+CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
+
+
+def entry_point(run: Callable[[DictConfig], Any]) -> Callable[[], Any]:
+    """Wrap a stage's ``run(cfg)`` as its Hydra command-line entry point."""
+    import hydra
+
+    @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
+    @functools.wraps(run)
+    def main(cfg: DictConfig) -> None:
+        with exit_on_user_error():
+            run(cfg)
+
+    return main
+
+
+def scene_ids(out: Path) -> list[str]:
+    root = out / "scenes"
+    return sorted(p.name for p in root.iterdir() if (p / "scene.yaml").is_file()) if root.is_dir() else []
+
+
+def select_shard(items: list, cfg: DictConfig) -> list:
+    """The items of this job's shard: ``items[i]`` with ``i % num_shards == shard``."""
+    shard, n = cfg.scenes.shard, int(cfg.scenes.num_shards)
+    if n < 1:
+        raise UserError(f"scenes.num_shards: must be >= 1, got {n}")
+    if shard is None:
+        return list(items)
+    if not 0 <= int(shard) < n:
+        raise UserError(f"scenes.shard: must be in [0, scenes.num_shards={n}), got {shard}")
+    return [x for i, x in enumerate(items) if i % n == int(shard)]
+
+
+@dataclass
+class Stage:
+    """One stage's run: the folder, the config slice that decides its outputs,
+    and the bookkeeping for resume and manifests."""
+
+    name: str
+    cfg: DictConfig
+    hashed: dict  # the config values that determine this stage's outputs
+    out: Path = field(init=False)
+    config_hash: str = field(init=False)
+    device: str = "cpu"
+    _t0: float = field(default_factory=time.time)
+    _scenes: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.out = Path(str(self.cfg.paths.out)).expanduser().resolve()
+        self.config_hash = artifacts.config_hash(self.hashed)
+
+    @property
+    def force(self) -> bool:
+        return bool(self.cfg.force)
+
+    @property
+    def stage_dir(self) -> Path:
+        return self.out / "stages" / self.name
+
+    def scene_dir(self, scene_id: str) -> Path:
+        return self.out / "scenes" / scene_id
+
+    # ------------------------------------------------------------- per scene
+    def scene_done(self, scene_id: str, inputs: dict[str, Path]) -> bool:
+        """True if this scene's outputs for this stage are current."""
+        if self.force:
+            return False
+        rec = (artifacts.read_json(self.scene_dir(scene_id) / "_manifest.json") or {}).get(self.name)
+        if not rec or rec.get("config_hash") != self.config_hash:
+            return False
+        if rec.get("inputs") != {k: artifacts.file_hash(p) for k, p in inputs.items()}:
+            return False
+        return all((self.scene_dir(scene_id) / o).exists() for o in rec.get("outputs", []))
+
+    def record_scene(self, scene_id: str, inputs: dict[str, Path], outputs: list[str], seed: int | None,
+                     wall_s: float, **extra: Any) -> None:
+        """Write this stage's entry in the scene's manifest (after its outputs)."""
+        path = self.scene_dir(scene_id) / "_manifest.json"
+        data = artifacts.read_json(path) or {}
+        data[self.name] = {
+            "config_hash": self.config_hash,
+            "inputs": {k: artifacts.file_hash(p) for k, p in inputs.items()},
+            "outputs": sorted(outputs), "seed": seed, "device": self.device,
+            "wall_s": round(wall_s, 4), **extra,
+        }
+        artifacts.write_json_atomic(path, data)
+        self._scenes[scene_id] = data[self.name]
+
+    def skipped(self, scene_id: str) -> None:
+        rec = (artifacts.read_json(self.scene_dir(scene_id) / "_manifest.json") or {}).get(self.name, {})
+        self._scenes[scene_id] = {**rec, "skipped": True}
+
+    # ----------------------------------------------------------------- stage
+    def manifest_name(self) -> str:
+        shard = self.cfg.scenes.shard
+        return "_manifest.json" if shard is None else f"_manifest.shard-{shard}-of-{self.cfg.scenes.num_shards}.json"
+
+    def finish(self, **extra: Any) -> Path:
+        """Write the stage manifest, last of all the stage's files."""
+        manifest = {
+            "stage": self.name,
+            "config": OmegaConf.to_container(self.cfg, resolve=True),
+            "config_hash": self.config_hash,
+            "hashed_config": self.hashed,
+            "inputs": {sid: rec.get("inputs", {}) for sid, rec in self._scenes.items()},
+            "scenes": self._scenes,
+            "code_version": artifacts.code_version(),
+            "seed": int(self.cfg.seed),
+            "device": self.device,
+            "host": socket.gethostname(),
+            "wall_s": round(time.time() - self._t0, 3),
+            "argv": sys.argv,
+            "packages": artifacts.package_versions(),
+            **extra,
+        }
+        path = self.stage_dir / self.manifest_name()
+        artifacts.write_json_atomic(path, manifest)
+        return path
+
+
+def log(stage: str, msg: str) -> None:
+    print(f"[{stage}] {msg}", flush=True)
