@@ -171,3 +171,14 @@ def test_procedural_is_reproducible_and_valid():
         for light in s.lights:
             assert np.cross(light.edge_u, light.edge_v)[1] < 0
     assert dump_scene(random_scene(11, 0)) != dump_scene(random_scene(12, 0))
+
+
+def test_committed_evaluation_scenes_load():
+    from pathlib import Path
+
+    files = sorted((Path(__file__).resolve().parent.parent / "data" / "scenes").glob("*.yaml"))
+    assert len(files) >= 5
+    for f in files:
+        s = load_scene(f)
+        assert any(isinstance(x.material, (Mirror, Dielectric)) for x in s.shapes), f
+        assert dump_scene(parse_scene(yaml.safe_load(dump_scene(s)))) == dump_scene(s)

@@ -1,0 +1,65 @@
+# Evaluation scene 'mirror_caustic': a 4 x 3 x 4 m grey room lit by one ceiling quad light.
+camera:
+  eye: [0.0, 2.2, 1.9]
+  look_at: [0.0, 0.0, -0.2]
+  up: [0.0, 1.0, 0.0]
+  fov: 55.0
+  width: 128
+  height: 128
+shapes:
+- corner: [-2.0, 0.0, 2.0]
+  edge_u: [4.0, 0.0, 0.0]
+  edge_v: [0.0, 0.0, -4.0]
+  material:
+    albedo: [0.6, 0.6, 0.6]
+    type: diffuse
+  type: quad
+- corner: [-2.0, 3.0, -2.0]
+  edge_u: [4.0, 0.0, 0.0]
+  edge_v: [0.0, 0.0, 4.0]
+  material:
+    albedo: [0.6, 0.6, 0.6]
+    type: diffuse
+  type: quad
+- corner: [-2.0, 0.0, -2.0]
+  edge_u: [4.0, 0.0, 0.0]
+  edge_v: [0.0, 3.0, 0.0]
+  material:
+    albedo: [0.6, 0.6, 0.6]
+    type: diffuse
+  type: quad
+- corner: [2.0, 0.0, 2.0]
+  edge_u: [-4.0, 0.0, 0.0]
+  edge_v: [0.0, 3.0, 0.0]
+  material:
+    albedo: [0.6, 0.6, 0.6]
+    type: diffuse
+  type: quad
+- corner: [-2.0, 0.0, 2.0]
+  edge_u: [0.0, 0.0, -4.0]
+  edge_v: [0.0, 3.0, 0.0]
+  material:
+    albedo: [0.6, 0.6, 0.6]
+    type: diffuse
+  type: quad
+- corner: [2.0, 0.0, -2.0]
+  edge_u: [0.0, 0.0, 4.0]
+  edge_v: [0.0, 3.0, 0.0]
+  material:
+    albedo: [0.6, 0.6, 0.6]
+    type: diffuse
+  type: quad
+- corner: [-0.6, 0.0, -1.2]
+  edge_u: [1.2, 0, 0]
+  edge_v: [0, 1.0, 0.35]
+  material:
+    reflectance: [0.9, 0.9, 0.9]
+    type: mirror
+  type: quad
+lights:
+- corner: [-0.3, 2.95, -0.3]
+  edge_u: [0.6, 0, 0]
+  edge_v: [0, 0, 0.6]
+  power: [60.0, 60.0, 60.0]
+  type: quad
+name: mirror_caustic
