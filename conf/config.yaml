@@ -4,6 +4,8 @@
 defaults:
   - paths: default
   - scenes: default
+  - trace: default
+  - gt: default
   - _self_
   - experiment: null
   - override hydra/launcher: basic

@@ -12,16 +12,15 @@ self-contained). Usage::
 from __future__ import annotations
 
 import dataclasses
-import shutil
 import time
 from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from dpm_core.scene import Mesh, ProceduralConfig, dump_scene, load_scene, random_scene
-from .artifacts import atomic_path, write_text_atomic
+from dpm_core.scene import ProceduralConfig, dump_scene, random_scene
+from .artifacts import write_text_atomic
 from .errors import UserError
-from .stage import Stage, entry_point, log, select_shard
+from .stage import Stage, entry_point, import_user_scene, log, select_shard
 
 NAME = "scenes"
 
@@ -48,8 +47,11 @@ def run(cfg: DictConfig) -> None:
         hashed = {"file": str(src)}
     stage = Stage(NAME, cfg, hashed)
     if user_file is not None:
-        _write_user_scene(stage, src)
+        t0 = time.time()
+        scene_id, outputs = import_user_scene(stage.out, src)
+        stage.record_scene(scene_id, {"source": src}, outputs, time.time() - t0)
         stage.finish()
+        log(NAME, f"{scene_id}: imported -> {stage.scene_dir(scene_id)}")
         return
 
     if int(cfg.scenes.count) < 1:
@@ -66,36 +68,10 @@ def run(cfg: DictConfig) -> None:
         t0 = time.time()
         text = dump_scene(random_scene(seed, index, pcfg))
         write_text_atomic(stage.scene_dir(scene_id) / "scene.yaml", text)
-        stage.record_scene(scene_id, {}, ["scene.yaml"], seed, time.time() - t0, index=index)
+        stage.record_scene(scene_id, {}, ["scene.yaml"], time.time() - t0, seed=seed, index=index)
         made += 1
     path = stage.finish()
     log(NAME, f"{made} written, {len(todo) - made} up to date -> {stage.out / 'scenes'} ({path.name})")
-
-
-def _write_user_scene(stage: Stage, src: Path) -> None:
-    scene = load_scene(src)  # validates: errors name the file and the key path
-    scene_id = src.stem
-    inputs = {"source": src}
-    if stage.scene_done(scene_id, inputs):
-        stage.skipped(scene_id)
-        log(NAME, f"{scene_id}: up to date")
-        return
-    t0 = time.time()
-    out_dir = stage.scene_dir(scene_id)
-    outputs = ["scene.yaml"]
-    shapes = []
-    for i, s in enumerate(scene.shapes):
-        if isinstance(s, Mesh):
-            name = f"meshes/{i:03d}_{Path(s.file).name}"
-            with atomic_path(out_dir / name) as tmp:
-                shutil.copyfile(Path(scene.root) / s.file, tmp)
-            outputs.append(name)
-            s = dataclasses.replace(s, file=name)
-        shapes.append(s)
-    scene = dataclasses.replace(scene, shapes=tuple(shapes))
-    write_text_atomic(out_dir / "scene.yaml", dump_scene(scene))
-    stage.record_scene(scene_id, inputs, outputs, None, time.time() - t0)
-    log(NAME, f"{scene_id}: written -> {out_dir}")
 
 
 main = entry_point(run)

@@ -17,7 +17,9 @@ killed stage resumes at the first unfinished scene.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import hashlib
 import socket
 import sys
 import time
@@ -27,6 +29,7 @@ from typing import Any, Callable
 
 from omegaconf import DictConfig, OmegaConf
 
+from dpm_core.scene import Mesh, dump_scene, load_scene
 from . import artifacts
 from .errors import UserError, exit_on_user_error
 
@@ -49,6 +52,76 @@ def entry_point(run: Callable[[DictConfig], Any]) -> Callable[[], Any]:
 def scene_ids(out: Path) -> list[str]:
     root = out / "scenes"
     return sorted(p.name for p in root.iterdir() if (p / "scene.yaml").is_file()) if root.is_dir() else []
+
+
+def derive_seed(*parts: object) -> int:
+    """A 31-bit seed from any parts (base seed, scene id, role, index): stable
+    across runs and machines, and different for every distinct tuple."""
+    digest = hashlib.sha256(repr(tuple(str(p) for p in parts)).encode()).digest()
+    return int.from_bytes(digest[:4], "little") & 0x7FFFFFFF
+
+
+def import_user_scene(out: Path, src: Path) -> tuple[str, list[str]]:
+    """Copy a user scene file (validated) and its meshes into ``out/scenes/<stem>/``.
+
+    Returns ``(scene_id, written files)``. Files are rewritten only when their
+    bytes change, so downstream input hashes stay put on a rerun.
+    """
+    scene = load_scene(src)  # validates: errors name the file and the key path
+    scene_id = src.stem
+    out_dir = out / "scenes" / scene_id
+    outputs, shapes = ["scene.yaml"], []
+    for i, s in enumerate(scene.shapes):
+        if isinstance(s, Mesh):
+            name = f"meshes/{i:03d}_{Path(s.file).name}"
+            data = (Path(scene.root) / s.file).read_bytes()
+            if not (out_dir / name).is_file() or (out_dir / name).read_bytes() != data:
+                with artifacts.atomic_path(out_dir / name) as tmp:
+                    tmp.write_bytes(data)
+            outputs.append(name)
+            s = dataclasses.replace(s, file=name)
+        shapes.append(s)
+    text = dump_scene(dataclasses.replace(scene, shapes=tuple(shapes)))
+    target = out_dir / "scene.yaml"
+    if not target.is_file() or target.read_text() != text:
+        artifacts.write_text_atomic(target, text)
+    return scene_id, outputs
+
+
+def select_scenes(stage: "Stage") -> list[str]:
+    """The scene ids this job works on: the user file's (imported on the fly,
+    so any stage can start from ``scenes.file=...``), or this shard of the
+    scenes already in the run folder."""
+    if stage.cfg.scenes.file is not None:
+        return [import_user_scene(stage.out, Path(str(stage.cfg.scenes.file)).expanduser().resolve())[0]]
+    ids = select_shard(scene_ids(stage.out), stage.cfg)
+    if not ids:
+        raise UserError(f"{stage.out / 'scenes'}: no scenes to work on (run the scenes stage first, "
+                        f"or pass scenes.file=...)")
+    return ids
+
+
+def for_each_scene(stage: "Stage", inputs: Callable[[Path], dict[str, Path]],
+                   work: Callable[[str, Path], tuple[list[str], dict]]) -> tuple[int, int]:
+    """Run ``work(scene_id, scene_dir) -> (outputs, extra)`` on every selected
+    scene whose record is not current; record each one as it finishes.
+    Returns ``(done, skipped)``."""
+    done = skipped = 0
+    for sid in select_scenes(stage):
+        d = stage.scene_dir(sid)
+        inp = inputs(d)
+        for key, p in inp.items():
+            if not p.exists():
+                raise UserError(f"{p}: missing input '{key}' of stage {stage.name} (run the earlier stages first)")
+        if stage.scene_done(sid, inp):
+            stage.skipped(sid)
+            skipped += 1
+            continue
+        t0 = time.time()
+        outputs, extra = work(sid, d)
+        stage.record_scene(sid, inp, outputs, time.time() - t0, **extra)
+        done += 1
+    return done, skipped
 
 
 def select_shard(items: list, cfg: DictConfig) -> list:
@@ -104,15 +177,15 @@ class Stage:
             return False
         return all((self.scene_dir(scene_id) / o).exists() for o in rec.get("outputs", []))
 
-    def record_scene(self, scene_id: str, inputs: dict[str, Path], outputs: list[str], seed: int | None,
-                     wall_s: float, **extra: Any) -> None:
+    def record_scene(self, scene_id: str, inputs: dict[str, Path], outputs: list[str], wall_s: float,
+                     **extra: Any) -> None:
         """Write this stage's entry in the scene's manifest (after its outputs)."""
         path = self.scene_dir(scene_id) / "_manifest.json"
         data = artifacts.read_json(path) or {}
         data[self.name] = {
             "config_hash": self.config_hash,
             "inputs": {k: artifacts.file_hash(p) for k, p in inputs.items()},
-            "outputs": sorted(outputs), "seed": seed, "device": self.device,
+            "outputs": sorted(outputs), "device": self.device,
             "wall_s": round(wall_s, 4), **extra,
         }
         artifacts.write_json_atomic(path, data)

@@ -9,3 +9,10 @@ scenes:
   procedural:
     width: 512
     height: 512
+trace:
+  sets:
+    train: {paths: 10000000, seeds: 4}
+    eval: {paths: 800000, seeds: 1}
+gt:
+  paths: 1000000000
+  paths_per_pass: 4194304

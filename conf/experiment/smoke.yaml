@@ -9,3 +9,11 @@ scenes:
     height: 32
     max_shapes: 4
     max_lights: 2
+trace:
+  chunk_paths: 65536
+  sets:
+    train: {paths: 20000, seeds: 2}
+    eval: {paths: 20000, seeds: 1}
+gt:
+  paths: 400000
+  paths_per_pass: 50000
