@@ -9,6 +9,8 @@ Columns (fixed-size lists of 3 float32): ``position``, ``wi``, ``flux``,
 from __future__ import annotations
 
 import os
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Iterator
 
@@ -32,6 +34,10 @@ def _schema(meta: dict[str, str]) -> pa.Schema:
 class PhotonWriter:
     """Stream photon chunks into one Parquet file, renamed into place on close.
 
+    Encoding and disk writes run on one background thread behind a queue of
+    two chunks, so the tracer producing the next chunk does not wait for the
+    disk (pyarrow releases the GIL while it compresses and writes).
+
     >>> with PhotonWriter(path, n_emitted=N, seed=s, scene_hash=h) as w:
     ...     for chunk in chunks: w.write(chunk)
     """
@@ -47,19 +53,31 @@ class PhotonWriter:
         self._ctx = atomic_path(self.path)
         tmp = self._ctx.__enter__()
         self._writer = pq.ParquetWriter(tmp, _schema(self.meta), compression="zstd")
+        self._pool = ThreadPoolExecutor(max_workers=1)
+        self._pending: deque[Future] = deque()
         return self
 
-    def write(self, photons: PhotonSet) -> None:
+    def _write_now(self, photons: PhotonSet) -> None:
         cols = []
         for c in COLUMNS:
             a = np.ascontiguousarray(getattr(photons, c), np.float32).reshape(-1)
             cols.append(pa.FixedSizeListArray.from_arrays(pa.array(a), 3))
         self._writer.write_table(pa.Table.from_arrays(cols, schema=_schema(self.meta)),
                                  row_group_size=self.row_group_size)
+
+    def write(self, photons: PhotonSet) -> None:
+        while len(self._pending) >= 2:
+            self._pending.popleft().result()   # re-raises a failed write here
+        self._pending.append(self._pool.submit(self._write_now, photons))
         self.rows += len(photons)
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        self._writer.close()
+        try:
+            while self._pending:
+                self._pending.popleft().result()
+        finally:
+            self._pool.shutdown()
+            self._writer.close()
         self._ctx.__exit__(exc_type, exc, tb)
 
 
