@@ -1,0 +1,262 @@
+"""Photon tracing: light-specular (L S+ D ...) photon paths.
+
+Each emitted path chooses a light with probability proportional to its total
+power (RGB sum), a uniform point on the quad and a cosine-weighted direction
+about its normal; its flux starts at ``Phi = power_l / p_l`` (so the expected
+initial flux is the total light power and ``sum over N paths = N * total``).
+Specular bounces multiply the throughput by the mirror reflectance, by 1 for a
+Fresnel reflection (chosen with probability F) or by the transmittance for a
+refraction; diffuse bounces (cosine sampled about the geometric normal) by the
+albedo. Every weight is <= 1. Russian roulette from the ``rr_depth``-th
+bounce on: survival probability ``min(1, max channel of the throughput)``.
+
+Stored: only paths that reach their first diffuse hit through at least one
+specular bounce. Such a path stores a photon at its first diffuse hit and at
+every later diffuse hit, up to ``max_stored``; a path whose first hit is
+diffuse stores nothing and ends there. Photon record (world frame): hit
+position; ``wi``, the unit direction back toward where the photon came from;
+``flux``, RGB W arriving at the hit, per emitted path; ``normal``, the
+geometric normal facing the arriving side.
+
+Determinism: path ``k`` uses only the random numbers of ``(seed, k)``; photons
+go to the fixed slots ``k * max_stored + j`` and are compacted in path order
+by an exclusive prefix sum of the per-path counts. The result is identical
+for the same seed and device, however the paths are split into launches.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterator
+
+import numpy as np
+import warp as wp
+
+from ..photons import PhotonSet
+from .materials import dielectric_event, mirror_direction
+from .sampling import rand_uniform, sample_cosine_hemisphere, seed_key
+from .scene import DeviceScene
+from .shapes import MAT_DIELECTRIC, MAT_DIFFUSE, MAT_MIRROR, SceneData, intersect_scene, spawn_origin
+
+MAX_PATH_INDEX = 2 ** 32  # path indices are uint32
+
+# random-number dimensions: 5 for emission, then 4 per bounce
+_DIMS_EMIT = wp.constant(5)
+_DIMS_BOUNCE = wp.constant(4)
+
+
+@wp.kernel
+def trace_photons_kernel(scene: SceneData, seed: wp.uint32, path_base: wp.uint32, max_depth: int,
+                         max_stored: int, rr_depth: int,
+                         slot_position: wp.array(dtype=wp.vec3), slot_wi: wp.array(dtype=wp.vec3),
+                         slot_flux: wp.array(dtype=wp.vec3), slot_normal: wp.array(dtype=wp.vec3),
+                         count: wp.array(dtype=wp.int32)):
+    tid = wp.tid()
+    key = seed_key(seed)
+    path = path_base + wp.uint32(tid)
+
+    # emission: light ~ power, point ~ area, direction ~ cos
+    u = rand_uniform(key, path, 0)
+    l = int(0)
+    while l < scene.n_lights - 1 and u >= scene.light_cdf[l]:
+        l += 1
+    light = scene.lights[l]
+    p = light.corner + rand_uniform(key, path, 1) * light.edge_u + rand_uniform(key, path, 2) * light.edge_v
+    d = sample_cosine_hemisphere(light.normal, rand_uniform(key, path, 3), rand_uniform(key, path, 4))
+    o = p + scene.eps * light.normal
+    Phi = light.Phi
+    beta = wp.vec3(1.0, 1.0, 1.0)  # throughput relative to Phi
+    specular = int(0)
+    n_stored = int(0)
+
+    for depth in range(max_depth):
+        hit = intersect_scene(scene, o, d)
+        if hit.prim < 0:
+            break
+        prim = scene.prims[hit.prim]
+        mat = scene.materials[prim.material]
+        dim = _DIMS_EMIT + _DIMS_BOUNCE * depth
+        wi = d
+        if mat.kind == MAT_DIFFUSE:
+            if specular == 0:
+                break
+            ng = hit.ng
+            if wp.dot(ng, d) > 0.0:
+                ng = -ng
+            slot = tid * max_stored + n_stored
+            slot_position[slot] = hit.p
+            slot_wi[slot] = -d
+            slot_flux[slot] = wp.cw_mul(Phi, beta)
+            slot_normal[slot] = ng
+            n_stored += 1
+            if n_stored >= max_stored:
+                break
+            wi = sample_cosine_hemisphere(ng, rand_uniform(key, path, dim), rand_uniform(key, path, dim + 1))
+            beta = wp.cw_mul(beta, mat.color)
+        elif mat.kind == MAT_MIRROR:
+            wi = mirror_direction(d, hit.ng, hit.ns)
+            beta = wp.cw_mul(beta, mat.color)
+            specular = 1
+        else:
+            F, wr, wt = dielectric_event(d, hit.ng, hit.ns, mat.ior, prim.thin)
+            if rand_uniform(key, path, dim + 2) < F:
+                wi = wr
+            else:
+                wi = wt
+                beta = wp.cw_mul(beta, mat.color)
+            specular = 1
+        if depth + 1 >= rr_depth:
+            q = wp.min(1.0, wp.max(beta[0], wp.max(beta[1], beta[2])))
+            if q <= 0.0 or rand_uniform(key, path, dim + 3) >= q:
+                break
+            beta = beta / q
+        o = spawn_origin(scene, hit.p, hit.ng, wi)
+        d = wi
+    count[tid] = n_stored
+
+
+@wp.kernel
+def scan_total_kernel(count: wp.array(dtype=wp.int32), offset: wp.array(dtype=wp.int32), n: int,
+                      total: wp.array(dtype=wp.int32)):
+    total[0] = offset[n - 1] + count[n - 1]
+
+
+@wp.kernel
+def compact_photons_kernel(count: wp.array(dtype=wp.int32), offset: wp.array(dtype=wp.int32), max_stored: int,
+                           slot_position: wp.array(dtype=wp.vec3), slot_wi: wp.array(dtype=wp.vec3),
+                           slot_flux: wp.array(dtype=wp.vec3), slot_normal: wp.array(dtype=wp.vec3),
+                           position: wp.array(dtype=wp.vec3), wi: wp.array(dtype=wp.vec3),
+                           flux: wp.array(dtype=wp.vec3), normal: wp.array(dtype=wp.vec3)):
+    tid = wp.tid()
+    base = offset[tid]
+    for k in range(count[tid]):
+        s = tid * max_stored + k
+        position[base + k] = slot_position[s]
+        wi[base + k] = slot_wi[s]
+        flux[base + k] = slot_flux[s]
+        normal[base + k] = slot_normal[s]
+
+
+class PhotonBuffers:
+    """Reusable device memory for :func:`trace_photons_device`: the per-path slots
+    (``4 * 12 * max_stored`` bytes per path) and the compact output. Grows on demand;
+    pass the same object to every call of a long run to avoid reallocating."""
+
+    def __init__(self, device: str):
+        self.device = device
+        self.slot: list = []
+        self.count = self.offset = None
+        self.total = wp.empty(1, dtype=wp.int32, device=device)
+        self.out: list = []
+        self._paths = self._slots = self._out = 0
+
+    def slots(self, n_paths: int, max_stored: int) -> list:
+        """Slot arrays (position, wi, flux, normal) for ``n_paths * max_stored`` photons."""
+        dev = self.device
+        if n_paths * max_stored > self._slots:
+            self._slots = n_paths * max_stored
+            self.slot = [wp.empty(self._slots, dtype=wp.vec3, device=dev) for _ in range(4)]
+        if n_paths > self._paths:
+            self._paths = n_paths
+            self.count = wp.empty(n_paths, dtype=wp.int32, device=dev)
+            self.offset = wp.empty(n_paths, dtype=wp.int32, device=dev)
+        return self.slot
+
+    def output(self, n: int) -> list:
+        """Compact output arrays, views of length ``n``."""
+        if n > self._out or not self.out:
+            self._out = max(n, int(self._out * 1.5), 1)
+            self.out = [wp.empty(self._out, dtype=wp.vec3, device=self.device) for _ in range(4)]
+        return [a[:n] for a in self.out]
+
+
+@dataclass
+class DevicePhotons:
+    """Compact photons in device memory (``wp.array`` of ``vec3``, length ``n_photons``),
+    same fields and conventions as :class:`~dpm_core.photons.PhotonSet`. When traced into
+    caller-owned :class:`PhotonBuffers`, the arrays are views that the next call overwrites."""
+
+    position: wp.array
+    wi: wp.array
+    flux: wp.array
+    normal: wp.array
+    n_photons: int
+    n_emitted: int
+    seed: int
+    path_offset: int
+
+    def to_host(self, scene_hash: str = "", meta: dict | None = None) -> PhotonSet:
+        a = [x.numpy().reshape(-1, 3).astype(np.float32) for x in (self.position, self.wi, self.flux, self.normal)]
+        return PhotonSet(*a, n_emitted=self.n_emitted, seed=self.seed, scene_hash=scene_hash, meta=dict(meta or {}))
+
+
+def _check(n_paths: int, path_offset: int, max_depth: int, max_stored: int, rr_depth: int) -> None:
+    if n_paths < 0:
+        raise ValueError(f"n_paths: must be >= 0, got {n_paths}")
+    if path_offset < 0 or path_offset + n_paths > MAX_PATH_INDEX:
+        raise ValueError(f"path_offset + n_paths: must be <= 2^32 (uint32 path index), got "
+                         f"{path_offset} + {n_paths}")
+    if max_depth < 1 or max_stored < 1 or rr_depth < 1:
+        raise ValueError(f"max_depth, max_stored, rr_depth: must be >= 1, got {max_depth}, {max_stored}, {rr_depth}")
+    if n_paths * max_stored >= 2 ** 31:
+        raise ValueError(f"n_paths * max_stored: must be < 2^31 per launch, got {n_paths} * {max_stored}; "
+                         "trace in chunks (iter_photon_chunks)")
+
+
+def trace_photons_device(dscene: DeviceScene, n_paths: int, seed: int, *, path_offset: int = 0,
+                         max_depth: int = 16, max_stored: int = 5, rr_depth: int = 3,
+                         buffers: PhotonBuffers | None = None) -> DevicePhotons:
+    """Trace paths ``path_offset .. path_offset + n_paths - 1`` of the run ``seed`` in one
+    launch and leave the compact photons on the device (only the photon count, 4 bytes,
+    comes back to the host). ``max_depth`` bounds the surfaces a path visits; roulette
+    starts at bounce ``rr_depth``. A long run (e.g. ground truth: many passes of M paths)
+    calls this with ``path_offset = pass * M`` and one :class:`PhotonBuffers`."""
+    _check(n_paths, path_offset, max_depth, max_stored, rr_depth)
+    dev = dscene.device
+    buffers = buffers if buffers is not None else PhotonBuffers(dev)
+    if n_paths == 0:
+        out = buffers.output(0)
+        return DevicePhotons(*out, n_photons=0, n_emitted=0, seed=seed, path_offset=path_offset)
+    slot = buffers.slots(n_paths, max_stored)
+    count, offset = buffers.count[:n_paths], buffers.offset[:n_paths]
+    wp.launch(trace_photons_kernel, dim=n_paths, device=dev,
+              inputs=[dscene.data, wp.uint32(int(seed) & 0xFFFFFFFF), wp.uint32(path_offset), int(max_depth),
+                      int(max_stored), int(rr_depth), *slot, count])
+    wp.utils.array_scan(count, offset, inclusive=False)
+    wp.launch(scan_total_kernel, dim=1, device=dev, inputs=[count, offset, n_paths, buffers.total])
+    n = int(buffers.total.numpy()[0])
+    out = buffers.output(n)
+    wp.launch(compact_photons_kernel, dim=n_paths, device=dev,
+              inputs=[count, offset, int(max_stored), *slot, *out])
+    return DevicePhotons(*out, n_photons=n, n_emitted=n_paths, seed=seed, path_offset=path_offset)
+
+
+def iter_photon_chunks(dscene: DeviceScene, n_paths: int, seed: int, chunk_paths: int = 2 ** 20, *,
+                       path_offset: int = 0, max_depth: int = 16, max_stored: int = 5,
+                       rr_depth: int = 3) -> Iterator[PhotonSet]:
+    """Yield host :class:`PhotonSet` chunks of at most ``chunk_paths`` emitted paths each
+    (``n_emitted`` = the chunk's paths); path indices continue across chunks, so the
+    concatenation equals one unchunked trace."""
+    _check(n_paths, path_offset, max_depth, max_stored, rr_depth)
+    if chunk_paths < 1:
+        raise ValueError(f"chunk_paths: must be >= 1, got {chunk_paths}")
+    buffers = PhotonBuffers(dscene.device)
+    meta = {"max_depth": max_depth, "max_stored": max_stored, "rr_depth": rr_depth, "device": dscene.device}
+    for start in range(0, n_paths, chunk_paths):
+        m = min(chunk_paths, n_paths - start)
+        dp = trace_photons_device(dscene, m, seed, path_offset=path_offset + start, max_depth=max_depth,
+                                  max_stored=max_stored, rr_depth=rr_depth, buffers=buffers)
+        yield dp.to_host(dscene.scene_hash, {**meta, "path_offset": path_offset + start})
+
+
+def trace_photons(dscene: DeviceScene, n_paths: int, seed: int, *, max_depth: int = 16, max_stored: int = 5,
+                  rr_depth: int = 3, chunk_paths: int = 2 ** 20, path_offset: int = 0) -> PhotonSet:
+    """Trace ``n_paths`` light paths and return the stored photons on the host
+    (``n_emitted = n_paths``). See the module docstring for what is stored."""
+    chunks = list(iter_photon_chunks(dscene, n_paths, seed, chunk_paths, path_offset=path_offset,
+                                     max_depth=max_depth, max_stored=max_stored, rr_depth=rr_depth))
+    ps = PhotonSet.concatenate(chunks) if chunks else PhotonSet.empty(0)
+    ps.seed, ps.scene_hash = seed, dscene.scene_hash
+    ps.meta = {"max_depth": max_depth, "max_stored": max_stored, "rr_depth": rr_depth,
+               "device": dscene.device, "path_offset": path_offset}
+    return ps

@@ -1,0 +1,240 @@
+"""Scene upload: a :class:`~dpm_core.scene.model.Scene` -> device arrays.
+
+Sphere, quad, box and cylinder become analytic :class:`~.shapes.Prim` records;
+tori and triangle meshes are tessellated into one world-space ``wp.Mesh``
+BVH (``analytic=False`` puts every shape into the BVH, for comparisons and the
+mechanism benchmark). See docs/render.md for the why.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+from ..scene import model as m
+from ..scene.io import scene_hash
+from ..scene.meshfile import load_mesh
+from . import geometry as geo
+from .shapes import (MAT_DIELECTRIC, MAT_DIFFUSE, MAT_MIRROR, PRIM_BOX, PRIM_CYLINDER, PRIM_MESH,
+                     PRIM_QUAD, PRIM_SPHERE, Light, Material, Prim, SceneData)
+
+
+@dataclass
+class DeviceScene:
+    """A scene resident on one Warp device. ``data`` is the struct every kernel takes;
+    the other fields keep its arrays alive and describe what was built."""
+
+    scene: m.Scene
+    device: str
+    data: SceneData
+    n_analytic: int
+    n_triangles: int
+    total_power: np.ndarray          # RGB W, sum over lights
+    eps: float                       # ray-origin offset, metres
+    scene_hash: str = ""
+    _keep: list = field(default_factory=list, repr=False)
+
+
+def _material_record(mat: m.Material) -> Material:
+    r = Material()
+    if isinstance(mat, m.Diffuse):
+        r.kind, r.color, r.ior = MAT_DIFFUSE, wp.vec3(*mat.albedo), 1.0
+    elif isinstance(mat, m.Mirror):
+        r.kind, r.color, r.ior = MAT_MIRROR, wp.vec3(*mat.reflectance), 1.0
+    elif isinstance(mat, m.Dielectric):
+        r.kind, r.color, r.ior = MAT_DIELECTRIC, wp.vec3(*mat.transmittance), float(mat.ior)
+    else:
+        raise TypeError(f"unknown material {mat!r}")
+    return r
+
+
+def _prim(kind: int, center, R, material: int, bump: m.Bump | None, size=(0.0, 0.0, 0.0)) -> Prim:
+    p = Prim()
+    p.kind = int(kind)
+    p.center = wp.vec3(*np.asarray(center, np.float64))
+    p.R = wp.mat33(*np.asarray(R, np.float64).ravel())
+    p.size = wp.vec3(*size)
+    p.edge_u = p.edge_v = p.normal = p.w = wp.vec3(0.0, 0.0, 0.0)
+    p.material = material
+    p.thin = 0
+    p.bump_amplitude = float(bump.amplitude) if bump is not None else 0.0
+    p.bump_frequency = float(bump.frequency) if bump is not None else 1.0
+    p.bump_seed = int(bump.seed) if bump is not None else 0
+    return p
+
+
+def _quad_frame(eu: np.ndarray, ev: np.ndarray):
+    n = np.cross(eu, ev)
+    nh = n / np.linalg.norm(n)
+    x = eu / np.linalg.norm(eu)
+    return n, nh, np.stack([x, nh, np.cross(x, nh)], axis=1)
+
+
+def _is_closed(faces: np.ndarray) -> bool:
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(e, axis=0, return_counts=True)
+    return bool(np.all(counts == 2))
+
+
+def _mesh_shape_local(shape: m.Shape, root: str | None, n_minor: int):
+    """Local-frame triangles of a tessellated shape: (vertices, faces, normals, center, R)."""
+    if isinstance(shape, m.Mesh):
+        path = Path(root) / shape.file if root is not None else Path(shape.file)
+        v, f = load_mesh(path)
+        v = v.astype(np.float64) * shape.scale
+        f = f.astype(np.int64)
+        if _is_closed(f) and geo.signed_volume(v, f) < 0:
+            f = f[:, [0, 2, 1]]  # wound inside-out: flip so ng points outward (dielectrics need it)
+        return v, f, geo.vertex_normals(v, f), shape.translate, geo.euler_xyz_matrix(shape.rotation)
+    if isinstance(shape, m.Torus):
+        nM, nm = geo.torus_segments(shape.major_radius, shape.minor_radius, n_minor)
+        v, f, n = geo.tessellate_torus(shape.major_radius, shape.minor_radius, nM, nm)
+        return v, f, n, shape.center, geo.euler_xyz_matrix(shape.rotation)
+    if isinstance(shape, m.Sphere):
+        v, f, n = geo.tessellate_sphere(shape.radius)
+        return v, f, n, shape.center, np.eye(3)
+    if isinstance(shape, m.Box):
+        v, f, n = geo.tessellate_box(np.asarray(shape.size, np.float64) / 2)
+        return v, f, n, shape.center, geo.euler_xyz_matrix(shape.rotation)
+    if isinstance(shape, m.Cylinder):
+        v, f, n = geo.tessellate_cylinder(shape.radius, shape.height / 2)
+        return v, f, n, shape.center, geo.euler_xyz_matrix(shape.rotation)
+    if isinstance(shape, m.Quad):
+        eu, ev = np.asarray(shape.edge_u, np.float64), np.asarray(shape.edge_v, np.float64)
+        _, nh, R = _quad_frame(eu, ev)
+        lv = np.stack([np.zeros(3), eu, eu + ev, ev]) @ R  # world offsets -> local (R orthonormal)
+        return lv, np.array([[0, 1, 2], [0, 2, 3]]), np.tile(R.T @ nh, (4, 1)), shape.corner, R
+    raise TypeError(f"unknown shape {shape!r}")
+
+
+def build_device_scene(scene: m.Scene, device: str = "cpu", *, analytic: bool = True,
+                       torus_segments: int = 48, eps: float | None = None) -> DeviceScene:
+    """Upload ``scene`` to ``device`` (``cpu`` or ``cuda[:N]``).
+
+    ``analytic=True``: sphere/quad/box/cylinder are intersected analytically, tori
+    (``torus_segments`` around the tube, proportionally more around the ring) and
+    meshes go into one BVH. ``analytic=False``: everything is tessellated (benchmark
+    baseline). ``eps``: ray-origin offset in metres (default 1e-5 of the scene's
+    bounding-box diagonal, at least 1e-6).
+    """
+    wp.init()
+    materials: list[Material] = []
+    mat_index: dict = {}
+
+    def material(mat) -> int:
+        if mat not in mat_index:
+            mat_index[mat] = len(materials)
+            materials.append(_material_record(mat))
+        return mat_index[mat]
+
+    analytic_prims: list[Prim] = []
+    meshed: list[tuple[m.Shape, tuple]] = []
+    points = [np.zeros((0, 3))]
+    for s in scene.shapes:
+        mi = material(s.material)
+        if analytic and isinstance(s, m.Sphere):
+            analytic_prims.append(_prim(PRIM_SPHERE, s.center, np.eye(3), mi, s.bump, (s.radius, 0, 0)))
+            points.append(np.asarray(s.center) + np.array([[-1.0] * 3, [1.0] * 3]) * s.radius)
+        elif analytic and isinstance(s, m.Quad):
+            eu, ev = np.asarray(s.edge_u, np.float64), np.asarray(s.edge_v, np.float64)
+            n, nh, R = _quad_frame(eu, ev)
+            p = _prim(PRIM_QUAD, s.corner, R, mi, s.bump)
+            p.edge_u, p.edge_v, p.normal = wp.vec3(*eu), wp.vec3(*ev), wp.vec3(*nh)
+            p.w = wp.vec3(*(n / (n @ n)))
+            p.thin = 1
+            analytic_prims.append(p)
+            points.append(np.asarray(s.corner) + np.stack([np.zeros(3), eu, ev, eu + ev]))
+        elif analytic and isinstance(s, m.Box):
+            half = np.asarray(s.size, np.float64) / 2
+            analytic_prims.append(_prim(PRIM_BOX, s.center, geo.euler_xyz_matrix(s.rotation), mi, s.bump, half))
+            points.append(np.asarray(s.center) + np.array([-1.0, 1.0])[:, None] * np.linalg.norm(half))
+        elif analytic and isinstance(s, m.Cylinder):
+            analytic_prims.append(_prim(PRIM_CYLINDER, s.center, geo.euler_xyz_matrix(s.rotation), mi, s.bump,
+                                        (s.radius, s.height / 2, 0)))
+            points.append(np.asarray(s.center) + np.array([-1.0, 1.0])[:, None] * math.hypot(s.radius, s.height))
+        else:
+            meshed.append((s, (mi,)))
+
+    prims = list(analytic_prims)
+    verts, faces, normals, face_prim = [], [], [], []
+    n_verts = 0
+    for s, (mi,) in meshed:
+        v, f, n, center, R = _mesh_shape_local(s, scene.root, torus_segments)
+        p = _prim(PRIM_MESH, center, R, mi, s.bump)
+        p.thin = 1 if isinstance(s, m.Quad) else 0
+        face_prim.append(np.full(len(f), len(prims), np.int32))
+        prims.append(p)
+        verts.append(np.asarray(center, np.float64) + v @ R.T)
+        normals.append(n @ R.T)
+        faces.append(f + n_verts)
+        n_verts += len(v)
+    if verts:
+        points.append(np.concatenate(verts))
+
+    lights, cdf = [], []
+    sums = np.array([sum(l.power) for l in scene.lights], np.float64)
+    total = sums.sum()
+    if not len(scene.lights) or total <= 0:
+        raise ValueError(f"scene {scene.name!r}: lights: total power must be > 0")
+    for l, lsum in zip(scene.lights, sums):
+        eu, ev = np.asarray(l.edge_u, np.float64), np.asarray(l.edge_v, np.float64)
+        rec = Light()
+        rec.corner, rec.edge_u, rec.edge_v = wp.vec3(*l.corner), wp.vec3(*eu), wp.vec3(*ev)
+        rec.normal = wp.vec3(*(np.cross(eu, ev) / np.linalg.norm(np.cross(eu, ev))))
+        # Phi = power / p_light with p_light = lsum / total (a light of zero power is never chosen)
+        rec.Phi = wp.vec3(*(np.asarray(l.power, np.float64) * (total / lsum if lsum > 0 else 0.0)))
+        lights.append(rec)
+        points.append(np.asarray(l.corner) + np.stack([np.zeros(3), eu, ev, eu + ev]))
+    cdf = np.cumsum(sums) / total
+    cdf[-1] = 1.0
+
+    pts = np.concatenate(points)
+    diag = float(np.linalg.norm(pts.max(0) - pts.min(0)))
+    if eps is None:
+        eps = max(1e-5 * diag, 1e-6)
+
+    dev = device
+    keep: list = []
+
+    def arr(data, dtype):
+        a = wp.array(data, dtype=dtype, device=dev)
+        keep.append(a)
+        return a
+
+    d = SceneData()
+    d.prims = arr(prims if prims else [Prim()], Prim)
+    d.n_analytic = len(analytic_prims)
+    d.materials = arr(materials, Material)
+    d.lights = arr(lights, Light)
+    d.light_cdf = arr(cdf.astype(np.float32), float)
+    d.n_lights = len(lights)
+    d.eps = float(eps)
+    n_tri = 0
+    if verts:
+        V = np.concatenate(verts).astype(np.float32)
+        F = np.concatenate(faces).astype(np.int32).ravel()
+        N = np.concatenate(normals)
+        N = (N / np.linalg.norm(N, axis=1, keepdims=True)).astype(np.float32)
+        mesh = wp.Mesh(points=arr(V, wp.vec3), indices=arr(F, wp.int32))
+        keep.append(mesh)
+        d.mesh, d.has_mesh = mesh.id, 1
+        d.mesh_indices = arr(F, wp.int32)
+        d.mesh_normals = arr(N, wp.vec3)
+        d.face_prim = arr(np.concatenate(face_prim), wp.int32)
+        n_tri = len(F) // 3
+    else:
+        d.mesh, d.has_mesh = wp.uint64(0), 0
+        d.mesh_indices = arr(np.zeros(3, np.int32), wp.int32)
+        d.mesh_normals = arr(np.zeros((1, 3), np.float32), wp.vec3)
+        d.face_prim = arr(np.zeros(1, np.int32), wp.int32)
+    total_rgb = np.sum([l.power for l in scene.lights], axis=0).astype(np.float64)
+    try:
+        h = scene_hash(scene)
+    except OSError:
+        h = ""
+    return DeviceScene(scene=scene, device=str(dev), data=d, n_analytic=len(analytic_prims), n_triangles=n_tri,
+                       total_power=total_rgb, eps=float(eps), scene_hash=h, _keep=keep)
