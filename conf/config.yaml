@@ -14,7 +14,7 @@ name: default          # experiment name: the run folder is data/runs/<name>
 seed: 0                # base seed; each stage derives per-scene/per-pass seeds from it
 device: auto           # auto | cpu | cuda[:N]
 force: false           # redo work whose manifest says it is up to date
-stages: [scenes]       # what `python -m pipeline.run` runs, in order
+stages: [scenes, trace, gt]   # what `python -m pipeline.run` runs, in order
 
 hydra:
   job:

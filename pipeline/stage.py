@@ -43,6 +43,9 @@ def entry_point(run: Callable[[DictConfig], Any]) -> Callable[[], Any]:
     @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
     @functools.wraps(run)
     def main(cfg: DictConfig) -> None:
+        import warp as wp
+
+        wp.config.quiet = True  # no per-module compile chatter in stage logs
         with exit_on_user_error():
             run(cfg)
 

@@ -6,3 +6,4 @@ time_budget_s: null    # stop early after this many seconds (the image is still 
 alpha: 0.6666666667    # PPM radius-reduction parameter
 initial_radius_px: 2.0 # initial radius, in pixel footprints at each shading point
 checkpoint_every_s: 60 # write the per-point state at most this often (and at the end)
+log_every: 1           # passes between convergence-log rows (each costs a [Q] copy to the host)

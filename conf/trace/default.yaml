@@ -1,6 +1,6 @@
 # Stage `trace`: camera G-buffer and light-specular photon sets per scene.
 max_depth: 16          # photon path bounces before a path is cut (Russian roulette acts earlier)
-rr_start: 3            # bounce from which Russian roulette may end a path
+rr_depth: 3            # bounce from which Russian roulette may end a path
 max_stored: 5          # photons stored per path at most (paper: 5)
 camera_depth: 8        # specular bounces a camera ray may follow to its shading point
 chunk_paths: 1048576   # paths per launch; stored photons stream to disk chunk by chunk

@@ -1,0 +1,91 @@
+"""Stage ``trace``: per scene, the camera G-buffer and the light-specular photon sets.
+
+Reads ``scenes/<id>/scene.yaml``; writes ``gbuffer.exr`` (layers position.XYZ,
+normal.XYZ, albedo.RGB, mask.Y), ``preview.png`` (albedo | normals) and one
+``photons/<paths>_<seed>.parquet`` per configured set (``trace.sets``: each
+role -- train, eval -- gets ``seeds`` independent sets of ``paths`` emitted
+paths). The scene's manifest entry lists the files of each role; later stages
+read that list rather than globbing. Usage::
+
+    python -m pipeline.trace trace.sets.eval.paths=800000 device=cuda
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+from dpm_core.device import resolve_device
+from dpm_core.render import build_device_scene, gbuffer_preview, iter_photon_chunks, render_gbuffer
+from dpm_core.scene import load_scene, scene_hash
+from .errors import UserError
+from .exr import write_exr
+from .images import write_png
+from .photon_file import PhotonWriter
+from .stage import Stage, derive_seed, entry_point, for_each_scene, log
+
+NAME = "trace"
+
+
+def photon_sets(cfg: DictConfig) -> list[tuple[str, int, int]]:
+    """``(role, paths, k)`` for every photon set a scene gets."""
+    out = []
+    for role, spec in cfg.trace.sets.items():
+        paths, seeds = int(spec.paths), int(spec.seeds)
+        if paths < 1 or seeds < 0:
+            raise UserError(f"trace.sets.{role}: need paths >= 1 and seeds >= 0, got paths={paths}, seeds={seeds}")
+        out += [(str(role), paths, k) for k in range(seeds)]
+    return out
+
+
+def run(cfg: DictConfig) -> None:
+    try:
+        device = resolve_device(cfg.device)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    t = cfg.trace
+    for key in ("max_depth", "max_stored", "camera_depth", "chunk_paths"):
+        if int(t[key]) < 1:
+            raise UserError(f"trace.{key}: must be >= 1, got {t[key]}")
+    sets = photon_sets(cfg)
+    stage = Stage(NAME, cfg, {"trace": OmegaConf.to_container(t, resolve=True), "seed": int(cfg.seed),
+                              "device": device})
+    stage.device = device
+
+    def work(scene_id: str, d: Path) -> tuple[list[str], dict]:
+        scene = load_scene(d / "scene.yaml")
+        h = scene_hash(scene)
+        dscene = build_device_scene(scene, device)
+        gb = render_gbuffer(dscene, max_depth=int(t.camera_depth))
+        write_exr(d / "gbuffer.exr", {"position.XYZ": gb.position, "normal.XYZ": gb.normal,
+                                      "albedo.RGB": gb.albedo, "mask.Y": gb.mask},
+                  {"scene_hash": h, "camera_depth": int(t.camera_depth)})
+        write_png(d / "preview.png", gbuffer_preview(gb))
+        outputs = ["gbuffer.exr", "preview.png"]
+        files: dict[str, list[str]] = {}
+        stored: dict[str, int] = {}
+        for role, paths, k in sets:
+            seed = derive_seed(cfg.seed, scene_id, NAME, role, k)
+            name = f"photons/{paths}_{seed}.parquet"
+            with PhotonWriter(d / name, n_emitted=paths, seed=seed, scene_hash=h) as w:
+                for chunk in iter_photon_chunks(dscene, paths, seed, chunk_paths=int(t.chunk_paths),
+                                                max_depth=int(t.max_depth), max_stored=int(t.max_stored),
+                                                rr_depth=int(t.rr_depth)):
+                    w.write(chunk)
+            files.setdefault(role, []).append(name)
+            stored[name] = w.rows
+            outputs.append(name)
+        log(NAME, f"{scene_id}: {int(gb.mask.sum())} shading points, "
+                  + ", ".join(f"{n}: {c} photons" for n, c in stored.items()))
+        return outputs, {"scene_hash": h, "photon_sets": files, "stored_photons": stored}
+
+    done, skipped = for_each_scene(stage, lambda d: {"scene": d / "scene.yaml"}, work)
+    stage.finish()
+    log(NAME, f"{done} traced, {skipped} up to date -> {stage.out / 'scenes'}")
+
+
+main = entry_point(run)
+
+if __name__ == "__main__":
+    main()
