@@ -105,9 +105,12 @@ def trace_photons_kernel(scene: SceneData, seed: wp.uint32, path_base: wp.uint32
                 wi = wt
                 beta = wp.cw_mul(beta, mat.color)
             specular = 1
+        b_max = wp.max(beta[0], wp.max(beta[1], beta[2]))
+        if b_max <= 0.0:
+            break  # e.g. a black diffuse surface: nothing left to carry
         if depth + 1 >= rr_depth:
-            q = wp.min(1.0, wp.max(beta[0], wp.max(beta[1], beta[2])))
-            if q <= 0.0 or rand_uniform(key, path, dim + 3) >= q:
+            q = wp.min(1.0, b_max)
+            if rand_uniform(key, path, dim + 3) >= q:
                 break
             beta = beta / q
         o = spawn_origin(scene, hit.p, hit.ng, wi)

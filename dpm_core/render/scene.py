@@ -74,12 +74,6 @@ def _quad_frame(eu: np.ndarray, ev: np.ndarray):
     return n, nh, np.stack([x, nh, np.cross(x, nh)], axis=1)
 
 
-def _is_closed(faces: np.ndarray) -> bool:
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    _, counts = np.unique(e, axis=0, return_counts=True)
-    return bool(np.all(counts == 2))
-
-
 def _mesh_shape_local(shape: m.Shape, root: str | None, n_minor: int):
     """Local-frame triangles of a tessellated shape: (vertices, faces, normals, center, R)."""
     if isinstance(shape, m.Mesh):
@@ -87,8 +81,10 @@ def _mesh_shape_local(shape: m.Shape, root: str | None, n_minor: int):
         v, f = load_mesh(path)
         v = v.astype(np.float64) * shape.scale
         f = f.astype(np.int64)
-        if _is_closed(f) and geo.signed_volume(v, f) < 0:
-            f = f[:, [0, 2, 1]]  # wound inside-out: flip so ng points outward (dielectrics need it)
+        if geo.signed_volume(v, f) < 0:
+            # wound inside-out: flip so ng points outward (dielectrics need it; for an open
+            # surface "outward" is a convention only, and diffuse/mirror are two-sided anyway)
+            f = f[:, [0, 2, 1]]
         return v, f, geo.vertex_normals(v, f), shape.translate, geo.euler_xyz_matrix(shape.rotation)
     if isinstance(shape, m.Torus):
         nM, nm = geo.torus_segments(shape.major_radius, shape.minor_radius, n_minor)
