@@ -1,0 +1,128 @@
+"""Stages trace + gt through the real CLI: closed-form mirror caustic, resume after SIGKILL."""
+
+import math
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import yaml
+
+from conftest import ROOT, run_cli
+from pipeline.exr import read_exr
+
+# A light facing up under a large horizontal mirror: every photon reaching the floor took
+# the path light -> mirror -> floor, so the floor sees the mirror image of the light (a
+# downward-facing quad at height 2*H_MIRROR - H_LIGHT) times the mirror's reflectance. The
+# floor albedo is tiny so that light bouncing floor -> mirror -> floor again is negligible.
+H_LIGHT, H_MIRROR, SIDE, POWER, RHO, ALBEDO = 1.0, 2.0, 0.5, 30.0, 0.8, 1e-3
+MIRROR_SCENE = {
+    "name": "mirror_closed_form",
+    "camera": {"eye": [0.0, 1.5, 0.0], "look_at": [0.0, 0.0, 0.0], "up": [0.0, 0.0, -1.0],
+               "fov": 30.0, "width": 12, "height": 12},
+    "shapes": [
+        {"type": "quad", "corner": [-10, 0, 10], "edge_u": [20, 0, 0], "edge_v": [0, 0, -20],
+         "material": {"type": "diffuse", "albedo": [ALBEDO] * 3}},
+        {"type": "quad", "corner": [-10, H_MIRROR, -10], "edge_u": [20, 0, 0], "edge_v": [0, 0, 20],
+         "material": {"type": "mirror", "reflectance": [RHO] * 3}},
+    ],
+    # edge_u x edge_v = z x x = +y: the light faces the mirror.
+    "lights": [{"corner": [-SIDE / 2, H_LIGHT, -SIDE / 2], "edge_u": [0, 0, SIDE], "edge_v": [SIDE, 0, 0],
+                "power": [POWER] * 3}],
+}
+
+
+def analytic_floor_radiance(x: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """L = albedo/pi * E, E = rho * L_e * integral of c^2/(c^2 + d^2)^2 over the mirrored light."""
+    c = 2 * H_MIRROR - H_LIGHT
+    Le = POWER / (math.pi * SIDE * SIDE)       # Lambertian emitter: Phi = L * pi * A
+    n = 200
+    u = (np.arange(n) + 0.5) / n * SIDE - SIDE / 2
+    lu, lv = np.meshgrid(u, u)
+    d2 = (x[:, None, None] - lu) ** 2 + (z[:, None, None] - lv) ** 2
+    E = RHO * Le * (c * c / (c * c + d2) ** 2).sum((1, 2)) * (SIDE / n) ** 2
+    return ALBEDO / math.pi * E
+
+
+def _scene_file(tmp_path):
+    p = tmp_path / "mirror_closed_form.yaml"
+    p.write_text(yaml.safe_dump(MIRROR_SCENE))
+    return p
+
+
+NO_SETS = ("trace.sets.train.seeds=0", "trace.sets.eval.seeds=0", "device=cpu")
+
+
+def _gt(out):
+    d = out / "scenes" / "mirror_closed_form"
+    img, header = read_exr(d / "gt.exr", ["RGB", "radius.Y", "count.Y"])
+    gb, _ = read_exr(d / "gbuffer.exr", ["position.XYZ", "mask.Y"])
+    return img, header, gb
+
+
+def test_gt_converges_to_closed_form_mirror_caustic(tmp_path):
+    src = _scene_file(tmp_path)
+    errors = []
+    for paths in (100_000, 1_600_000):
+        out = tmp_path / f"run{paths}"
+        run_cli("pipeline.run", "stages=[trace,gt]", f"scenes.file={src}", f"paths.out={out}", *NO_SETS,
+                f"gt.paths={paths}", "gt.paths_per_pass=100000", "gt.initial_radius_px=3")
+        img, header, gb = _gt(out)
+        assert int(header["n_emitted"]) == paths and gb["mask.Y"].min() == 1.0
+        pos = gb["position.XYZ"].reshape(-1, 3)
+        np.testing.assert_allclose(pos[:, 1], 0.0, atol=1e-5)   # every pixel sees the floor
+        want = analytic_floor_radiance(pos[:, 0].astype(np.float64), pos[:, 2].astype(np.float64))
+        got = img["RGB"].reshape(-1, 3).astype(np.float64)
+        rel = np.abs(got - want[:, None]) / want[:, None]
+        errors.append(float(rel.mean()))
+        # Grey light, grey mirror: the channels agree.
+        np.testing.assert_allclose(got[:, 0], got[:, 2], rtol=1e-6)
+    coarse, fine = errors
+    print("mean relative error vs closed form:", errors)
+    assert fine < 0.05, errors        # converged within 5% per pixel on average
+    assert fine < 0.7 * coarse, errors  # and the error shrinks with photons
+
+
+def test_gt_killed_midway_resumes_to_identical_image(tmp_path):
+    src = _scene_file(tmp_path)
+    common = (f"scenes.file={src}", *NO_SETS, "gt.paths=1200000", "gt.paths_per_pass=20000",
+              "gt.checkpoint_every_s=0")
+    clean, killed = tmp_path / "clean", tmp_path / "killed"
+    run_cli("pipeline.run", "stages=[trace,gt]", f"paths.out={clean}", *common)
+    run_cli("pipeline.run", "stages=[trace]", f"paths.out={killed}", *common)
+    ckpt = killed / "scenes" / "mirror_closed_form" / "gt_state.npz"
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.gt", f"paths.out={killed}", *common], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while time.time() < deadline and not ckpt.exists():
+        time.sleep(0.01)
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "gt finished before it could be killed"
+    assert ckpt.exists() and not (killed / "scenes" / "mirror_closed_form" / "gt.exr").exists()
+    with np.load(ckpt, allow_pickle=False) as z:
+        assert 0 < int(z["passes"]) < 60
+    resumed = run_cli("pipeline.gt", f"paths.out={killed}", *common)
+    assert "resuming at pass" in resumed.stdout
+    a, ha, _ = _gt(clean)
+    b, hb, _ = _gt(killed)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+    assert ha["n_emitted"] == hb["n_emitted"] == "1200000" and ha["passes"] == hb["passes"] == 60
+    assert not ckpt.exists()
+    log_a = np.loadtxt(clean / "scenes/mirror_closed_form/gt_convergence.csv", delimiter=",", skiprows=1)
+    log_b = np.loadtxt(killed / "scenes/mirror_closed_form/gt_convergence.csv", delimiter=",", skiprows=1)
+    np.testing.assert_array_equal(log_a[:, :4], log_b[:, :4])   # all but the wall clock
+
+
+def test_gt_rejects_bad_config_and_missing_inputs(tmp_path):
+    proc = run_cli("pipeline.gt", f"paths.out={tmp_path}", "gt.alpha=1.5", check=False)
+    assert proc.returncode == 2 and "gt.alpha: must be in (0, 1], got 1.5" in proc.stderr
+    proc = run_cli("pipeline.gt", f"paths.out={tmp_path}", check=False)
+    assert proc.returncode == 2 and "no scenes to work on" in proc.stderr
+    run_cli("pipeline.scenes", f"paths.out={tmp_path}", "scenes.count=1")
+    proc = run_cli("pipeline.gt", f"paths.out={tmp_path}", "device=cpu", check=False)
+    assert proc.returncode == 2 and "gbuffer.exr: missing input 'gbuffer' of stage gt" in proc.stderr
