@@ -45,7 +45,7 @@ def entry_point(run: Callable[[DictConfig], Any]) -> Callable[[], Any]:
     def main(cfg: DictConfig) -> None:
         import warp as wp
 
-        wp.config.quiet = True  # no per-module compile chatter in stage logs
+        wp.config.log_level = wp.LOG_WARNING  # no greeting or per-module compile chatter in stage logs
         with exit_on_user_error():
             run(cfg)
 
