@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import ROOT, run_cli
+from pipeline_helpers import ROOT, run_cli
 from pipeline.exr import read_exr
 
 # A light facing up under a large horizontal mirror: every photon reaching the floor took

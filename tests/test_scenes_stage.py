@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from conftest import ROOT, run_cli
+from pipeline_helpers import ROOT, run_cli
 from test_scene_io import OBJ, ROOT_SCENE
 
 

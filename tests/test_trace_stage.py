@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 
-from conftest import run_cli
+from pipeline_helpers import run_cli
 from pipeline.exr import read_exr
 from pipeline.photon_file import read_photons
 from test_gt_stage import MIRROR_SCENE, POWER, RHO, _scene_file

@@ -1,4 +1,8 @@
-"""Shared test helpers: run the real Hydra entry points as a user would."""
+"""Shared test helpers: run the real Hydra entry points as a user would.
+
+(Not a conftest: tests/density and tests/render have their own conftest modules, and
+`from conftest import ...` would pick whichever was imported first.)
+"""
 
 from __future__ import annotations
 
@@ -7,7 +11,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -21,8 +24,3 @@ def run_cli(module: str, *overrides: str, check: bool = True, timeout: float = 6
         raise AssertionError(f"{module} {' '.join(overrides)} exited {proc.returncode}:\n"
                              f"{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
     return proc
-
-
-@pytest.fixture
-def cli():
-    return run_cli
