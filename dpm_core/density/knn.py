@@ -14,10 +14,11 @@ Two implementations give the same neighbours (up to float32 rounding of near-tie
 * ``method="hashgrid"`` -- Warp, one thread per shading point over a ``wp.HashGrid``; the GPU path.
 * ``method="kdtree"`` -- ``scipy.spatial.cKDTree`` on the host, exact, the reference.
 
-``method="auto"`` picks ``kdtree`` on ``cpu`` and ``hashgrid`` on ``cuda``. The choice comes
-from ``benchmarks/density.py`` (docs/density.md has the numbers): on this project's 2-core CPU
-box Warp runs a launch on one thread, and cKDTree (multi-threaded queries) is several times
-faster; on a GPU the hash grid is the only option that keeps data on the device.
+``method="auto"`` picks ``hashgrid`` on every device. Measured with ``benchmarks/density.py``
+on the 2-core CPU dev box (docs/density.md has the table): even with Warp running the launch on a
+single CPU thread, the hash grid beat cKDTree (2 workers, including its tree build and the
+re-query that the side-of-surface rejection forces) by 2.5-4x for K = 50 and 500, 4k-16k queries,
+0.1M-1M plane-ish photons; on a GPU it is the only option that keeps the data on the device.
 
 Mechanism of the hash-grid search (why it looks like this):
 
@@ -225,7 +226,7 @@ def knn(query_position, query_normal, photon_position, photon_normal, k: int, *,
     kind = kind_of(query_position)
     device = device_of(device, query_position)
     if method == "auto":
-        method = "kdtree" if device == "cpu" else "hashgrid"
+        method = "hashgrid"
     if method == "kdtree":
         idx, d2, cnt = knn_kdtree(*(_host(a) for a in (query_position, query_normal,
                                                        photon_position, photon_normal)),
@@ -363,12 +364,16 @@ def knn_kdtree(query_position, query_normal, photon_position, photon_normal, k: 
         n_ok = ok.sum(1)
         exhausted = (kk == P) | ~found[:, -1]
         done = (n_ok >= k) | exhausted
-        for row in np.flatnonzero(done):
-            q = pending[row]
-            sel = np.flatnonzero(ok[row])[:k]
-            index[q, : len(sel)] = i[row, sel]
-            dist2[q, : len(sel)] = np.square(d[row, sel])
-            count[q] = len(sel)
+        rows = np.flatnonzero(done)
+        if len(rows):
+            # the first k valid candidates of each finished row, in distance order
+            order = np.argsort(~ok[rows], axis=1, kind="stable")[:, :k]
+            keep = np.take_along_axis(ok[rows], order, 1)
+            q = pending[rows]
+            m = order.shape[1]
+            index[q, :m] = np.where(keep, np.take_along_axis(i[rows], order, 1), -1)
+            dist2[q, :m] = np.where(keep, np.square(np.take_along_axis(d[rows], order, 1)), np.inf)
+            count[q] = keep.sum(1)
         pending = pending[~done]
         kk = min(2 * kk, P)
     return index, dist2, count

@@ -1,0 +1,130 @@
+"""Benchmark of dpm_core.density: kNN, classical estimate, PPM pass.
+
+    python benchmarks/density.py --device cuda                       # 512x512 queries, 4M photons
+    python benchmarks/density.py --device cpu --queries 4096 --photons 100000
+
+Photons are "plane-ish": on the unit square z ~ 0 (1 mm jitter), 60% in a Gaussian caustic
+(sigma 0.1) and 40% uniform, normal +z, 10% of them on the back face (normal -z); the shading
+points are a regular grid over the square. Times are wall-clock per call after a warm-up
+(compile) call, with the device synchronised, inputs already on the device; the cKDTree
+baseline (scipy, host, all cores) runs in the same process on the same data.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+import warp as wp  # noqa: E402
+
+from dpm_core.density import kernel_estimate, knn, ppm_pass, progressive_init  # noqa: E402
+from dpm_core.density.knn import knn_kdtree  # noqa: E402
+from dpm_core.device import resolve_device  # noqa: E402
+
+
+@wp.kernel
+def gather_flux_kernel(index: wp.array2d(dtype=int), flux: wp.array(dtype=wp.vec3),
+                       out: wp.array2d(dtype=wp.vec3)):
+    q, j = wp.tid()
+    i = index[q, j]
+    if i >= 0:
+        out[q, j] = flux[i]
+    else:
+        out[q, j] = wp.vec3()
+
+
+def make_data(n_queries: int, n_photons: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    n_caustic = int(0.6 * n_photons)
+    xy = np.concatenate([np.clip(rng.normal(0.5, 0.1, (n_caustic, 2)), 0, 1),
+                         rng.random((n_photons - n_caustic, 2))])
+    pos = np.c_[xy, rng.normal(0, 1e-3, n_photons)].astype(np.float32)
+    nrm = np.zeros((n_photons, 3), np.float32)
+    nrm[:, 2] = np.where(rng.random(n_photons) < 0.1, -1.0, 1.0)
+    flux = rng.uniform(0.5, 1.5, (n_photons, 3)).astype(np.float32)
+    side = int(round(math.sqrt(n_queries)))
+    g = (np.arange(side) + 0.5) / side
+    qx, qy = np.meshgrid(g, g)
+    qp = np.c_[qx.ravel(), qy.ravel(), np.zeros(side * side)].astype(np.float32)
+    qn = np.tile(np.float32([0, 0, 1]), (len(qp), 1))
+    return qp, qn, pos, nrm, flux
+
+
+def timed(fn, device, repeat):
+    fn()  # warm-up: compile, allocations
+    wp.synchronize_device(device)
+    best = math.inf
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = fn()
+        wp.synchronize_device(device)
+        best = min(best, time.perf_counter() - t)
+    return best, out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="auto", help="cpu | cuda | auto")
+    ap.add_argument("--queries", type=int, default=512 * 512)
+    ap.add_argument("--photons", type=int, default=4_000_000)
+    ap.add_argument("--k", type=int, nargs="+", default=[50, 500])
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--ppm-passes", type=int, default=5)
+    ap.add_argument("--no-kdtree", action="store_true", help="skip the cKDTree baseline")
+    args = ap.parse_args(argv)
+
+    wp.config.quiet = True
+    device = resolve_device(args.device)
+    qp, qn, pp, pn, flux = make_data(args.queries, args.photons)
+    Q, P = len(qp), len(pp)
+    d = lambda a: wp.array(a, dtype=wp.vec3, device=device)  # noqa: E731
+    wqp, wqn, wpp, wpn, wflux = d(qp), d(qn), d(pp), d(pn), d(flux)
+    print(f"device {device} ({wp.get_device(device).name}), {Q} queries, {P} photons, repeat {args.repeat}")
+    rows = []
+    r_ppm = None
+    for k in args.k:
+        t, res = timed(lambda: knn(wqp, wqn, wpp, wpn, k, method="hashgrid"), device, args.repeat)
+        rows.append((f"kNN hashgrid K={k}", t, f"{Q / t / 1e6:.3g} Mquery/s"))
+        idx, d2, cnt = res
+        if not args.no_kdtree:
+            tk, ref = timed(lambda: knn_kdtree(qp, qn, pp, pn, k), "cpu", 1)
+            same = float((ref[0] == idx.numpy()).mean())
+            rows.append((f"kNN cKDTree K={k} (host, build+query)", tk, f"same indices {same:.4%}"))
+        Phi = wp.empty((Q, k), dtype=wp.vec3, device=device)
+        wp.launch(gather_flux_kernel, dim=(Q, k), inputs=[idx, wflux], outputs=[Phi], device=device)
+        for kernel in ("uniform", "epanechnikov"):
+            te, _ = timed(lambda: kernel_estimate(Phi, d2, P, kernel=kernel), device, args.repeat)
+            rows.append((f"{kernel} estimate K={k}", te, f"{Q * k / te / 1e9:.3g} Gphoton/s"))
+        if r_ppm is None:
+            r_ppm = float(np.median(np.sqrt(d2.numpy()[:, -1])))  # ~K-th neighbour radius
+        del Phi, res, idx, d2, cnt
+
+    # PPM: radius ~ the K-th neighbour radius of the first K, one fresh photon map per pass
+    state = progressive_init(wqp, wqn, r_ppm, device=device)
+    ppm_pass(state, wpp, wflux, wpn, n_emitted=P)  # warm-up (compile)
+    wp.synchronize_device(device)
+    t0 = time.perf_counter()
+    for _ in range(args.ppm_passes):
+        ppm_pass(state, wpp, wflux, wpn, n_emitted=P)
+    wp.synchronize_device(device)
+    tp = (time.perf_counter() - t0) / args.ppm_passes
+    mean_m = float(np.mean(state.count.numpy())) / (1 + args.ppm_passes) / state.alpha
+    rows.append((f"PPM pass (build + gather + update), R0={r_ppm:.3g} m", tp,
+                 f"{P / tp / 1e6:.3g} M stored photons/s (~{mean_m:.0f} photons/point/pass)"))
+
+    w = max(len(r[0]) for r in rows)
+    print(f"{'operation':<{w}}  {'ms':>10}  note")
+    for name, t, note in rows:
+        print(f"{name:<{w}}  {t * 1e3:10.2f}  {note}")
+    print("ground truth: paths/s = stored photons/s / (stored photons per emitted path of the scene)")
+
+
+if __name__ == "__main__":
+    main()
