@@ -109,3 +109,13 @@ def test_warp_arrays_in_warp_arrays_out(rng):
 def test_bad_k():
     with pytest.raises(ValueError, match="k must be"):
         knn(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), 0)
+
+
+def test_torch_in_torch_out(rng):
+    torch = pytest.importorskip("torch")
+    pp, pn = plane_photons(rng, 500)
+    qp, _ = plane_photons(rng, 20)
+    t = lambda a: torch.from_numpy(a)  # noqa: E731
+    g = knn(t(qp), t(up(20)), t(pp), t(pn), 5)
+    assert isinstance(g.index, torch.Tensor) and isinstance(g.dist2, torch.Tensor)
+    np.testing.assert_array_equal(g.index.numpy(), knn_kdtree(qp, up(20), pp, pn, 5)[0])
