@@ -1,0 +1,120 @@
+"""Photon-tracing throughput: emitted paths/s and stored photons/s.
+
+Rows (all in one run, same device, same paths):
+
+* ``primitives``        a procedural room (analytic sphere/box/cylinder/quad, tori in the BVH)
+* ``primitives-tess``   baseline: the same room with every shape tessellated into the BVH
+* ``mesh-150k``         a procedural room plus a ~150k-triangle glass blob loaded from OBJ
+* ``primitives-host``   ``trace_photons`` (device trace + copy of the photons to host numpy)
+
+Timings include the prefix-sum compaction of the photons in device memory and
+exclude compilation (one warm-up launch per row). Example:
+
+    .venv/bin/python benchmarks/trace.py --device cpu --paths 200000
+    .venv/bin/python benchmarks/trace.py --device cuda --paths 16777216
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+from dpm_core.device import resolve_device
+from dpm_core.render import PhotonBuffers, build_device_scene, trace_photons, trace_photons_device
+from dpm_core.render.geometry import tessellate_sphere
+from dpm_core.scene import model as m
+from dpm_core.scene import random_scene
+
+
+def blob_obj(path: Path, n_theta: int = 194, n_phi: int = 388) -> int:
+    """A bumpy sphere (~150k triangles at the defaults) written as OBJ; returns the face count."""
+    v, f, n = tessellate_sphere(1.0, n_theta, n_phi)
+    th, ph = np.arccos(np.clip(n[:, 1], -1, 1)), np.arctan2(n[:, 2], n[:, 0])
+    v = v * (1.0 + 0.08 * np.sin(5 * th) * np.cos(7 * ph))[:, None]
+    with open(path, "w") as fh:
+        fh.write("".join(f"v {a:.6f} {b:.6f} {c:.6f}\n" for a, b, c in v))
+        fh.write("".join(f"f {i + 1} {j + 1} {k + 1}\n" for i, j, k in f))
+    return len(f)
+
+
+def mesh_scene(base: m.Scene, root: Path) -> m.Scene:
+    n_faces = blob_obj(root / "blob.obj")
+    room = base.shapes[:6]  # the procedural room's walls
+    size = abs(room[0].edge_u[0])
+    blob = m.Mesh(file="blob.obj", translate=(0.0, 0.3 * size, -0.1 * size), scale=0.18 * size,
+                  material=m.Dielectric(1.5))
+    mirror = m.Sphere(center=(0.25 * size, 0.1 * size, 0.1 * size), radius=0.1 * size, material=m.Mirror())
+    sc = dataclasses.replace(base, shapes=tuple(room) + (blob, mirror), name=f"mesh_{n_faces}", root=str(root))
+    return sc
+
+
+def time_device(ds, n_paths: int, seed: int, repeat: int):
+    buffers = PhotonBuffers(ds.device)
+    trace_photons_device(ds, min(n_paths, 1024), seed, buffers=buffers)  # compile + allocate
+    trace_photons_device(ds, n_paths, seed, buffers=buffers)
+    wp.synchronize_device(ds.device)
+    best, n_stored = math.inf, 0
+    for r in range(repeat):
+        t0 = time.perf_counter()
+        dp = trace_photons_device(ds, n_paths, seed, path_offset=(r + 1) * n_paths, buffers=buffers)
+        wp.synchronize_device(ds.device)
+        dt = time.perf_counter() - t0
+        if dt < best:
+            best, n_stored = dt, dp.n_photons
+    return best, n_stored
+
+
+def time_host(ds, n_paths: int, seed: int, repeat: int, chunk: int):
+    trace_photons(ds, min(n_paths, 1024), seed)
+    best, n_stored = math.inf, 0
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        ps = trace_photons(ds, n_paths, seed, chunk_paths=chunk)
+        dt = time.perf_counter() - t0
+        if dt < best:
+            best, n_stored = dt, len(ps)
+    return best, n_stored
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--device", default="auto", help="cpu | cuda[:N] | auto")
+    ap.add_argument("--paths", type=int, default=None, help="emitted paths per launch (default 2^18 cpu, 2^24 cuda)")
+    ap.add_argument("--repeat", type=int, default=3, help="timed launches per row (best is reported)")
+    ap.add_argument("--seed", type=int, default=0, help="procedural scene seed")
+    ap.add_argument("--index", type=int, default=10, help="procedural scene index (10: 9 shapes, no torus)")
+    ap.add_argument("--chunk", type=int, default=2 ** 20, help="chunk size of the host row")
+    args = ap.parse_args()
+    wp.config.quiet = True
+    device = resolve_device(args.device)
+    n_paths = args.paths or (2 ** 24 if device.startswith("cuda") else 2 ** 18)
+    base = random_scene(args.seed, args.index)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        scenes = [("primitives", build_device_scene(base, device)),
+                  ("primitives-tess", build_device_scene(base, device, analytic=False)),
+                  ("mesh-150k", build_device_scene(mesh_scene(base, Path(tmp)), device))]
+        for name, ds in scenes:
+            dt, n = time_device(ds, n_paths, 1, args.repeat)
+            rows.append((name, ds, dt, n))
+        dt, n = time_host(scenes[0][1], n_paths, 1, args.repeat, args.chunk)
+        rows.append(("primitives-host", scenes[0][1], dt, n))
+    print(f"device {device}  ({wp.get_device(device).name}), {n_paths} paths per launch, best of {args.repeat}, "
+          f"scene {base.name}")
+    print(f"{'scene':<17} {'analytic':>8} {'triangles':>9} {'stored':>9} {'seconds':>8} {'paths/s':>10} "
+          f"{'photons/s':>10} {'vs primitives':>13}")
+    ref = rows[0][2]
+    for name, ds, dt, n in rows:
+        print(f"{name:<17} {ds.n_analytic:>8} {ds.n_triangles:>9} {n:>9} {dt:>8.3f} {n_paths / dt:>10.3g} "
+              f"{n / dt:>10.3g} {ref / dt:>12.2f}x")
+
+
+if __name__ == "__main__":
+    main()
