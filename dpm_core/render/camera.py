@@ -120,7 +120,7 @@ def gbuffer_kernel(scene: SceneData, cam: PinholeCamera, max_depth: int,
         d = wi
 
 
-def render_gbuffer(dscene: DeviceScene, max_depth: int = 8) -> GBuffer:
+def render_gbuffer(dscene: DeviceScene, max_depth: int = 16) -> GBuffer:
     """Trace the scene camera's G-buffer (one shading point per pixel, host arrays [H, W, ...]);
     ``max_depth`` bounds the number of surfaces a camera ray visits. See the module
     docstring for the albedo-throughput convention."""

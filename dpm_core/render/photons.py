@@ -36,7 +36,7 @@ from ..photons import PhotonSet
 from .materials import dielectric_event, mirror_direction
 from .sampling import rand_uniform, sample_cosine_hemisphere, seed_key
 from .scene import DeviceScene
-from .shapes import MAT_DIELECTRIC, MAT_DIFFUSE, MAT_MIRROR, SceneData, intersect_scene, spawn_origin
+from .shapes import MAT_DIFFUSE, MAT_MIRROR, SceneData, intersect_scene, spawn_origin
 
 MAX_PATH_INDEX = 2 ** 32  # path indices are uint32
 
@@ -97,7 +97,7 @@ def trace_photons_kernel(scene: SceneData, seed: wp.uint32, path_base: wp.uint32
             wi = mirror_direction(d, hit.ng, hit.ns)
             beta = wp.cw_mul(beta, mat.color)
             specular = 1
-        else:
+        else:  # MAT_DIELECTRIC
             F, wr, wt = dielectric_event(d, hit.ng, hit.ns, mat.ior, prim.thin)
             if rand_uniform(key, path, dim + 2) < F:
                 wi = wr
