@@ -45,17 +45,10 @@ _DIMS_EMIT = wp.constant(5)
 _DIMS_BOUNCE = wp.constant(4)
 
 
-@wp.kernel
-def trace_photons_kernel(scene: SceneData, seed: wp.uint32, path_base: wp.uint32, max_depth: int,
-                         max_stored: int, rr_depth: int,
-                         slot_position: wp.array(dtype=wp.vec3), slot_wi: wp.array(dtype=wp.vec3),
-                         slot_flux: wp.array(dtype=wp.vec3), slot_normal: wp.array(dtype=wp.vec3),
-                         count: wp.array(dtype=wp.int32)):
-    tid = wp.tid()
-    key = seed_key(seed)
-    path = path_base + wp.uint32(tid)
-
-    # emission: light ~ power, point ~ area, direction ~ cos
+@wp.func
+def emit(scene: SceneData, key: wp.uint32, path: wp.uint32):
+    """Start light path ``path``: light ~ power, point ~ area, direction ~ cos.
+    Returns (origin, direction, Phi)."""
     u = rand_uniform(key, path, 0)
     l = int(0)
     while l < scene.n_lights - 1 and u >= scene.light_cdf[l]:
@@ -63,59 +56,95 @@ def trace_photons_kernel(scene: SceneData, seed: wp.uint32, path_base: wp.uint32
     light = scene.lights[l]
     p = light.corner + rand_uniform(key, path, 1) * light.edge_u + rand_uniform(key, path, 2) * light.edge_v
     d = sample_cosine_hemisphere(light.normal, rand_uniform(key, path, 3), rand_uniform(key, path, 4))
-    o = p + scene.eps * light.normal
-    Phi = light.Phi
+    return p + scene.eps * light.normal, d, light.Phi
+
+
+@wp.kernel
+def trace_photons_kernel(scene: SceneData, seed: wp.uint32, path_base: wp.uint32, n_paths: int, stride: int,
+                         max_depth: int,
+                         max_stored: int, rr_depth: int,
+                         slot_position: wp.array(dtype=wp.vec3), slot_wi: wp.array(dtype=wp.vec3),
+                         slot_flux: wp.array(dtype=wp.vec3), slot_normal: wp.array(dtype=wp.vec3),
+                         count: wp.array(dtype=wp.int32)):
+    # Path regeneration: thread t traces paths t, t + T, t + 2T, ... (T = launch size), one
+    # bounce per loop iteration, and starts its next path as soon as the current one ends.
+    # Most paths end at their first hit (a diffuse first hit stores nothing), so a
+    # one-path-per-thread kernel would leave most lanes of a warp idle while a few follow
+    # long specular chains. Results depend only on (seed, path index): identical for any T.
+    tid = wp.tid()
+    key = seed_key(seed)
+    k = tid
+    path = path_base + wp.uint32(k)
+    o, d, Phi = emit(scene, key, path)
     beta = wp.vec3(1.0, 1.0, 1.0)  # throughput relative to Phi
     specular = int(0)
     n_stored = int(0)
-
-    for depth in range(max_depth):
+    depth = int(0)
+    while k < n_paths:
+        end = False
         hit = intersect_scene(scene, o, d)
-        if hit.prim < 0:
-            break
-        prim = scene.prims[hit.prim]
-        mat = scene.materials[prim.material]
-        dim = _DIMS_EMIT + _DIMS_BOUNCE * depth
         wi = d
-        if mat.kind == MAT_DIFFUSE:
-            if specular == 0:
-                break
-            ng = hit.ng
-            if wp.dot(ng, d) > 0.0:
-                ng = -ng
-            slot = tid * max_stored + n_stored
-            slot_position[slot] = hit.p
-            slot_wi[slot] = -d
-            slot_flux[slot] = wp.cw_mul(Phi, beta)
-            slot_normal[slot] = ng
-            n_stored += 1
-            if n_stored >= max_stored:
-                break
-            wi = sample_cosine_hemisphere(ng, rand_uniform(key, path, dim), rand_uniform(key, path, dim + 1))
-            beta = wp.cw_mul(beta, mat.color)
-        elif mat.kind == MAT_MIRROR:
-            wi = mirror_direction(d, hit.ng, hit.ns)
-            beta = wp.cw_mul(beta, mat.color)
-            specular = 1
-        else:  # MAT_DIELECTRIC
-            F, wr, wt = dielectric_event(d, hit.ng, hit.ns, mat.ior, prim.thin)
-            if rand_uniform(key, path, dim + 2) < F:
-                wi = wr
-            else:
-                wi = wt
+        if hit.prim < 0:
+            end = True
+        else:
+            prim = scene.prims[hit.prim]
+            mat = scene.materials[prim.material]
+            dim = _DIMS_EMIT + _DIMS_BOUNCE * depth
+            if mat.kind == MAT_DIFFUSE:
+                if specular == 0:
+                    end = True
+                else:
+                    ng = hit.ng
+                    if wp.dot(ng, d) > 0.0:
+                        ng = -ng
+                    slot = k * max_stored + n_stored
+                    slot_position[slot] = hit.p
+                    slot_wi[slot] = -d
+                    slot_flux[slot] = wp.cw_mul(Phi, beta)
+                    slot_normal[slot] = ng
+                    n_stored += 1
+                    if n_stored >= max_stored:
+                        end = True
+                    wi = sample_cosine_hemisphere(ng, rand_uniform(key, path, dim), rand_uniform(key, path, dim + 1))
+                    beta = wp.cw_mul(beta, mat.color)
+            elif mat.kind == MAT_MIRROR:
+                wi = mirror_direction(d, hit.ng, hit.ns)
                 beta = wp.cw_mul(beta, mat.color)
-            specular = 1
-        b_max = wp.max(beta[0], wp.max(beta[1], beta[2]))
-        if b_max <= 0.0:
-            break  # e.g. a black diffuse surface: nothing left to carry
-        if depth + 1 >= rr_depth:
-            q = wp.min(1.0, b_max)
-            if rand_uniform(key, path, dim + 3) >= q:
-                break
-            beta = beta / q
-        o = spawn_origin(scene, hit.p, hit.ng, wi)
-        d = wi
-    count[tid] = n_stored
+                specular = 1
+            else:  # MAT_DIELECTRIC
+                F, wr, wt = dielectric_event(d, hit.ng, hit.ns, mat.ior, prim.thin)
+                if rand_uniform(key, path, dim + 2) < F:
+                    wi = wr
+                else:
+                    wi = wt
+                    beta = wp.cw_mul(beta, mat.color)
+                specular = 1
+            if not end:
+                b_max = wp.max(beta[0], wp.max(beta[1], beta[2]))
+                if b_max <= 0.0:
+                    end = True  # e.g. a black diffuse surface: nothing left to carry
+                elif depth + 1 >= rr_depth:
+                    q = wp.min(1.0, b_max)
+                    if rand_uniform(key, path, dim + 3) >= q:
+                        end = True
+                    else:
+                        beta = beta / q
+                if depth + 1 >= max_depth:
+                    end = True
+                if not end:
+                    o = spawn_origin(scene, hit.p, hit.ng, wi)
+                    d = wi
+                    depth += 1
+        if end:
+            count[k] = n_stored
+            k += stride
+            if k < n_paths:
+                path = path_base + wp.uint32(k)
+                o, d, Phi = emit(scene, key, path)
+                beta = wp.vec3(1.0, 1.0, 1.0)
+                specular = 0
+                n_stored = 0
+                depth = 0
 
 
 @wp.kernel
@@ -193,6 +222,14 @@ class DevicePhotons:
         return PhotonSet(*a, n_emitted=self.n_emitted, seed=self.seed, scene_hash=scene_hash, meta=dict(meta or {}))
 
 
+def _threads(device: str) -> int:
+    """Launch size that fills the device: 8 resident warps of 32 threads per SM x 8.
+    On the CPU Warp runs a launch serially, so one thread per path is as good as any."""
+    if not str(device).startswith("cuda"):
+        return 1 << 30
+    return int(wp.get_device(device).sm_count) * 2048
+
+
 def _check(n_paths: int, path_offset: int, max_depth: int, max_stored: int, rr_depth: int) -> None:
     if n_paths < 0:
         raise ValueError(f"n_paths: must be >= 0, got {n_paths}")
@@ -208,12 +245,14 @@ def _check(n_paths: int, path_offset: int, max_depth: int, max_stored: int, rr_d
 
 def trace_photons_device(dscene: DeviceScene, n_paths: int, seed: int, *, path_offset: int = 0,
                          max_depth: int = 16, max_stored: int = 5, rr_depth: int = 3,
-                         buffers: PhotonBuffers | None = None) -> DevicePhotons:
+                         buffers: PhotonBuffers | None = None, threads: int | None = None) -> DevicePhotons:
     """Trace paths ``path_offset .. path_offset + n_paths - 1`` of the run ``seed`` in one
     launch and leave the compact photons on the device (only the photon count, 4 bytes,
     comes back to the host). ``max_depth`` bounds the surfaces a path visits; roulette
     starts at bounce ``rr_depth``. A long run (e.g. ground truth: many passes of M paths)
-    calls this with ``path_offset = pass * M`` and one :class:`PhotonBuffers`."""
+    calls this with ``path_offset = pass * M`` and one :class:`PhotonBuffers`.
+    ``threads``: launch size (default: enough to fill the device); any value gives the
+    same photons, since each path's result depends only on (seed, path index)."""
     _check(n_paths, path_offset, max_depth, max_stored, rr_depth)
     dev = dscene.device
     buffers = buffers if buffers is not None else PhotonBuffers(dev)
@@ -222,9 +261,10 @@ def trace_photons_device(dscene: DeviceScene, n_paths: int, seed: int, *, path_o
         return DevicePhotons(*out, n_photons=0, n_emitted=0, seed=seed, path_offset=path_offset)
     slot = buffers.slots(n_paths, max_stored)
     count, offset = buffers.count[:n_paths], buffers.offset[:n_paths]
-    wp.launch(trace_photons_kernel, dim=n_paths, device=dev,
-              inputs=[dscene.data, wp.uint32(int(seed) & 0xFFFFFFFF), wp.uint32(path_offset), int(max_depth),
-                      int(max_stored), int(rr_depth), *slot, count])
+    T = max(1, min(n_paths, threads or _threads(dev)))
+    wp.launch(trace_photons_kernel, dim=T, device=dev,
+              inputs=[dscene.data, wp.uint32(int(seed) & 0xFFFFFFFF), wp.uint32(path_offset), int(n_paths), T,
+                      int(max_depth), int(max_stored), int(rr_depth), *slot, count])
     wp.utils.array_scan(count, offset, inclusive=False)
     wp.launch(scan_total_kernel, dim=1, device=dev, inputs=[count, offset, n_paths, buffers.total])
     n = int(buffers.total.numpy()[0])

@@ -258,3 +258,14 @@ def test_same_seed_same_bytes_and_chunking_invariance(mirror_box):
     tail = trace_photons(ds, 20_000, seed=42, path_offset=10_000, **kw)
     assert dev.position.tobytes() == tail.position.tobytes()
     assert dev.position.tobytes() == np.concatenate([x.position for x in chunks[1:]]).tobytes()
+
+
+def test_launch_size_does_not_change_photons(mirror_box):
+    """Path regeneration: any number of threads traces the same paths into the same slots."""
+    ds = mirror_box[0]
+    ref = trace_photons_device(ds, 5_000, 9, max_depth=32).to_host()
+    for threads in (1, 7, 1024):
+        got = trace_photons_device(ds, 5_000, 9, max_depth=32, threads=threads).to_host()
+        for name in ("position", "wi", "flux", "normal"):
+            assert getattr(got, name).tobytes() == getattr(ref, name).tobytes(), (threads, name)
+    assert len(ref) > 0
