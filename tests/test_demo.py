@@ -1,0 +1,30 @@
+"""`make demo` in miniature: the embedded smoke experiment through the real runner."""
+
+import json
+
+from pipeline_helpers import run_cli
+from pipeline.exr import read_exr
+from pipeline.photon_file import read_photons
+
+
+def test_smoke_experiment_end_to_end(tmp_path):
+    run_cli("pipeline.run", "experiment=smoke", f"paths.out={tmp_path}")
+    scenes = sorted((tmp_path / "scenes").iterdir())
+    assert len(scenes) == 3
+    for d in scenes:
+        rec = json.loads((d / "_manifest.json").read_text())
+        assert set(rec) == {"scenes", "trace", "gt"}
+        for f in ("scene.yaml", "gbuffer.exr", "preview.png", "gt.exr", "gt_preview.png", "gt_convergence.csv"):
+            assert (d / f).is_file(), f
+        assert not (d / "gt_state.npz").exists()
+        gt, header = read_exr(d / "gt.exr", ["RGB", "radius.Y", "count.Y"])
+        assert int(header["n_emitted"]) == 400_000
+        assert (gt["RGB"] >= 0).all() and gt["RGB"].max() > 0   # every smoke scene has a caustic
+        for files in rec["trace"]["photon_sets"].values():
+            for f in files:
+                assert read_photons(d / f).n_emitted == 20_000
+    for stage in ("scenes", "trace", "gt"):
+        assert (tmp_path / "stages" / stage / "_manifest.json").is_file()
+    # The demo is resumable: a second run does nothing.
+    again = run_cli("pipeline.run", "experiment=smoke", f"paths.out={tmp_path}")
+    assert "0 traced, 3 up to date" in again.stdout and "0 converged, 3 up to date" in again.stdout
