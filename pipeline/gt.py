@@ -10,7 +10,9 @@ n_emitted, passes), ``gt_convergence.csv`` and ``gt_preview.png``.
 The per-point state is checkpointed to ``gt_state.npz`` (at most every
 ``gt.checkpoint_every_s`` seconds); a killed job resumes from it, and because
 pass p's photons depend only on (seed, scene, p), the final image equals an
-uninterrupted run's. Usage::
+uninterrupted run's. A run stopped by the time budget writes its image, keeps
+the checkpoint and records the scene as incomplete, so the next run continues
+it. Usage::
 
     python -m pipeline.gt gt.paths=1000000000 device=cuda
 """
@@ -150,11 +152,15 @@ def run(cfg: DictConfig) -> None:
         csv = ",".join(LOG_COLUMNS) + "\n" + "".join(
             f"{int(r[0])},{int(r[1])},{int(r[2])},{r[3]:.9g},{r[4]:.6g},{r[5]:.4f}\n" for r in rows)
         write_text_atomic(d / "gt_convergence.csv", csv)
-        ckpt.unlink(missing_ok=True)
+        complete = state.passes >= n_passes
+        if complete:
+            ckpt.unlink(missing_ok=True)
+        # else: stopped by the time budget; the checkpoint stays, and the next run (with a
+        # larger budget or none) resumes from it instead of counting the scene as done.
         log(NAME, f"{scene_id}: {state.n_emitted:.4g} paths in {state.passes} passes, "
                   f"{state.n_emitted / max(time.time() - t0, 1e-9):.3g} paths/s")
         return ["gt.exr", "gt_preview.png", "gt_convergence.csv"], {"n_emitted": state.n_emitted,
-                                                                    "passes": state.passes}
+                                                                    "passes": state.passes, "complete": complete}
 
     done, skipped = for_each_scene(stage, lambda d: {"scene": d / "scene.yaml", "gbuffer": d / "gbuffer.exr"},
                                    work)

@@ -174,7 +174,7 @@ class Stage:
         if self.force:
             return False
         rec = (artifacts.read_json(self.scene_dir(scene_id) / "_manifest.json") or {}).get(self.name)
-        if not rec or rec.get("config_hash") != self.config_hash:
+        if not rec or rec.get("config_hash") != self.config_hash or not rec.get("complete", True):
             return False
         if rec.get("inputs") != {k: artifacts.file_hash(p) for k, p in inputs.items()}:
             return False

@@ -126,3 +126,18 @@ def test_gt_rejects_bad_config_and_missing_inputs(tmp_path):
     run_cli("pipeline.scenes", f"paths.out={tmp_path}", "scenes.count=1")
     proc = run_cli("pipeline.gt", f"paths.out={tmp_path}", "device=cpu", check=False)
     assert proc.returncode == 2 and "gbuffer.exr: missing input 'gbuffer' of stage gt" in proc.stderr
+
+
+def test_gt_time_budget_stops_early_and_the_next_run_continues(tmp_path):
+    src = _scene_file(tmp_path)
+    common = (f"scenes.file={src}", *NO_SETS, "gt.paths=100000000", "gt.paths_per_pass=20000",
+              f"paths.out={tmp_path / 'run'}")
+    run_cli("pipeline.run", "stages=[trace,gt]", *common, "gt.time_budget_s=0.5")
+    d = tmp_path / "run" / "scenes" / "mirror_closed_form"
+    _, header, _ = _gt(tmp_path / "run")
+    first = int(header["passes"])
+    assert 0 < first < 5000 and (d / "gt_state.npz").exists()
+    again = run_cli("pipeline.gt", *common, "gt.time_budget_s=0.5")
+    assert "resuming at pass" in again.stdout
+    _, header, _ = _gt(tmp_path / "run")
+    assert int(header["passes"]) > first and int(header["n_emitted"]) == 20000 * int(header["passes"])
