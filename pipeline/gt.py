@@ -111,11 +111,12 @@ def run(cfg: DictConfig) -> None:
         buffers = PhotonBuffers(device)
         total, per_pass = int(g.paths), int(g.paths_per_pass)
         n_passes = math.ceil(total / per_pass)
-        t0, last_ckpt = time.time(), time.time()
+        t0, last_ckpt, start = time.time(), time.time(), state.n_emitted
         wall0 = rows[-1][-1] if rows else 0.0
         prev = radiance(state, albedo, max(state.n_emitted, 1)) if state.n_emitted else None
+        tty = sys.stderr.isatty()
         bar = tqdm(total=n_passes, initial=state.passes, desc=f"gt {scene_id}", unit="pass",
-                   file=sys.stderr, disable=None, dynamic_ncols=True)
+                   file=sys.stderr, disable=not tty, dynamic_ncols=True)
         while state.passes < n_passes:
             p = state.passes
             m = min(per_pass, total - p * per_pass)
@@ -129,7 +130,10 @@ def run(cfg: DictConfig) -> None:
                 prev = cur
                 mean_r = float(state.radius.numpy().mean()) if len(state) else 0.0
                 rows.append([p, state.n_emitted, photons, mean_r, change, wall0 + elapsed])
-                bar.set_postfix_str(f"{state.n_emitted / max(elapsed, 1e-9):.3g} paths/s, mean R {mean_r:.3g} m")
+                status = f"{(state.n_emitted - start) / max(elapsed, 1e-9):.3g} paths/s, mean R {mean_r:.3g} m"
+                bar.set_postfix_str(status)
+                if not tty and (state.passes % max(1, n_passes // 10) == 0 or state.passes == n_passes):
+                    log(NAME, f"{scene_id}: pass {state.passes}/{n_passes}, {status}")  # logs get no bar
             bar.update(1)
             budget = g.time_budget_s
             if time.time() - last_ckpt >= float(g.checkpoint_every_s) or (budget and elapsed >= float(budget)):
@@ -158,7 +162,7 @@ def run(cfg: DictConfig) -> None:
         # else: stopped by the time budget; the checkpoint stays, and the next run (with a
         # larger budget or none) resumes from it instead of counting the scene as done.
         log(NAME, f"{scene_id}: {state.n_emitted:.4g} paths in {state.passes} passes, "
-                  f"{state.n_emitted / max(time.time() - t0, 1e-9):.3g} paths/s")
+                  f"{(state.n_emitted - start) / max(time.time() - t0, 1e-9):.3g} paths/s in this run")
         return ["gt.exr", "gt_preview.png", "gt_convergence.csv"], {"n_emitted": state.n_emitted,
                                                                     "passes": state.passes, "complete": complete}
 
