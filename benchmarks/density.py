@@ -8,6 +8,11 @@ Photons are "plane-ish": on the unit square z ~ 0 (1 mm jitter), 60% in a Gaussi
 points are a regular grid over the square. Times are wall-clock per call after a warm-up
 (compile) call, with the device synchronised, inputs already on the device; the cKDTree
 baseline (scipy, host, all cores) runs in the same process on the same data.
+
+kNN rows: ``hashgrid`` is the default (pilot radius + candidate buffer, then the device's default
+finishing sort: ``tile`` on CUDA, ``thread`` on CPU); the other sort and the previous row-heap
+kernel (``rowheap``) are timed on the same data as baselines, with the fraction of indices
+identical to the default's (differences are float32 distance ties).
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 import warp as wp  # noqa: E402
 
 from dpm_core.density import kernel_estimate, knn, ppm_pass, progressive_init  # noqa: E402
-from dpm_core.density.knn import knn_kdtree  # noqa: E402
+from dpm_core.density.knn import _knn_hashgrid, knn_kdtree  # noqa: E402
 from dpm_core.device import resolve_device  # noqa: E402
 
 
@@ -78,6 +83,8 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--ppm-passes", type=int, default=5)
     ap.add_argument("--no-kdtree", action="store_true", help="skip the cKDTree baseline")
+    ap.add_argument("--no-variants", action="store_true",
+                    help="skip the non-default hash-grid variants (other sort, rowheap)")
     args = ap.parse_args(argv)
 
     wp.config.quiet = True
@@ -93,6 +100,15 @@ def main(argv=None):
         t, res = timed(lambda: knn(wqp, wqn, wpp, wpn, k, method="hashgrid"), device, args.repeat)
         rows.append((f"kNN hashgrid K={k}", t, f"{Q / t / 1e6:.3g} Mquery/s"))
         idx, d2, cnt = res
+        if not args.no_variants:
+            default_sort = "tile" if wp.get_device(device).is_cuda and k <= 1024 else "thread"
+            for name, kw in ((f"sort={'thread' if default_sort == 'tile' else 'tile'}",
+                              dict(sort="thread" if default_sort == "tile" else "tile")),
+                             ("rowheap (previous kernel)", dict(variant="rowheap"))):
+                tv, rv = timed(lambda: _knn_hashgrid(wqp, wqn, wpp, wpn, k, **kw), device, args.repeat)
+                same = float((rv[0].numpy() == idx.numpy()).mean())
+                rows.append((f"kNN hashgrid K={k} {name}", tv, f"same indices as default {same:.4%}"))
+                del rv
         if not args.no_kdtree:
             tk, ref = timed(lambda: knn_kdtree(qp, qn, pp, pn, k), "cpu", 1)
             same = float((ref[0] == idx.numpy()).mean())

@@ -19,25 +19,26 @@ on the 2-core CPU dev box (docs/density.md has the table): even with Warp runnin
 single CPU thread, the hash grid beat cKDTree (2 workers, including its tree build and the
 re-query that the side-of-surface rejection forces) by 2.5-4x for K = 50 and 500, 4k-16k queries,
 0.1M-1M plane-ish photons; on a GPU it is the only option that keeps the data on the device.
+``method="hashgrid_rowheap"`` runs the previous kernel (benchmark baseline only).
 
-Mechanism of the hash-grid search (why it looks like this):
+Mechanism of the hash-grid search (docs/density.md has the memory-traffic reasoning):
 
-* K goes up to 1000, so a per-thread array of K (distance, index) pairs cannot live in registers
-  (and a fixed-size Warp vector of 1000 would spill to local memory anyway). Each thread keeps a
-  bounded **max-heap in its own row of the output arrays** ``dist2[q, :]``, ``index[q, :]``: no
-  scratch memory beyond the [Q, K] result, the heap's hot top levels (the first 31 slots) share
-  one or two cache lines per thread, and the heap root (the current K-th distance) is cached in a
-  register, so the common case -- a candidate farther than the K-th -- touches no memory. At the
-  end the heap is heap-sorted in place, which yields the ascending order without a transpose.
-* **Growing radius, no restarts.** The thread searches rings: first all photons with
-  ``d < r0`` (r0 = the grid cell width), then, while fewer than K were found, the annulus
-  ``r_prev <= d < r`` for a larger r (extrapolated from the count so far assuming a locally 2D
-  photon distribution, growth clamped to [1.25, 4]). Every photon is tested in exactly one ring,
-  so the heap never restarts. The search stops when K are found, when r reaches ``max_radius``
-  (neighbours are those with ``d < max_radius``), or when the ring covers the photons' bounding
-  box (then every photon has been seen and ``count < K`` is the exact answer). Once K are found
-  with all photons inside r examined, every unseen photon is at ``d >= r >`` the heap root, so the
-  result is exact.
+* **Pilot radius.** Photons are counted on a dense grid of cells of the hash-grid width (one atomic
+  add each); a query reads the 27 cells around it as a surface density and starts its search at
+  ``r0 = PILOT_MARGIN * sqrt(K / (pi density))``, so that ~99% of the queries finish in one ring.
+* **Collect into a buffer, growing rings.** Each thread appends its same-side candidates with
+  ``d < r`` to its row of a [Q, cap] scratch buffer (cap = power of two >= 2K). While fewer than K
+  were found it searches the annulus ``r_prev <= d < r`` of a larger r (extrapolated from the count
+  assuming a 2D density, growth clamped to [1.25, 4]); every photon is tested in exactly one ring.
+  It stops when K are found, at ``max_radius``, or once the ring covers the photons' bounding box.
+  When the row is full a quickselect keeps the K smallest, and only closer candidates are appended
+  afterwards. Exact: every photon inside r was examined and every dropped one is farther than K
+  kept ones.
+* **Sort.** On CUDA one block per query sorts its row in shared memory (``wp.tile_sort``) and stores
+  the first K; on CPU (or cap > TILE_SORT_MAX) the thread quickselects and heapsorts its own row.
+  A max-heap per thread in global memory (the previous kernel, ``knn_rowheap_kernel``, kept as the
+  benchmark baseline) scatters every sift step across the warp's rows; the buffer is written
+  sequentially and read back whole.
 * The grid cell width is set from a median K-th-neighbour radius estimated on a subsample of the
   photons (2D density scaling), and the grid dimensions from the photons' bounding box, so a
   plane of photons uses a 2D slab of cells without hash collisions.
@@ -133,7 +134,7 @@ def gather_points_kernel(points: wp.array(dtype=wp.vec3), ids: wp.array(dtype=in
 
 
 @wp.kernel
-def knn_hashgrid_kernel(
+def knn_rowheap_kernel(
     grid: wp.uint64,
     photon_position: wp.array(dtype=wp.vec3),
     photon_normal: wp.array(dtype=wp.vec3),
@@ -199,6 +200,217 @@ def knn_hashgrid_kernel(
     count[q] = size
 
 
+
+@wp.func
+def sift_down_at(dist2: wp.array2d(dtype=float), index: wp.array2d(dtype=int), q: int, start: int,
+                 size: int, d: float, i: int):
+    """Place (d, i) at node ``start`` of the max-heap dist2[q, :size] and sift it down."""
+    c = start
+    while True:
+        child = 2 * c + 1
+        if child >= size:
+            break
+        dc = dist2[q, child]
+        if child + 1 < size:
+            dr = dist2[q, child + 1]
+            if dr > dc:
+                child = child + 1
+                dc = dr
+        if dc <= d:
+            break
+        dist2[q, c] = dc
+        index[q, c] = index[q, child]
+        c = child
+    dist2[q, c] = d
+    index[q, c] = i
+
+
+@wp.func
+def select_smallest(dist2: wp.array2d(dtype=float), index: wp.array2d(dtype=int), q: int, n: int,
+                    k: int):
+    """Wirth's quickselect on row q: afterwards dist2[q, :k] holds the k smallest of dist2[q, :n]
+    (any order) and dist2[q, k-1] their maximum, which is returned."""
+    t = k - 1
+    lo = int(0)
+    hi = n - 1
+    while lo < hi:
+        pivot = dist2[q, t]
+        i = lo
+        j = hi
+        while i <= j:
+            while dist2[q, i] < pivot:
+                i += 1
+            while pivot < dist2[q, j]:
+                j -= 1
+            if i <= j:
+                di = dist2[q, i]
+                ii = index[q, i]
+                dist2[q, i] = dist2[q, j]
+                index[q, i] = index[q, j]
+                dist2[q, j] = di
+                index[q, j] = ii
+                i += 1
+                j -= 1
+        if j < t:
+            lo = i
+        if t < i:
+            hi = j
+    return dist2[q, t]
+
+
+@wp.func
+def grid_coord(v: float, lo: float, inv_h: float, n: int):
+    return int(wp.clamp(wp.floor((v - lo) * inv_h), 0.0, float(n - 1)))
+
+
+@wp.kernel
+def count_grid_kernel(points: wp.array(dtype=wp.vec3), lo: wp.vec3, inv_h: float, dims: wp.vec3i,
+                      counts: wp.array(dtype=int)):
+    p = points[wp.tid()]
+    cx = grid_coord(p[0], lo[0], inv_h, dims[0])
+    cy = grid_coord(p[1], lo[1], inv_h, dims[1])
+    cz = grid_coord(p[2], lo[2], inv_h, dims[2])
+    wp.atomic_add(counts, (cx * dims[1] + cy) * dims[2] + cz, 1)
+
+
+@wp.func
+def pilot_radius(x: wp.vec3, k: int, counts: wp.array(dtype=int), lo: wp.vec3, hi: wp.vec3,
+                 h: float, dims: wp.vec3i, cell_width: float, margin: float):
+    """Initial search radius: photons counted in the 3x3x3 cells of width h around x, read as a
+    surface density n / (9 h^2), give r0 = margin * sqrt(k / (pi density)). Only a guess: the
+    ring search stays exact whatever r0 is."""
+    out = wp.vec3(wp.max(wp.max(lo[0] - x[0], x[0] - hi[0]), 0.0),
+                  wp.max(wp.max(lo[1] - x[1], x[1] - hi[1]), 0.0),
+                  wp.max(wp.max(lo[2] - x[2], x[2] - hi[2]), 0.0))
+    d_box = wp.length(out)  # no photon is closer than this
+    if d_box > h:
+        return d_box + cell_width
+    inv_h = 1.0 / h
+    cx = grid_coord(x[0], lo[0], inv_h, dims[0])
+    cy = grid_coord(x[1], lo[1], inv_h, dims[1])
+    cz = grid_coord(x[2], lo[2], inv_h, dims[2])
+    n = int(0)
+    for a in range(wp.max(cx - 1, 0), wp.min(cx + 2, dims[0])):
+        for b in range(wp.max(cy - 1, 0), wp.min(cy + 2, dims[1])):
+            for c in range(wp.max(cz - 1, 0), wp.min(cz + 2, dims[2])):
+                n += counts[(a * dims[1] + b) * dims[2] + c]
+    if n == 0:
+        return d_box + cell_width
+    return margin * h * wp.sqrt(9.0 * float(k) / (wp.pi * float(n)))
+
+
+@wp.kernel
+def knn_select_kernel(
+    grid: wp.uint64,
+    photon_position: wp.array(dtype=wp.vec3),
+    photon_normal: wp.array(dtype=wp.vec3),
+    query_position: wp.array(dtype=wp.vec3),
+    query_normal: wp.array(dtype=wp.vec3),
+    k: int,
+    cell_width: float,
+    max_radius: float,
+    plane_tolerance: float,
+    box_lo: wp.vec3,
+    box_hi: wp.vec3,
+    counts: wp.array(dtype=int),
+    h: float,
+    dims: wp.vec3i,
+    margin: float,
+    sort_here: int,
+    buf_d: wp.array2d(dtype=float),
+    buf_i: wp.array2d(dtype=int),
+    index: wp.array2d(dtype=int),
+    dist2: wp.array2d(dtype=float),
+    count: wp.array(dtype=int),
+):
+    """Collect the same-side candidates of query q in its buffer row (capacity cap >= 2k); on
+    overflow keep the k smallest (quickselect) and only accept closer ones from then on. With
+    ``sort_here`` the thread also sorts its k best and writes the outputs (CPU), else it pads the
+    row with (inf, -1) for the block-per-row tile sort (GPU)."""
+    q = wp.tid()
+    cap = buf_d.shape[1]
+    x = query_position[q]
+    n_q = wp.normalize(query_normal[q])
+    m = int(0)
+    # a zero normal (masked pixel) rejects every photon: skip the search
+    if wp.isfinite(x) and wp.length_sq(n_q) > 0.0:
+        far = wp.vec3(wp.max(wp.abs(x[0] - box_lo[0]), wp.abs(x[0] - box_hi[0])),
+                      wp.max(wp.abs(x[1] - box_lo[1]), wp.abs(x[1] - box_hi[1])),
+                      wp.max(wp.abs(x[2] - box_lo[2]), wp.abs(x[2] - box_hi[2])))
+        r_stop = wp.min(max_radius, wp.length(far) * 1.001 + 1.0e-6)
+        r = wp.min(pilot_radius(x, k, counts, box_lo, box_hi, h, dims, cell_width, margin), r_stop)
+        lo2 = float(-1.0)
+        top = float(wp.inf)  # the k-th distance once a selection has happened
+        while True:
+            hi2 = r * r
+            for i in wp.hash_grid_query(grid, x, r):
+                x_i = photon_position[i]
+                d = wp.length_sq(x_i - x)
+                if d >= lo2 and d < hi2 and d < top:
+                    if same_side(x, n_q, x_i, photon_normal[i], plane_tolerance):
+                        if m == cap:
+                            top = select_smallest(buf_d, buf_i, q, m, k)
+                            m = k
+                        if d < top:
+                            buf_d[q, m] = d
+                            buf_i[q, m] = i
+                            m += 1
+            if m >= k or r >= r_stop:
+                break
+            lo2 = hi2
+            g = float(2.0)
+            if m > 0:
+                g = wp.clamp(1.1 * wp.sqrt(float(k) / float(m)), 1.25, 4.0)
+            r = wp.min(r * g, r_stop)
+    n = wp.min(m, k)
+    count[q] = n
+    if sort_here != 0:
+        if m > k:
+            select_smallest(buf_d, buf_i, q, m, k)
+        # heapsort buf[q, :n] ascending (max-heap, pop the max to the end)
+        for s in range(n // 2 - 1, -1, -1):
+            sift_down_at(buf_d, buf_i, q, s, n, buf_d[q, s], buf_i[q, s])
+        e = n
+        while e > 1:
+            e -= 1
+            d_last = buf_d[q, e]
+            i_last = buf_i[q, e]
+            buf_d[q, e] = buf_d[q, 0]
+            buf_i[q, e] = buf_i[q, 0]
+            sift_down_at(buf_d, buf_i, q, 0, e, d_last, i_last)
+        for j in range(n):
+            dist2[q, j] = buf_d[q, j]
+            index[q, j] = buf_i[q, j]
+        for j in range(n, k):
+            dist2[q, j] = wp.inf
+            index[q, j] = -1
+    else:
+        for j in range(m, cap):
+            buf_d[q, j] = wp.inf
+            buf_i[q, j] = -1
+
+
+_TILE_SORT_KERNELS: dict = {}
+
+
+def tile_sort_kernel(cap: int):
+    """Block-per-query kernel sorting one [cap] buffer row in shared memory (wp.tile_sort) and
+    storing its first K (the output's width; the rest of the tile is clipped by tile_store)."""
+    if cap not in _TILE_SORT_KERNELS:
+        @wp.kernel(module="unique")
+        def sort_rows(buf_d: wp.array2d(dtype=float), buf_i: wp.array2d(dtype=int),
+                      index: wp.array2d(dtype=int), dist2: wp.array2d(dtype=float)):
+            q = wp.tid()
+            keys = wp.tile_load(buf_d, shape=(1, cap), offset=(q, 0))
+            vals = wp.tile_load(buf_i, shape=(1, cap), offset=(q, 0))
+            wp.tile_sort(keys, vals)
+            wp.tile_store(dist2, keys, offset=(q, 0))
+            wp.tile_store(index, vals, offset=(q, 0))
+
+        _TILE_SORT_KERNELS[cap] = sort_rows
+    return _TILE_SORT_KERNELS[cap]
+
+
 # ---------------------------------------------------------------------------------- host
 
 
@@ -227,6 +439,9 @@ def knn(query_position, query_normal, photon_position, photon_normal, k: int, *,
     device = device_of(device, query_position)
     if method == "auto":
         method = "hashgrid"
+    variant = "select"
+    if method == "hashgrid_rowheap":  # the previous kernel, kept as the benchmark baseline
+        method, variant = "hashgrid", "rowheap"
     if method == "kdtree":
         idx, d2, cnt = knn_kdtree(*(_host(a) for a in (query_position, query_normal,
                                                        photon_position, photon_normal)),
@@ -237,12 +452,12 @@ def knn(query_position, query_normal, photon_position, photon_normal, k: int, *,
                            for a, dt in ((idx, wp.int32), (d2, wp.float32), (cnt, wp.int32))))
     if method != "hashgrid":
         raise ValueError(f"knn: method must be auto, hashgrid or kdtree, got {method!r}")
-    out = knn_hashgrid(to_wp(query_position, wp.vec3, device, (3,)),
-                       to_wp(query_normal, wp.vec3, device, (3,)),
-                       to_wp(photon_position, wp.vec3, device, (3,)),
-                       to_wp(photon_normal, wp.vec3, device, (3,)),
-                       k, max_radius=max_radius, plane_tolerance=plane_tolerance,
-                       cell_width=cell_width)
+    out = _knn_hashgrid(to_wp(query_position, wp.vec3, device, (3,)),
+                        to_wp(query_normal, wp.vec3, device, (3,)),
+                        to_wp(photon_position, wp.vec3, device, (3,)),
+                        to_wp(photon_normal, wp.vec3, device, (3,)),
+                        k, max_radius=max_radius, plane_tolerance=plane_tolerance,
+                        cell_width=cell_width, variant=variant)
     return KnnResult(*(to_kind(a, kind) for a in out))
 
 
@@ -254,7 +469,30 @@ def knn_hashgrid(query_position: wp.array, query_normal: wp.array, photon_positi
 
     Host round trips: one small read-back of the photon bounding box and of a <= 4096-photon
     subsample to size the grid (skipped for the subsample when ``cell_width`` is given).
+    Scratch: a [Q, cap] candidate buffer (float32 + int32), cap = next power of two >= 2K.
     """
+    return _knn_hashgrid(query_position, query_normal, photon_position, photon_normal, k,
+                         max_radius=max_radius, plane_tolerance=plane_tolerance,
+                         cell_width=cell_width, grid=grid)
+
+
+TILE_SORT_MAX = 2048  # largest buffer row sorted by one block in shared memory (16 KB of pairs)
+PILOT_MARGIN = 1.3  # r0 = margin * estimated K-th radius: ~1.7K candidates expected in ring 1
+
+
+def buffer_capacity(k: int) -> int:
+    """Candidate-buffer row length: a power of two (tile sort) >= 2K, so that a quickselect
+    on overflow frees at least K slots."""
+    return 1 << max(5, (2 * k - 1).bit_length())
+
+
+def _knn_hashgrid(query_position, query_normal, photon_position, photon_normal, k, *,
+                  max_radius=math.inf, plane_tolerance=math.inf, cell_width=None, grid=None,
+                  variant: str = "select", sort: str | None = None, margin: float = PILOT_MARGIN):
+    """``variant="select"`` (default): pilot radius + candidate buffer + sort; ``"rowheap"``: the
+    previous one-kernel max-heap in the output rows (kept as the benchmark baseline).
+    ``sort``: ``tile`` (block per row, shared memory; default on CUDA) | ``thread`` (each thread
+    sorts its row; default on CPU and for K > TILE_SORT_MAX / 2)."""
     device = query_position.device
     Q, P = query_position.shape[0], photon_position.shape[0]
     index = wp.empty((Q, k), dtype=wp.int32, device=device)
@@ -275,10 +513,37 @@ def knn_hashgrid(query_position: wp.array, query_normal: wp.array, photon_positi
     grid.build(photon_position, cell_width)
     max_r = float(min(max_radius, 3.0e38))
     plane = float(min(plane_tolerance, 3.0e38))
-    wp.launch(knn_hashgrid_kernel, dim=Q, device=device,
+    if variant == "rowheap":
+        wp.launch(knn_rowheap_kernel, dim=Q, device=device,
+                  inputs=[grid.id, photon_position, photon_normal, query_position, query_normal,
+                          int(k), cell_width, max_r, plane, wp.vec3(*lo), wp.vec3(*hi)],
+                  outputs=[index, dist2, count])
+        return index, dist2, count
+    if variant != "select":
+        raise ValueError(f"knn_hashgrid: unknown variant {variant!r}")
+    cap = buffer_capacity(k)
+    if sort is None:
+        sort = "tile" if (wp.get_device(device).is_cuda and cap <= TILE_SORT_MAX) else "thread"
+    if sort not in ("tile", "thread"):
+        raise ValueError(f"knn_hashgrid: sort must be tile or thread, got {sort!r}")
+    # pilot: photon counts on a dense grid of cells ~ cell_width over the photons' box
+    dims = np.array(grid_dims(lo, hi, cell_width), np.int64)
+    ext = np.maximum(hi - lo, 0.0)
+    h = float(max(cell_width, np.max(np.where(dims > 1, ext / np.maximum(dims - 1, 1), 0.0))))
+    counts = wp.zeros(int(np.prod(dims)), dtype=wp.int32, device=device)
+    wdims = wp.vec3i(*(int(v) for v in dims))
+    wp.launch(count_grid_kernel, dim=P, device=device,
+              inputs=[photon_position, wp.vec3(*lo), 1.0 / h, wdims], outputs=[counts])
+    buf_d = wp.empty((Q, cap), dtype=wp.float32, device=device)
+    buf_i = wp.empty((Q, cap), dtype=wp.int32, device=device)
+    wp.launch(knn_select_kernel, dim=Q, device=device,
               inputs=[grid.id, photon_position, photon_normal, query_position, query_normal, int(k),
-                      cell_width, max_r, plane, wp.vec3(*lo), wp.vec3(*hi)],
-              outputs=[index, dist2, count])
+                      cell_width, max_r, plane, wp.vec3(*lo), wp.vec3(*hi), counts, h, wdims,
+                      float(margin), int(sort == "thread")],
+              outputs=[buf_d, buf_i, index, dist2, count])
+    if sort == "tile":
+        wp.launch_tiled(tile_sort_kernel(cap), dim=Q, inputs=[buf_d, buf_i], outputs=[index, dist2],
+                        block_dim=min(256, max(32, cap // 8)), device=device)
     return index, dist2, count
 
 

@@ -1,67 +1,113 @@
-"""Warp hash-grid kNN against the exact cKDTree reference, and the side-of-surface rules."""
+"""Warp hash-grid kNN against the exact cKDTree reference, and the side-of-surface rules.
+
+Every hash-grid variant is checked: the default pilot-radius + candidate-buffer search with its two
+finishing sorts (``thread``: each thread sorts its row, the CPU default; ``tile``: one block per row
+sorts in shared memory with wp.tile_sort, the CUDA default) and the previous row-heap kernel (the
+benchmark baseline)."""
 
 import numpy as np
 import pytest
 import warp as wp
 
-from dpm_core.density import knn, knn_kdtree
+from dpm_core.density import KnnResult, knn, knn_kdtree
+from dpm_core.density.knn import _knn_hashgrid, buffer_capacity
 from density_helpers import plane_photons, up
 
+VARIANTS = ["thread", "tile", "rowheap"]
 
-def assert_same_neighbours(a, b):
-    """Identical neighbours: counts and indices equal, distances to float32 rounding."""
+
+def assert_same_neighbours(a, b, qp=None, pp=None):
+    """Identical neighbours: counts and indices equal, distances to float32 rounding.
+
+    With the positions given, two photons at the same distance (a tie; a dense float32 caustic
+    has some) may be listed in either order: each differing slot must hold photons equidistant
+    from the query to float32 rounding."""
     np.testing.assert_array_equal(a.count, b.count)
     np.testing.assert_allclose(a.dist2, b.dist2, rtol=2e-6, atol=1e-12)
-    np.testing.assert_array_equal(a.index, b.index)
+    if qp is None:
+        np.testing.assert_array_equal(a.index, b.index)
+        return
+    q, j = np.nonzero(a.index != b.index)
+    assert (a.index[q, j] >= 0).all() and (b.index[q, j] >= 0).all()
+    x = qp[q].astype(np.float64)
+    da = np.square(pp[a.index[q, j]].astype(np.float64) - x).sum(1)
+    db = np.square(pp[b.index[q, j]].astype(np.float64) - x).sum(1)
+    np.testing.assert_allclose(da, db, rtol=2e-6, atol=1e-12)
+    assert len(q) <= 1e-3 * a.index.size  # ties are rare
 
 
-def both(qp, qn, pp, pn, k, **kw):
-    g = knn(qp, qn, pp, pn, k, method="hashgrid", device="cpu", **kw)
+def hashgrid(qp, qn, pp, pn, k, variant="thread", margin=None, **kw):
+    """One hash-grid variant on CPU, numpy out."""
+    arr = lambda a: wp.array(np.asarray(a, np.float32).reshape(-1, 3), dtype=wp.vec3, device="cpu")  # noqa: E731
+    opts = dict(variant="rowheap") if variant == "rowheap" else dict(variant="select", sort=variant)
+    if margin is not None:
+        opts["margin"] = margin
+    out = _knn_hashgrid(arr(qp), arr(qn), arr(pp), arr(pn), k, **opts, **kw)
+    return KnnResult(*(a.numpy() for a in out))
+
+
+def both(qp, qn, pp, pn, k, variant=None, **kw):
+    if variant is None:
+        g = knn(qp, qn, pp, pn, k, method="hashgrid", device="cpu", **kw)
+    else:
+        g = hashgrid(qp, qn, pp, pn, k, variant, **kw)
     t = knn(qp, qn, pp, pn, k, method="kdtree", device="cpu", **kw)
     return g, t
 
 
+def check_padding(g, k):
+    """Missing slots are -1 / inf, found ones valid and ascending."""
+    found = np.arange(k)[None, :] < g.count[:, None]
+    assert ((g.index >= 0) == found).all() and (np.isfinite(g.dist2) == found).all()
+    assert (np.diff(np.where(found, g.dist2, np.float32(3e38)), axis=1) >= 0).all()
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
 @pytest.mark.parametrize("k", [1, 7, 50])
-def test_hashgrid_equals_kdtree_plane(rng, k):
+def test_hashgrid_equals_kdtree_plane(rng, k, variant):
     pp, pn = plane_photons(rng, 4000, flip_fraction=0.3, z_jitter=0.01)
     qp, _ = plane_photons(rng, 300, half=1.1)  # some queries beyond the photons' edge
-    g, t = both(qp, up(300), pp, pn, k)
-    assert_same_neighbours(g, t)
+    g, t = both(qp, up(300), pp, pn, k, variant)
+    assert_same_neighbours(g, t, qp, pp)
     assert (g.count == k).all()
     # ascending, and every listed photon is on the query's side
     assert (np.diff(g.dist2, axis=1) >= 0).all()
     assert (pn[g.index][..., 2] > 0).all()
 
 
-def test_hashgrid_equals_kdtree_volume_and_far_queries(rng):
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_hashgrid_equals_kdtree_volume_and_far_queries(rng, variant):
     # 3D cloud: the 2D cell-width guess is off, the rings must still be exact
     pp = rng.normal(size=(3000, 3)).astype(np.float32)
     pn = rng.normal(size=(3000, 3)).astype(np.float32)
     qp = np.concatenate([rng.normal(size=(100, 3)), rng.normal(size=(20, 3)) + 30.0]).astype(np.float32)
     qn = rng.normal(size=(120, 3)).astype(np.float32)
-    g, t = both(qp, qn, pp, pn, 40)
-    assert_same_neighbours(g, t)
+    g, t = both(qp, qn, pp, pn, 40, variant)
+    assert_same_neighbours(g, t, qp, pp)
 
 
-def test_large_k(rng):
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_large_k(rng, variant):
     pp, pn = plane_photons(rng, 3000, flip_fraction=0.1)
     qp, _ = plane_photons(rng, 40)
-    g, t = both(qp, up(40), pp, pn, 1000)
-    assert_same_neighbours(g, t)
+    g, t = both(qp, up(40), pp, pn, 1000, variant)
+    assert_same_neighbours(g, t, qp, pp)
     assert (g.count == 1000).all()
 
 
-def test_fewer_photons_than_k(rng):
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_fewer_photons_than_k(rng, variant):
     pp, pn = plane_photons(rng, 30, flip_fraction=0.5)
     qp, _ = plane_photons(rng, 10)
-    g, t = both(qp, up(10), pp, pn, 50)
-    assert_same_neighbours(g, t)
+    g, t = both(qp, up(10), pp, pn, 50, variant)
+    assert_same_neighbours(g, t, qp, pp)
     n_front = int((pn[:, 2] > 0).sum())
     assert (g.count == n_front).all()  # every front-facing photon, nothing else
     assert (g.index[:, n_front:] == -1).all() and np.isinf(g.dist2[:, n_front:]).all()
 
 
-def test_side_of_surface_rejection(rng):
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_side_of_surface_rejection(rng, variant):
     # two sheets 1 mm apart with opposite normals (a thin wall): only the own side counts
     pp, _ = plane_photons(rng, 2000)
     pp[1000:, 2] = -0.001
@@ -70,25 +116,27 @@ def test_side_of_surface_rejection(rng):
     qp, _ = plane_photons(rng, 50, half=0.8)
     qn = up(50)
     qn[25:] *= -1
-    g, t = both(qp, qn, pp, pn, 20)
-    assert_same_neighbours(g, t)
+    g, t = both(qp, qn, pp, pn, 20, variant)
+    assert_same_neighbours(g, t, qp, pp)
     assert (g.index[:25] < 1000).all() and (g.index[25:] >= 1000).all()
 
 
-def test_plane_tolerance(rng):
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_plane_tolerance(rng, variant):
     pp, pn = plane_photons(rng, 3000, z_jitter=0.02)
     qp, _ = plane_photons(rng, 60, half=0.8)
     tol = 0.01
-    g, t = both(qp, up(60), pp, pn, 25, plane_tolerance=tol)
-    assert_same_neighbours(g, t)
+    g, t = both(qp, up(60), pp, pn, 25, variant, plane_tolerance=tol)
+    assert_same_neighbours(g, t, qp, pp)
     assert (np.abs(pp[g.index][..., 2]) <= tol).all()
 
 
-def test_max_radius(rng):
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_max_radius(rng, variant):
     pp, pn = plane_photons(rng, 500)
     qp, _ = plane_photons(rng, 50)
-    g, t = both(qp, up(50), pp, pn, 30, max_radius=0.1)
-    assert_same_neighbours(g, t)
+    g, t = both(qp, up(50), pp, pn, 30, variant, max_radius=0.1)
+    assert_same_neighbours(g, t, qp, pp)
     assert (g.count < 30).any()
     assert (g.dist2[np.isfinite(g.dist2)] < 0.01).all()
     # a brute-force count of photons within max_radius bounds the count from above
@@ -119,3 +167,80 @@ def test_torch_in_torch_out(rng):
     g = knn(t(qp), t(up(20)), t(pp), t(pn), 5)
     assert isinstance(g.index, torch.Tensor) and isinstance(g.dist2, torch.Tensor)
     np.testing.assert_array_equal(g.index.numpy(), knn_kdtree(qp, up(20), pp, pn, 5)[0])
+
+
+def caustic_scene(rng, n_dense=20000, n_sparse=1500):
+    """A dense caustic (sigma 1 cm, 200x the background density at its peak) next to sparse
+    photons, 10% back-facing, and queries across both plus some far from every photon."""
+    pp, pn = plane_photons(rng, n_sparse, flip_fraction=0.1, z_jitter=0.002)
+    dense = np.zeros((n_dense, 3), np.float32)
+    dense[:, :2] = rng.normal(0.3, 0.01, (n_dense, 2))
+    dense[:, 2] = rng.normal(0.0, 0.002, n_dense)
+    dn = up(n_dense)
+    dn[rng.random(n_dense) < 0.1] *= -1
+    pp, pn = np.concatenate([pp, dense]), np.concatenate([pn, dn])
+    g = np.linspace(0.2, 0.4, 12)  # through the caustic, its edge and the background
+    qp = np.c_[np.stack(np.meshgrid(g, g), -1).reshape(-1, 2), np.zeros(144)].astype(np.float32)
+    qp = np.concatenate([qp, plane_photons(rng, 40)[0],
+                         np.float32([[5.0, 5.0, 0.0], [0.0, 0.0, 3.0], [-40.0, 2.0, 1.0]])])
+    return qp, up(len(qp)), pp, pn
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize("k", [1, 50, 300])
+def test_strongly_varying_density(rng, k, variant):
+    # the pilot density is wrong at the caustic's edge (too high just outside, too low inside)
+    qp, qn, pp, pn = caustic_scene(rng)
+    g, t = both(qp, qn, pp, pn, k, variant)
+    assert_same_neighbours(g, t, qp, pp)
+    check_padding(g, k)
+    assert (g.count == k).all()
+
+
+@pytest.mark.parametrize("variant", ["thread", "tile"])
+@pytest.mark.parametrize("margin", [0.05, 6.0])
+def test_pilot_radius_far_off(rng, margin, variant):
+    # margin 0.05: the first ring holds almost nothing, the search must grow ring by ring;
+    # margin 6: ~36x K candidates in ring 1, the buffer overflows and is re-selected many times
+    qp, qn, pp, pn = caustic_scene(rng, n_dense=8000, n_sparse=1000)
+    k = 40
+    assert 36 * k > 2 * buffer_capacity(k)
+    g = hashgrid(qp, qn, pp, pn, k, variant, margin=margin)
+    t = knn(qp, qn, pp, pn, k, method="kdtree")
+    assert_same_neighbours(g, t, qp, pp)
+    check_padding(g, k)
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_masked_and_far_queries_with_max_radius(rng, variant):
+    pp, pn = plane_photons(rng, 2000, flip_fraction=0.2)
+    qp, _ = plane_photons(rng, 30, half=0.9)
+    qn = up(30)
+    qn[:10] = 0.0  # masked pixels: zero normal rejects everything
+    qp[10:15] += np.float32([0.0, 0.0, 0.5])  # half a metre above the plane
+    g, t = both(qp, qn, pp, pn, 16, variant, max_radius=0.3)
+    assert_same_neighbours(g, t, qp, pp)
+    check_padding(g, 16)
+    assert (g.count[:10] == 0).all() and (g.count[10:15] == 0).all() and (g.count[15:] == 16).all()
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_no_photons_no_queries(variant):
+    qp, _ = plane_photons(np.random.default_rng(0), 5)
+    none = np.zeros((0, 3), np.float32)
+    g = hashgrid(qp, up(5), none, none, 8, variant)
+    assert (g.count == 0).all() and (g.index == -1).all() and np.isinf(g.dist2).all()
+    g = hashgrid(none, none, qp, up(5), 8, variant)
+    assert g.index.shape == (0, 8) and g.count.shape == (0,)
+
+
+@pytest.mark.parametrize("variant", ["thread", "tile"])
+def test_k_above_photon_count_exactly_at_buffer_edge(rng, variant):
+    # K = 33 (cap 128): photons just below K, at K, and above cap in the same scene
+    for n in (30, 33, 200):
+        pp, pn = plane_photons(rng, n)
+        qp, _ = plane_photons(rng, 12)
+        g, t = both(qp, up(12), pp, pn, 33, variant)
+        assert_same_neighbours(g, t, qp, pp)
+        check_padding(g, 33)
+        assert (g.count == min(n, 33)).all()
