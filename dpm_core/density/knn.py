@@ -508,8 +508,9 @@ def _knn_hashgrid(query_position, query_normal, photon_position, photon_normal, 
     if cell_width is None:
         cell_width = estimate_cell_width(photon_position, k, lo, hi)
     cell_width = float(max(cell_width, 1e-7 * max(float(np.max(hi - lo)), 1e-30), 1e-30))
+    dims, cell_width = grid_layout(lo, hi, cell_width, max_grid_cells(device))
     if grid is None:
-        grid = wp.HashGrid(*grid_dims(lo, hi, cell_width), device=device)
+        grid = wp.HashGrid(*dims, device=device)
     grid.build(photon_position, cell_width)
     max_r = float(min(max_radius, 3.0e38))
     plane = float(min(plane_tolerance, 3.0e38))
@@ -527,7 +528,7 @@ def _knn_hashgrid(query_position, query_normal, photon_position, photon_normal, 
     if sort not in ("tile", "thread"):
         raise ValueError(f"knn_hashgrid: sort must be tile or thread, got {sort!r}")
     # pilot: photon counts on a dense grid of cells ~ cell_width over the photons' box
-    dims = np.array(grid_dims(lo, hi, cell_width), np.int64)
+    dims = np.array(dims, np.int64)
     ext = np.maximum(hi - lo, 0.0)
     h = float(max(cell_width, np.max(np.where(dims > 1, ext / np.maximum(dims - 1, 1), 0.0))))
     counts = wp.zeros(int(np.prod(dims)), dtype=wp.int32, device=device)
@@ -556,14 +557,37 @@ def photon_bbox(points: wp.array) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def grid_dims(lo: np.ndarray, hi: np.ndarray, cell_width: float, max_cells: int = 1 << 22,
-              max_dim: int = 1024) -> tuple[int, int, int]:
-    """Hash-grid dimensions covering the box (so no two occupied cells collide) within a budget."""
-    ext = np.maximum(np.asarray(hi) - np.asarray(lo), 0.0)
-    dims = np.clip(np.ceil(ext / cell_width) + 1, 1, max_dim)
-    while np.prod(dims) > max_cells:
-        dims = np.maximum(np.floor(dims * 0.8), 1)
-    return int(dims[0]), int(dims[1]), int(dims[2])
+def max_grid_cells(device) -> int:
+    """Cell budget of one hash grid: 2^25 cells (256 MB of cell ranges) on a GPU, 2^22 on the
+    CPU, where every build clears the whole table on one thread."""
+    return 1 << 25 if wp.get_device(device).is_cuda else 1 << 22
+
+
+def grid_layout(lo: np.ndarray, hi: np.ndarray, cell_width: float, max_cells: int = 1 << 22
+                ) -> tuple[tuple[int, int, int], float]:
+    """Hash-grid ``(dims, cell_width)`` covering the box ``lo..hi`` without wrapping.
+
+    ``wp.HashGrid`` maps cell (i, j, k) to (i mod dim_x, j mod dim_y, k mod dim_z): a grid whose
+    dims times cell width is smaller than the box folds distant parts of the scene onto the same
+    cells, and every query then scans photons from all of them (seen on an H100: a 512x512 PPM
+    run in an 8 m room slowed down ~100x as its radii shrank). So the cell width is widened
+    until the box fits in ``max_cells`` cells; it is never narrowed below ``cell_width``.
+    """
+    ext = np.maximum(np.asarray(hi, np.float64) - np.asarray(lo, np.float64), 0.0)
+    w = float(cell_width)
+    dims = np.ceil(ext / w) + 1
+    if np.prod(dims) > max_cells:
+        # Solve prod(ext_i / w + 1) <= max_cells for w by bisection on log w.
+        lo_w, hi_w = w, max(float(ext.max()), w) * 2.0
+        for _ in range(60):
+            mid = math.sqrt(lo_w * hi_w)
+            if np.prod(np.ceil(ext / mid) + 1) > max_cells:
+                lo_w = mid
+            else:
+                hi_w = mid
+        w = hi_w
+        dims = np.ceil(ext / w) + 1
+    return (int(dims[0]), int(dims[1]), int(dims[2])), w
 
 
 def estimate_cell_width(points: wp.array, k: int, lo=None, hi=None, n_sample: int = 4096) -> float:

@@ -63,7 +63,7 @@ import numpy as np
 import warp as wp
 
 from dpm_core.density._arrays import device_of, to_wp
-from dpm_core.density.knn import grid_dims, same_side
+from dpm_core.density.knn import grid_layout, max_grid_cells, photon_bbox, same_side
 
 PI64 = wp.constant(wp.float64(math.pi))  # wp.pi is float32: 3e-8 off
 LUMINANCE = wp.constant(wp.vec3d(0.2126, 0.7152, 0.0722))
@@ -97,6 +97,10 @@ class ProgressiveState:
     cell_width: float = 0.0
     device: str = "cpu"
     _grid: object = field(default=None, repr=False, compare=False)
+    # The hash grid's box ([2,3] lo/hi, m), fixed at the first pass and saved with the state, so a
+    # resumed run builds the same grids (same gather order, same float64 sums) as an unbroken one.
+    grid_box: object = field(default=None, repr=False, compare=False)
+    _grid_width: float = field(default=0.0, repr=False, compare=False)  # >= cell_width: no wrap
     _ones: object = field(default=None, repr=False, compare=False)
 
     ARRAYS = ("position", "normal", "radius", "count", "tau", "radius0", "psi", "lap")
@@ -113,6 +117,7 @@ class ProgressiveState:
         """Everything needed to resume, as numpy arrays (scalars as 0-d arrays)."""
         d = self.numpy()
         d.update({name: np.asarray(getattr(self, name)) for name in self.SCALARS})
+        d["grid_box"] = np.asarray(self.grid_box if self.grid_box is not None else np.full((2, 3), np.nan))
         return d
 
     @staticmethod
@@ -124,6 +129,8 @@ class ProgressiveState:
         s = ProgressiveState(**arrays, alpha=float(d["alpha"]), plane_tolerance=float(d["plane_tolerance"]),
                              passes=int(d["passes"]), n_emitted=int(d["n_emitted"]),
                              cell_width=float(d["cell_width"]), device=device)
+        box = np.asarray(d.get("grid_box", np.full((2, 3), np.nan)), np.float64)
+        s.grid_box = box if np.isfinite(box).all() else None
         return s
 
 
@@ -368,9 +375,9 @@ def _pass(state, shading_position, shading_normal, weight, photon_position, phot
     if refresh_every and state.passes % refresh_every == 0:
         _refresh_grid(state)
     if state._grid is None:
-        state._grid = _make_grid(state)
+        state._grid = _make_grid(state, pp)
     if pp.shape[0] > 0:
-        state._grid.build(pp, state.cell_width)
+        state._grid.build(pp, state._grid_width)
         if mode == "ppm":
             wp.launch(ppm_pass_kernel, dim=Q, device=d,
                       inputs=[state._grid.id, pp, pn, pf, sp, sn, weight, wp.float64(state.alpha),
@@ -390,12 +397,21 @@ def _pass(state, shading_position, shading_normal, weight, photon_position, phot
     return state
 
 
-def _make_grid(state):
-    pos = state.position.numpy()
-    ok = np.isfinite(pos).all(1)
-    lo = pos[ok].min(0) if ok.any() else np.zeros(3)
-    hi = pos[ok].max(0) if ok.any() else np.zeros(3)
-    return wp.HashGrid(*grid_dims(lo, hi, state.cell_width), device=state.device)
+def _make_grid(state, photon_position):
+    """A grid over the shading points and this pass's photons: photons outside the grid's box
+    would wrap onto its cells (see ``grid_layout``); later passes land in the same scene."""
+    if state.grid_box is None:
+        pos = state.position.numpy()
+        ok = np.isfinite(pos).all(1)
+        lo = pos[ok].min(0) if ok.any() else np.zeros(3)
+        hi = pos[ok].max(0) if ok.any() else np.zeros(3)
+        if photon_position.shape[0] > 0:
+            plo, phi = photon_bbox(photon_position)
+            lo, hi = np.minimum(lo, plo), np.maximum(hi, phi)
+        state.grid_box = np.stack([lo, hi]).astype(np.float64)
+    lo, hi = state.grid_box
+    dims, state._grid_width = grid_layout(lo, hi, state.cell_width, max_grid_cells(state.device))
+    return wp.HashGrid(*dims, device=state.device)
 
 
 def _refresh_grid(state):

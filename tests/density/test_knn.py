@@ -244,3 +244,19 @@ def test_k_above_photon_count_exactly_at_buffer_edge(rng, variant):
         assert_same_neighbours(g, t, qp, pp)
         check_padding(g, 33)
         assert (g.count == min(n, 33)).all()
+
+
+def test_grid_layout_never_wraps():
+    """wp.HashGrid folds cells modulo its dims: the layout must cover the box within budget."""
+    from dpm_core.density.knn import grid_layout
+
+    for ext, w, budget in (((8.0, 6.0, 8.0), 0.002, 1 << 22), ((1.0, 1.0, 1e-3), 1e-3, 1 << 22),
+                           ((100.0, 0.0, 0.0), 1e-4, 1 << 10), ((0.0, 0.0, 0.0), 0.5, 8)):
+        lo = np.array([-1.0, 2.0, 3.0])
+        hi = lo + np.array(ext)
+        dims, cw = grid_layout(lo, hi, w, budget)
+        assert np.prod(dims) <= budget
+        assert cw >= w
+        assert all(d * cw >= e for d, e in zip(dims, ext))   # no two distant cells share a slot
+        if np.prod(np.ceil(np.array(ext) / w) + 1) <= budget:
+            assert cw == w                                    # not widened when it fits
