@@ -63,7 +63,9 @@ def torus_segments(major_radius: float, minor_radius: float, n_minor: int = 48) 
 
 def tessellate_torus(major_radius: float, minor_radius: float, n_major: int, n_minor: int):
     """Torus about local y in its local frame: ``(vertices [V,3], faces [F,3], normals [V,3])``
-    float64/int64, outward winding, exact analytic vertex normals (for smooth shading)."""
+    float64/int64, outward winding, exact analytic vertex normals (for smooth shading).
+    Used by the tessellated baseline (``build_device_scene(..., analytic=False)``) only:
+    otherwise a torus is the analytic primitive ``PRIM_TORUS``."""
     u = np.arange(n_major) * (2 * math.pi / n_major)
     w = np.arange(n_minor) * (2 * math.pi / n_minor)
     U, W = np.meshgrid(u, w, indexing="ij")

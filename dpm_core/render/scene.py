@@ -1,9 +1,10 @@
 """Scene upload: a :class:`~dpm_core.scene.model.Scene` -> device arrays.
 
-Sphere, quad, box and cylinder become analytic :class:`~.shapes.Prim` records;
-tori and triangle meshes are tessellated into one world-space ``wp.Mesh``
-BVH (``analytic=False`` puts every shape into the BVH, for comparisons and the
-mechanism benchmark). See docs/render.md for the why.
+Sphere, quad, box, cylinder and torus become analytic :class:`~.shapes.Prim`
+records; triangle meshes (OBJ/PLY) go into one world-space ``wp.Mesh`` BVH, so a
+procedural scene has no BVH at all (``analytic=False`` tessellates every shape
+into the BVH, for comparisons and the mechanism benchmark). See docs/render.md
+for the why.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from ..scene.io import scene_hash
 from ..scene.meshfile import load_mesh
 from . import geometry as geo
 from .shapes import (MAT_DIELECTRIC, MAT_DIFFUSE, MAT_MIRROR, PRIM_BOX, PRIM_CYLINDER, PRIM_MESH,
-                     PRIM_QUAD, PRIM_SPHERE, Light, Material, Prim, SceneData)
+                     PRIM_QUAD, PRIM_SPHERE, PRIM_TORUS, Light, Material, Prim, SceneData)
 
 
 @dataclass
@@ -111,10 +112,11 @@ def build_device_scene(scene: m.Scene, device: str = "cpu", *, analytic: bool = 
                        torus_segments: int = 48, eps: float | None = None) -> DeviceScene:
     """Upload ``scene`` to ``device`` (``cpu`` or ``cuda[:N]``).
 
-    ``analytic=True``: sphere/quad/box/cylinder are intersected analytically, tori
-    (``torus_segments`` around the tube, proportionally more around the ring) and
-    meshes go into one BVH. ``analytic=False``: everything is tessellated (benchmark
-    baseline). ``eps``: ray-origin offset in metres (default 1e-5 of the scene's
+    ``analytic=True``: sphere/quad/box/cylinder/torus are intersected analytically,
+    triangle meshes go into one BVH. ``analytic=False``: everything is tessellated
+    into the BVH (comparison and benchmark baseline); only then does
+    ``torus_segments`` apply (segments around the tube, proportionally more around
+    the ring). ``eps``: ray-origin offset in metres (default 1e-5 of the scene's
     bounding-box diagonal, at least 1e-6).
     """
     wp.init()
@@ -152,6 +154,10 @@ def build_device_scene(scene: m.Scene, device: str = "cpu", *, analytic: bool = 
             analytic_prims.append(_prim(PRIM_CYLINDER, s.center, geo.euler_xyz_matrix(s.rotation), mi, s.bump,
                                         (s.radius, s.height / 2, 0)))
             points.append(np.asarray(s.center) + np.array([-1.0, 1.0])[:, None] * math.hypot(s.radius, s.height))
+        elif analytic and isinstance(s, m.Torus):
+            analytic_prims.append(_prim(PRIM_TORUS, s.center, geo.euler_xyz_matrix(s.rotation), mi, s.bump,
+                                        (s.major_radius, s.minor_radius, 0)))
+            points.append(np.asarray(s.center) + np.array([-1.0, 1.0])[:, None] * (s.major_radius + s.minor_radius))
         else:
             meshed.append((s, (mi,)))
 

@@ -3,11 +3,11 @@
 One intersection mechanism (see docs/render.md for the measurement behind it):
 
 * analytic primitives -- sphere, quad, box (slab test in its local frame),
-  capped cylinder -- in one flat array of :class:`Prim` records that every ray
+  capped cylinder, torus (float64 quartic, roots isolated through its
+  derivatives) -- in one flat array of :class:`Prim` records that every ray
   loops over (scenes have at most a few dozen of them);
-* one ``wp.Mesh`` BVH, in world space, holding every triangle mesh and every
-  torus (tessellated finely with exact vertex normals), queried with
-  ``wp.mesh_query_ray``.
+* one ``wp.Mesh`` BVH, in world space, holding every triangle mesh (OBJ/PLY),
+  queried with ``wp.mesh_query_ray``. Procedural scenes need no BVH.
 
 All positions and directions are world frame, metres; ray directions are unit
 vectors so ``t`` is a distance in metres. The geometric normal ``ng`` is
@@ -27,19 +27,23 @@ PRIM_QUAD = wp.constant(1)
 PRIM_BOX = wp.constant(2)
 PRIM_CYLINDER = wp.constant(3)
 PRIM_MESH = wp.constant(4)   # triangles live in the BVH; the record holds frame, material, bump
+PRIM_TORUS = wp.constant(5)
 
 MAT_DIFFUSE = wp.constant(0)
 MAT_MIRROR = wp.constant(1)
 MAT_DIELECTRIC = wp.constant(2)
 
 T_MAX = wp.constant(1.0e20)
+# a hit closer than TORUS_T_MIN_EPS * eps to the ray origin is the surface the ray starts on
+TORUS_T_MIN_EPS = wp.constant(0.1)
 
 
 @wp.struct
 class Prim:
     """One scene shape. ``center`` + ``R`` (local -> world rotation) define object
     space (a quad's corner and the frame (edge_u, normal, ...)). ``size``: sphere
-    (radius, -, -); box half extents; cylinder (radius, half height, -).
+    (radius, -, -); box half extents; cylinder (radius, half height, -); torus
+    (major radius, minor radius, -), axis local y.
     ``w`` = cross(edge_u, edge_v) / |cross|^2 (quad barycentrics)."""
 
     kind: int
@@ -212,13 +216,212 @@ def intersect_cylinder(radius: float, half_height: float, o: wp.vec3, d: wp.vec3
     return -1.0
 
 
+# ------------------------------------------------------------------ torus
+_TORUS_MAX_ITER = wp.constant(60)      # safeguarded Newton/bisection steps per bracket (bound)
+_TORUS_TOL = wp.constant(wp.float64(1.0e-13))  # step size that ends a bracket search, units of R + r
+
+
 @wp.func
-def intersect_prim(prim: Prim, o: wp.vec3, d: wp.vec3):
-    """Dispatch on the primitive kind; world-space ray, returns t > 0 or -1."""
+def _poly4(c4: wp.float64, c3: wp.float64, c2: wp.float64, c1: wp.float64, c0: wp.float64, x: wp.float64):
+    return (((c4 * x + c3) * x + c2) * x + c1) * x + c0
+
+
+@wp.func
+def _dpoly4(c4: wp.float64, c3: wp.float64, c2: wp.float64, c1: wp.float64, x: wp.float64):
+    return ((wp.float64(4.0) * c4 * x + wp.float64(3.0) * c3) * x + wp.float64(2.0) * c2) * x + c1
+
+
+@wp.func
+def _bracketed_root(c4: wp.float64, c3: wp.float64, c2: wp.float64, c1: wp.float64, c0: wp.float64,
+                    lo: wp.float64, hi: wp.float64, f_lo: wp.float64):
+    """The root of ``c4 x^4 + ... + c0`` in ``[lo, hi]``, where the polynomial is monotonic
+    and changes sign (``f_lo`` = its value at ``lo``). Newton from the midpoint, a Newton
+    step that leaves the current bracket is replaced by bisection, and every iterate
+    shrinks the bracket, so it cannot diverge; it ends when a step is below the tolerance
+    (quadratic convergence: typically 4-7 steps) or after _TORUS_MAX_ITER steps."""
+    a = lo
+    b = hi
+    neg_lo = f_lo < wp.float64(0.0)
+    x = wp.float64(0.5) * (a + b)
+    for _it in range(_TORUS_MAX_ITER):
+        fx = _poly4(c4, c3, c2, c1, c0, x)
+        if fx == wp.float64(0.0):
+            return x
+        if (fx < wp.float64(0.0)) == neg_lo:
+            a = x
+        else:
+            b = x
+        xn = wp.float64(0.5) * (a + b)
+        dfx = _dpoly4(c4, c3, c2, c1, x)
+        if dfx != wp.float64(0.0):
+            xt = x - fx / dfx
+            if xt > a and xt < b:
+                xn = xt
+        if wp.abs(xn - x) <= _TORUS_TOL:
+            return xn
+        x = xn
+    return x
+
+
+@wp.func
+def intersect_torus(R_major: float, r_minor: float, o_local: wp.vec3d, d_local: wp.vec3d, t_min: float):
+    """Nearest ``t > t_min`` of the ray ``o_local + t d_local`` (torus frame: centre at the
+    origin, axis y; ``d_local`` unit) with the torus
+    ``(|p|^2 + R^2 - r^2)^2 = 4 R^2 (p_x^2 + p_z^2)``, -1 on a miss. All in float64.
+
+    1. Scale by ``1 / (R + r)`` (the torus fits the unit sphere) and clip the ray to the
+       bounding sphere ``|p| <= 1`` and slab ``|p_y| <= r``, both padded by ``r / 1024``
+       so the interval ends lie off the surface: ``[lo, hi]``, ``lo >= t_min``. A ray
+       missing either is rejected without a quartic.
+    2. Move the origin to ``o + lo d`` (inside the bound, so every coefficient is O(1)
+       whatever the ray's distance) and form the quartic ``f(u)``, ``u in [0, hi - lo]``.
+    3. Root isolation through the derivatives (Yuksel, "High-performance polynomial root
+       finding for graphics", HPG 2022): the roots of the quadratic ``f''`` (closed form)
+       split ``[0, L]`` into pieces where the cubic ``f'`` is monotonic, so each piece holds
+       at most one root of ``f'``, found by bracketed Newton; those critical points split
+       ``[0, L]`` into pieces where ``f`` is monotonic, and the first piece whose ends differ
+       in sign holds the nearest root, again found by bracketed Newton. The pieces are
+       walked left to right and the search stops at the first root.
+
+    No root can be missed except within rounding of a tangency (a double root whose
+    extremum ``f(c)`` is below the float64 evaluation noise, ~1e-15 of ``(R + r)^4``):
+    a grazing ray then hits or misses at the tangent point, which is the same ray within
+    rounding. Root accuracy is ~1e-14 (R + r) / cos(incidence) for a crossing ray."""
+    zero = wp.float64(0.0)
+    one = wp.float64(1.0)
+    k = one / (wp.float64(R_major) + wp.float64(r_minor))
+    Rs = wp.float64(R_major) * k
+    rs = wp.float64(r_minor) * k
+    o = o_local * k
+    d = d_local
+    a2 = wp.dot(d, d)
+    # bounding sphere and slab, padded by rs / 1024 so that the search interval never
+    # starts or ends on the surface (both touch the torus: the slab along the top and
+    # bottom circles, the sphere along the outer equator)
+    pad = rs * wp.float64(1.0 / 1024.0)
+    rb = one + pad
+    b = wp.dot(o, d)
+    fch = o - (b / a2) * d
+    disc = a2 * (rb * rb - wp.dot(fch, fch))
+    if disc <= zero:
+        return -1.0
+    sq = wp.sqrt(disc)
+    q = -b - sq
+    if b < zero:
+        q = -b + sq
+    t0 = q / a2
+    t1 = (wp.dot(o, o) - rb * rb) / q
+    if t0 > t1:
+        tmp = t0
+        t0 = t1
+        t1 = tmp
+    ys = rs + pad
+    if d[1] != zero:
+        ya = (-ys - o[1]) / d[1]
+        yb = (ys - o[1]) / d[1]
+        t0 = wp.max(t0, wp.min(ya, yb))
+        t1 = wp.min(t1, wp.max(ya, yb))
+    elif wp.abs(o[1]) > ys:
+        return -1.0
+    lo = wp.max(t0, wp.float64(t_min) * k)
+    hi = t1
+    if not (lo < hi):
+        return -1.0
+    # quartic in u = t - lo, origin shifted into the bound
+    p = o + lo * d
+    bb = wp.dot(p, d)
+    K = wp.dot(p, p) + Rs * Rs - rs * rs
+    e = d[0] * d[0] + d[2] * d[2]
+    g = p[0] * d[0] + p[2] * d[2]
+    h = p[0] * p[0] + p[2] * p[2]
+    four_R2 = wp.float64(4.0) * Rs * Rs
+    c4 = a2 * a2
+    c3 = wp.float64(4.0) * a2 * bb
+    c2 = wp.float64(4.0) * bb * bb + wp.float64(2.0) * a2 * K - four_R2 * e
+    c1 = wp.float64(4.0) * bb * K - wp.float64(2.0) * four_R2 * g
+    c0 = K * K - four_R2 * h
+    L = hi - lo
+    # f'' = A u^2 + B u + C: its roots in (0, L) bound the monotonic pieces of f'
+    A = wp.float64(12.0) * c4
+    B = wp.float64(6.0) * c3
+    C = wp.float64(2.0) * c2
+    ends = wp.vec4d(zero, L, L, L)
+    n_pieces = int(1)
+    disc2 = B * B - wp.float64(4.0) * A * C
+    if disc2 > zero:
+        sq2 = wp.sqrt(disc2)
+        q2 = wp.float64(-0.5) * (B - sq2)
+        if B > zero:
+            q2 = wp.float64(-0.5) * (B + sq2)
+        r1 = q2 / A
+        r2 = C / q2
+        if r1 > r2:
+            tmp = r1
+            r1 = r2
+            r2 = tmp
+        if r1 > zero and r1 < L:
+            ends[n_pieces] = r1
+            n_pieces += 1
+        if r2 > zero and r2 < L:
+            ends[n_pieces] = r2
+            n_pieces += 1
+    # f' = 4 c4 u^3 + 3 c3 u^2 + 2 c2 u + c1 (as a quartic with leading coefficient 0)
+    d3 = wp.float64(4.0) * c4
+    d2 = wp.float64(3.0) * c3
+    d1 = wp.float64(2.0) * c2
+    u_a = zero
+    f_a = c0
+    if f_a == zero:
+        return wp.float32((lo + u_a) / k)
+    pa = zero
+    dpa = c1
+    for j in range(n_pieces):
+        pb = ends[j + 1]
+        dpb = _poly4(zero, d3, d2, d1, c1, pb)
+        if (dpa < zero) != (dpb < zero) and dpa != zero and dpb != zero:
+            cr = _bracketed_root(zero, d3, d2, d1, c1, pa, pb, dpa)
+            f_c = _poly4(c4, c3, c2, c1, c0, cr)
+            if f_c == zero:
+                return wp.float32((lo + cr) / k)
+            if (f_c < zero) != (f_a < zero):
+                u = _bracketed_root(c4, c3, c2, c1, c0, u_a, cr, f_a)
+                return wp.float32((lo + u) / k)
+            u_a = cr
+            f_a = f_c
+        pa = pb
+        dpa = dpb
+    f_b = _poly4(c4, c3, c2, c1, c0, L)
+    if f_b == zero or (f_b < zero) != (f_a < zero):
+        u = _bracketed_root(c4, c3, c2, c1, c0, u_a, L, f_a)
+        return wp.float32((lo + u) / k)
+    return -1.0
+
+
+@wp.func
+def torus_tube_center(R_major: float, pl: wp.vec3):
+    """Nearest point of the torus's core circle (radius ``R_major`` in the local xz plane)
+    to the local point ``pl``."""
+    rho = wp.sqrt(pl[0] * pl[0] + pl[2] * pl[2])
+    if rho > 0.0:
+        return wp.vec3(pl[0], 0.0, pl[2]) * (R_major / rho)
+    return wp.vec3(R_major, 0.0, 0.0)
+
+
+@wp.func
+def intersect_prim(prim: Prim, o: wp.vec3, d: wp.vec3, t_min: float):
+    """Dispatch on the primitive kind; world-space ray, returns t > 0 or -1. ``t_min``
+    (metres) applies to the torus, whose float64 root finder would otherwise find the
+    surface a ray starts on when that ray is not offset; the other shapes take t > 0."""
     if prim.kind == PRIM_SPHERE:
         return intersect_sphere(prim.center, prim.size[0], o, d)
     if prim.kind == PRIM_QUAD:
         return intersect_quad(prim, o, d)
+    if prim.kind == PRIM_TORUS:
+        # world -> local in float64: the local ray is the float32 world ray to ~1e-16
+        RTd = wp.transpose(wp.mat33d(prim.R))
+        o64 = RTd @ (wp.vec3d(o) - wp.vec3d(prim.center))
+        d64 = RTd @ wp.vec3d(d)
+        return intersect_torus(prim.size[0], prim.size[1], o64, d64, t_min)
     RT = wp.transpose(prim.R)
     ol = RT @ (o - prim.center)
     dl = RT @ d
@@ -248,6 +451,8 @@ def prim_normal(prim: Prim, p: wp.vec3):
                 best_r = r
                 best = i
         nl[best] = wp.sign(pl[best])
+    elif prim.kind == PRIM_TORUS:
+        nl = wp.normalize(pl - torus_tube_center(prim.size[0], pl))
     else:
         rho = wp.sqrt(pl[0] * pl[0] + pl[2] * pl[2])
         if wp.abs(wp.abs(pl[1]) - prim.size[1]) < wp.abs(rho - prim.size[0]):
@@ -286,8 +491,9 @@ def intersect_scene(scene: SceneData, o: wp.vec3, d: wp.vec3):
     hit = Hit()
     hit.prim = -1
     hit.t = T_MAX
+    t_min = TORUS_T_MIN_EPS * scene.eps
     for i in range(scene.n_analytic):
-        t = intersect_prim(scene.prims[i], o, d)
+        t = intersect_prim(scene.prims[i], o, d, t_min)
         if t > 0.0 and t < hit.t:
             hit.t = t
             hit.prim = i
@@ -324,6 +530,11 @@ def intersect_scene(scene: SceneData, o: wp.vec3, d: wp.vec3):
         if prim.kind == PRIM_SPHERE:
             # re-project onto the surface: removes the float error of o + t d
             hit.p = prim.center + prim.size[0] * wp.normalize(hit.p - prim.center)
+        elif prim.kind == PRIM_TORUS:
+            # the same for the torus: onto the tube around the nearest core-circle point
+            pl = wp.transpose(prim.R) @ (hit.p - prim.center)
+            cc = torus_tube_center(prim.size[0], pl)
+            hit.p = prim.center + prim.R @ (cc + prim.size[1] * wp.normalize(pl - cc))
         hit.ng = prim_normal(prim, hit.p)
         hit.ns = hit.ng
     if prim.bump_amplitude > 0.0:

@@ -124,11 +124,13 @@ def test_cylinder_side_caps_and_rim():
     assert h.prim[2] == -1  # just outside the rim
 
 
-def test_torus_tessellation_within_tolerance(rng):
+@pytest.mark.parametrize("analytic", [True, False])
+def test_torus_analytic_and_within_tessellation_tolerance(rng, analytic):
     R_, r = 1.0, 0.3
     center, rot = np.array([0.0, 0.5, 0.0]), (40.0, 10.0, 0.0)
     ds = build_device_scene(scene_of(m.Torus(center=tuple(center), major_radius=R_, minor_radius=r, rotation=rot)),
-                            torus_segments=48)
+                            analytic=analytic, torus_segments=48)
+    assert (ds.n_analytic, ds.n_triangles == 0) == ((1, True) if analytic else (0, False))
     Rm = euler_xyz_matrix(rot)
     u = rng.uniform(0, 2 * math.pi, 400)
     w = rng.uniform(-math.radians(80), math.radians(80), 400)  # outer part of the tube
@@ -136,12 +138,19 @@ def test_torus_tessellation_within_tolerance(rng):
     pl = np.stack([(R_ + r * np.cos(w)) * np.cos(u), r * np.sin(w), (R_ + r * np.cos(w)) * np.sin(u)], -1)
     p, n = center + pl @ Rm.T, nl @ Rm.T
     h = cast_rays(ds, p + 2.0 * n, -n)
-    # sagitta bounds of the 48 x 208 tessellation, around the tube and around the ring
-    n_major = math.ceil(48 * (R_ + r) / r)
-    tol = r * (1 - math.cos(math.pi / 48)) + (R_ + r) * (1 - math.cos(math.pi / n_major)) + 1e-5
     assert np.all(h.prim == 0)
-    assert np.max(np.abs(h.t - 2.0)) <= tol
-    assert np.min(np.einsum("ij,ij->i", h.ns, n)) > math.cos(math.pi / 48)  # smooth normals
+    if analytic:
+        # the exact surface (float32 t) and the exact normal, geometric and shading
+        assert np.max(np.abs(h.t - 2.0)) <= 2e-6
+        np.testing.assert_allclose(h.position, p, atol=2e-6)
+        np.testing.assert_allclose(h.ng, n, atol=2e-6)
+        np.testing.assert_allclose(h.ns, n, atol=2e-6)
+    else:
+        # sagitta bounds of the 48 x 208 tessellation, around the tube and around the ring
+        n_major = math.ceil(48 * (R_ + r) / r)
+        tol = r * (1 - math.cos(math.pi / 48)) + (R_ + r) * (1 - math.cos(math.pi / n_major)) + 1e-5
+        assert np.max(np.abs(h.t - 2.0)) <= tol
+        assert np.min(np.einsum("ij,ij->i", h.ns, n)) > math.cos(math.pi / 48)  # smooth normals
     # through the hole along the axis: a miss
     axis = Rm @ [0.0, 1.0, 0.0]
     assert cast_rays(ds, [center + 3 * axis], [-axis]).prim[0] == -1
