@@ -36,7 +36,7 @@ from ..photons import PhotonSet
 from .materials import dielectric_event, mirror_direction
 from .sampling import rand_uniform, sample_cosine_hemisphere, seed_key
 from .scene import DeviceScene
-from .shapes import MAT_DIFFUSE, MAT_MIRROR, SceneData, intersect_scene, spawn_origin
+from .shapes import MAT_DIFFUSE, MAT_MIRROR, SceneData, intersect_surface, shading_normal, spawn_origin
 
 MAX_PATH_INDEX = 2 ** 32  # path indices are uint32
 
@@ -82,7 +82,7 @@ def trace_photons_kernel(scene: SceneData, seed: wp.uint32, path_base: wp.uint32
     depth = int(0)
     while k < n_paths:
         end = False
-        hit = intersect_scene(scene, o, d)
+        hit = intersect_surface(scene, o, d)  # bump normal only where used, below
         wi = d
         if hit.prim < 0:
             end = True
@@ -108,11 +108,11 @@ def trace_photons_kernel(scene: SceneData, seed: wp.uint32, path_base: wp.uint32
                     wi = sample_cosine_hemisphere(ng, rand_uniform(key, path, dim), rand_uniform(key, path, dim + 1))
                     beta = wp.cw_mul(beta, mat.color)
             elif mat.kind == MAT_MIRROR:
-                wi = mirror_direction(d, hit.ng, hit.ns)
+                wi = mirror_direction(d, hit.ng, shading_normal(prim, hit))
                 beta = wp.cw_mul(beta, mat.color)
                 specular = 1
             else:  # MAT_DIELECTRIC
-                F, wr, wt = dielectric_event(d, hit.ng, hit.ns, mat.ior, prim.thin)
+                F, wr, wt = dielectric_event(d, hit.ng, shading_normal(prim, hit), mat.ior, prim.thin)
                 if rand_uniform(key, path, dim + 2) < F:
                     wi = wr
                 else:
