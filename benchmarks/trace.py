@@ -2,7 +2,7 @@
 
 Rows (all in one run, same device, same paths):
 
-* ``primitives``        a procedural room (analytic sphere/box/cylinder/quad, tori in the BVH)
+* ``primitives``        a procedural room (analytic sphere/box/cylinder/quad/torus, no BVH)
 * ``primitives-tess``   baseline: the same room with every shape tessellated into the BVH
 * ``mesh-150k``         a procedural room plus a ~150k-triangle glass blob loaded from OBJ
 * ``primitives-host``   ``trace_photons`` (device trace + copy of the photons to host numpy)
