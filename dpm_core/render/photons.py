@@ -90,6 +90,9 @@ def trace_photons_kernel(scene: SceneData, seed: wp.uint32, path_base: wp.uint32
             prim = scene.prims[hit.prim]
             mat = scene.materials[prim.material]
             dim = _DIMS_EMIT + _DIMS_BOUNCE * depth
+            ns = hit.ns
+            if mat.kind != MAT_DIFFUSE:
+                ns = shading_normal(prim, hit)  # one call site: bump noise only at specular hits
             if mat.kind == MAT_DIFFUSE:
                 if specular == 0:
                     end = True
@@ -108,11 +111,11 @@ def trace_photons_kernel(scene: SceneData, seed: wp.uint32, path_base: wp.uint32
                     wi = sample_cosine_hemisphere(ng, rand_uniform(key, path, dim), rand_uniform(key, path, dim + 1))
                     beta = wp.cw_mul(beta, mat.color)
             elif mat.kind == MAT_MIRROR:
-                wi = mirror_direction(d, hit.ng, shading_normal(prim, hit))
+                wi = mirror_direction(d, hit.ng, ns)
                 beta = wp.cw_mul(beta, mat.color)
                 specular = 1
             else:  # MAT_DIELECTRIC
-                F, wr, wt = dielectric_event(d, hit.ng, shading_normal(prim, hit), mat.ior, prim.thin)
+                F, wr, wt = dielectric_event(d, hit.ng, ns, mat.ior, prim.thin)
                 if rand_uniform(key, path, dim + 2) < F:
                     wi = wr
                 else:
