@@ -7,8 +7,10 @@ import math
 import numpy as np
 import pytest
 
+import warp as wp
 from dpm_core.render import build_device_scene, cast_rays
 from dpm_core.render.geometry import euler_xyz_matrix, tessellate_sphere
+from dpm_core.render.shapes import gradient_noise, gradient_noise_grad
 from dpm_core.scene import model as m
 
 CAM = m.Camera(eye=(0, 0, 10), look_at=(0, 0, 0))
@@ -217,3 +219,37 @@ def test_tessellated_scene_agrees_with_analytic(rng):
     assert same.mean() > 0.97
     both = same & (ha.prim >= 0)
     assert np.median(np.abs(ha.t[both] - ht.t[both])) < 2e-3
+
+
+@wp.kernel
+def _noise_probe(seed: wp.uint32, x: wp.array(dtype=wp.vec3), value: wp.array(dtype=float),
+                 grad: wp.array(dtype=wp.vec3)):
+    i = wp.tid()
+    value[i] = gradient_noise(seed, x[i])
+    grad[i] = gradient_noise_grad(seed, x[i])
+
+
+def _noise(seed, pts):
+    x = wp.array(np.asarray(pts, np.float32), dtype=wp.vec3)
+    v, g = wp.empty(len(pts), dtype=float), wp.empty(len(pts), dtype=wp.vec3)
+    wp.launch(_noise_probe, dim=len(pts), inputs=[wp.uint32(seed), x], outputs=[v, g])
+    return v.numpy().astype(np.float64), g.numpy().astype(np.float64)
+
+
+def test_bump_noise_gradient_is_the_derivative_of_the_noise(rng):
+    """The analytic gradient used by bump maps equals central differences of the noise."""
+    pts = rng.uniform(-20, 20, (300, 3))
+    _, g = _noise(11, pts)
+    h = 1e-2
+    fd = np.zeros_like(g)
+    for a in range(3):
+        e = np.zeros(3)
+        e[a] = h
+        fd[:, a] = (_noise(11, pts + e)[0] - _noise(11, pts - e)[0]) / (2 * h)
+    np.testing.assert_allclose(g, fd, atol=2e-3 + 2e-3 * np.abs(fd).max())
+    # Gradient noise is zero at lattice points, bounded, and not constant.
+    v_lattice, _ = _noise(11, np.round(pts))
+    np.testing.assert_allclose(v_lattice, 0.0, atol=1e-6)
+    v, _ = _noise(11, pts)
+    assert np.abs(v).max() < 1.5 and v.std() > 0.05
+    assert not np.allclose(_noise(12, pts)[0], v)      # the seed matters
