@@ -476,16 +476,22 @@ def _corner_gradient(seed: wp.uint32, i: int, j: int, k: int):
 
 
 @wp.func
-def gradient_noise_grad(seed: wp.uint32, x: wp.vec3):
-    """Gradient of 3D gradient (Perlin-type) noise with quintic fade at ``x``, analytically
-    (Quilez's derivative of the trilinear blend): one evaluation of 8 lattice gradients, where
-    central differences would need 6 noise evaluations of 8 each."""
+def _noise_cell(x: wp.vec3):
+    """Lattice cell (i, j, k) of ``x``, the offset f in it and the quintic fade u(f)."""
     fl = wp.vec3(wp.floor(x[0]), wp.floor(x[1]), wp.floor(x[2]))
-    i, j, k = int(fl[0]), int(fl[1]), int(fl[2])
     f = x - fl
     u = wp.vec3(f[0] * f[0] * f[0] * (f[0] * (f[0] * 6.0 - 15.0) + 10.0),
                 f[1] * f[1] * f[1] * (f[1] * (f[1] * 6.0 - 15.0) + 10.0),
                 f[2] * f[2] * f[2] * (f[2] * (f[2] * 6.0 - 15.0) + 10.0))
+    return int(fl[0]), int(fl[1]), int(fl[2]), f, u
+
+
+@wp.func
+def gradient_noise_grad(seed: wp.uint32, x: wp.vec3):
+    """Gradient of 3D gradient (Perlin-type) noise with quintic fade at ``x``, analytically
+    (Quilez's derivative of the trilinear blend): one evaluation of 8 lattice gradients, where
+    central differences would need 6 noise evaluations of 8 each."""
+    i, j, k, f, u = _noise_cell(x)
     du = wp.vec3(30.0 * f[0] * f[0] * (f[0] * (f[0] - 2.0) + 1.0),
                  30.0 * f[1] * f[1] * (f[1] * (f[1] - 2.0) + 1.0),
                  30.0 * f[2] * f[2] * (f[2] * (f[2] - 2.0) + 1.0))
@@ -520,12 +526,7 @@ def gradient_noise_grad(seed: wp.uint32, x: wp.vec3):
 @wp.func
 def gradient_noise(seed: wp.uint32, x: wp.vec3):
     """The noise value itself (for tests of ``gradient_noise_grad``)."""
-    fl = wp.vec3(wp.floor(x[0]), wp.floor(x[1]), wp.floor(x[2]))
-    i, j, k = int(fl[0]), int(fl[1]), int(fl[2])
-    f = x - fl
-    u = wp.vec3(f[0] * f[0] * f[0] * (f[0] * (f[0] * 6.0 - 15.0) + 10.0),
-                f[1] * f[1] * f[1] * (f[1] * (f[1] * 6.0 - 15.0) + 10.0),
-                f[2] * f[2] * f[2] * (f[2] * (f[2] * 6.0 - 15.0) + 10.0))
+    i, j, k, f, u = _noise_cell(x)
     x00 = wp.lerp(wp.dot(_corner_gradient(seed, i, j, k), f),
                   wp.dot(_corner_gradient(seed, i + 1, j, k), f - wp.vec3(1.0, 0.0, 0.0)), u[0])
     x10 = wp.lerp(wp.dot(_corner_gradient(seed, i, j + 1, k), f - wp.vec3(0.0, 1.0, 0.0)),
