@@ -29,7 +29,6 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from dpm_core.density import ProgressiveState, radiance
-from dpm_core.device import resolve_device
 from dpm_core.groundtruth import init_state, ppm_ground_truth_pass
 from dpm_core.render import PhotonBuffers, build_device_scene
 from dpm_core.scene import load_scene
@@ -38,7 +37,7 @@ from .artifacts import atomic_path, file_hash, write_text_atomic
 from .errors import UserError
 from .exr import read_exr, write_exr
 from .images import write_png
-from .stage import Stage, derive_seed, entry_point, for_each_scene, log
+from .stage import Stage, derive_seed, entry_point, for_each_scene, log, stage_device
 
 NAME = "gt"
 GBUFFER = ["position.XYZ", "normal.XYZ", "albedo.RGB", "mask.Y"]
@@ -77,10 +76,7 @@ def _load_checkpoint(path: Path, key: str, device: str) -> tuple[ProgressiveStat
 
 def run(cfg: DictConfig) -> None:
     _check(cfg)
-    try:
-        device = resolve_device(cfg.device)
-    except ValueError as e:
-        raise UserError(str(e)) from None
+    device = stage_device(cfg)
     g, t = cfg.gt, cfg.trace
     budget_keys = ("time_budget_s", "checkpoint_every_s")
     # The time budget and checkpoint cadence do not change a converged image's definition
@@ -88,8 +84,7 @@ def run(cfg: DictConfig) -> None:
     hashed = {"gt": {k: v for k, v in OmegaConf.to_container(g, resolve=True).items() if k not in budget_keys},
               "trace": {k: int(t[k]) for k in ("max_depth", "max_stored", "rr_depth")},
               "seed": int(cfg.seed), "device": device}
-    stage = Stage(NAME, cfg, hashed)
-    stage.device = device
+    stage = Stage(NAME, cfg, hashed, device=device)
     trace_kw = {k: int(t[k]) for k in ("max_depth", "max_stored", "rr_depth")}
 
     def work(scene_id: str, d: Path) -> tuple[list[str], dict]:

@@ -52,6 +52,16 @@ def entry_point(run: Callable[[DictConfig], Any]) -> Callable[[], Any]:
     return main
 
 
+def stage_device(cfg: DictConfig) -> str:
+    """``cfg.device`` resolved (auto -> cuda if present); a bad value is a user error."""
+    from dpm_core.device import resolve_device
+
+    try:
+        return resolve_device(cfg.device)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+
+
 def scene_ids(out: Path) -> list[str]:
     root = out / "scenes"
     return sorted(p.name for p in root.iterdir() if (p / "scene.yaml").is_file()) if root.is_dir() else []

@@ -16,14 +16,13 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from dpm_core.device import resolve_device
 from dpm_core.render import build_device_scene, gbuffer_preview, iter_photon_chunks, render_gbuffer
 from dpm_core.scene import load_scene, scene_hash
 from .errors import UserError
 from .exr import write_exr
 from .images import write_png
 from .photon_file import PhotonWriter
-from .stage import Stage, derive_seed, entry_point, for_each_scene, log
+from .stage import Stage, derive_seed, entry_point, for_each_scene, log, stage_device
 
 NAME = "trace"
 
@@ -40,18 +39,14 @@ def photon_sets(cfg: DictConfig) -> list[tuple[str, int, int]]:
 
 
 def run(cfg: DictConfig) -> None:
-    try:
-        device = resolve_device(cfg.device)
-    except ValueError as e:
-        raise UserError(str(e)) from None
+    device = stage_device(cfg)
     t = cfg.trace
     for key in ("max_depth", "max_stored", "camera_depth", "chunk_paths"):
         if int(t[key]) < 1:
             raise UserError(f"trace.{key}: must be >= 1, got {t[key]}")
     sets = photon_sets(cfg)
     stage = Stage(NAME, cfg, {"trace": OmegaConf.to_container(t, resolve=True), "seed": int(cfg.seed),
-                              "device": device})
-    stage.device = device
+                              "device": device}, device=device)
 
     def work(scene_id: str, d: Path) -> tuple[list[str], dict]:
         scene = load_scene(d / "scene.yaml")

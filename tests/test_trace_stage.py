@@ -70,3 +70,18 @@ def test_trace_same_seed_same_bytes(tmp_path):
     # A rerun is a no-op.
     again = run_cli("pipeline.run", f"scenes.file={src}", f"paths.out={a}", *ARGS)
     assert "0 traced, 1 up to date" in again.stdout
+
+
+def test_bad_device_is_a_one_line_error(tmp_path):
+    import warp as wp
+
+    src = _scene_file(tmp_path)
+    proc = run_cli("pipeline.trace", f"scenes.file={src}", f"paths.out={tmp_path}", "device=tpu", check=False)
+    assert proc.returncode == 2 and "device: expected auto, cpu or cuda[:N], got 'tpu'" in proc.stderr
+    wp.init()
+    if wp.get_cuda_device_count() == 0:   # the CI machines: asking for a GPU must not fall back silently
+        proc = run_cli("pipeline.trace", f"scenes.file={src}", f"paths.out={tmp_path}", "device=cuda", check=False)
+        assert proc.returncode == 2 and "'cuda' requested but no CUDA device is visible" in proc.stderr
+    proc = run_cli("pipeline.trace", f"scenes.file={src}", f"paths.out={tmp_path}", "trace.max_stored=0",
+                   check=False)
+    assert proc.returncode == 2 and "trace.max_stored: must be >= 1, got 0" in proc.stderr
