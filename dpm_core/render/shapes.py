@@ -612,9 +612,9 @@ def intersect_surface(scene: SceneData, o: wp.vec3, d: wp.vec3):
 
 @wp.func
 def shading_normal(prim: Prim, hit: Hit):
-    """The hit's shading normal with the primitive's bump map applied. Six noise evaluations:
-    the photon tracer calls it only at specular hits, the only ones whose directions use it
-    (on an H100 computing it at every hit cost 3.6-4.4x of the tracer's throughput)."""
+    """The hit's shading normal with the primitive's bump map applied. The photon tracer calls it
+    only at specular hits, the only ones whose directions use it (central-difference bump
+    normals at every hit made bump-mapped scenes 3.6-4.4x slower on an H100)."""
     if prim.bump_amplitude > 0.0:
         return bump_normal(prim, hit.p, hit.ns)
     return hit.ns
