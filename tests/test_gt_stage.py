@@ -141,3 +141,24 @@ def test_gt_time_budget_stops_early_and_the_next_run_continues(tmp_path):
     assert "resuming at pass" in again.stdout
     _, header, _ = _gt(tmp_path / "run")
     assert int(header["passes"]) > first and int(header["n_emitted"]) == 20000 * int(header["passes"])
+
+
+@pytest.mark.slow
+def test_gt_error_falls_at_the_ppm_rate(tmp_path):
+    """PPM's error against the closed form falls at least about as fast as its asymptotic rate
+    N^(-1/3) (alpha = 2/3; early on the shrinking bias makes it faster: observed slope -0.55):
+    a fit over 1x, 16x and 256x the paths (half a minute on the CPU: `make test-all`)."""
+    src = _scene_file(tmp_path)
+    paths, errs = [100_000, 1_600_000, 25_600_000], []
+    for p in paths:
+        out = tmp_path / f"run{p}"
+        run_cli("pipeline.run", "stages=[trace,gt]", f"scenes.file={src}", f"paths.out={out}", *NO_SETS,
+                f"gt.paths={p}", f"gt.paths_per_pass={p // 16}", "gt.initial_radius_px=3")
+        img, _, gb = _gt(out)
+        pos = gb["position.XYZ"].reshape(-1, 3).astype(np.float64)
+        want = analytic_floor_radiance(pos[:, 0], pos[:, 2])
+        errs.append(float((np.abs(img["RGB"].reshape(-1, 3)[:, 0] - want) / want).mean()))
+    slope = np.polyfit(np.log(paths), np.log(errs), 1)[0]
+    print("mean relative error", errs, "slope", slope)
+    assert slope < -0.25, (errs, slope)
+    assert errs[-1] < 0.01, errs
