@@ -98,7 +98,7 @@ def test_gt_killed_midway_resumes_to_identical_image(tmp_path):
     deadline = time.time() + 300
     while time.time() < deadline and not ckpt.exists():
         time.sleep(0.01)
-    time.sleep(0.3)
+    time.sleep(0.05)   # a pass or two after the first checkpoint, well before the 60th
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert proc.returncode == -signal.SIGKILL, "gt finished before it could be killed"
