@@ -15,4 +15,4 @@ trace:
     eval: {paths: 800000, seeds: 1}
 gt:
   paths: 1000000000
-  paths_per_pass: 4194304
+  paths_per_pass: 16777216   # measured fastest on an H100 (1e9 paths in 1.06 s; ~4 GB of photon slots)
