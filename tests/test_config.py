@@ -40,6 +40,7 @@ def test_paper_is_paper_scale():
     cfg = _compose("experiment=paper")
     assert cfg.scenes.count == 500
     assert (cfg.scenes.procedural.width, cfg.scenes.procedural.height) == (512, 512)
+    assert cfg.gt.paths == 1_000_000_000 and cfg.device == "cuda"
 
 
 def test_experiment_overrides_only_what_differs():
