@@ -83,6 +83,9 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--ppm-passes", type=int, default=5)
     ap.add_argument("--no-kdtree", action="store_true", help="skip the cKDTree baseline")
+    ap.add_argument("--profile", action="store_true",
+                    help="CUDA only: per-kernel and per-copy times of one default kNN call per K "
+                         "(wp.timing_begin), to see which phase dominates")
     ap.add_argument("--no-variants", action="store_true",
                     help="skip the non-default hash-grid variants (other sort, rowheap)")
     args = ap.parse_args(argv)
@@ -140,6 +143,20 @@ def main(argv=None):
     for name, t, note in rows:
         print(f"{name:<{w}}  {t * 1e3:10.2f}  {note}")
     print("ground truth: paths/s = stored photons/s / (stored photons per emitted path of the scene)")
+
+    if args.profile and wp.get_device(device).is_cuda:
+        for k in args.k:
+            knn(wqp, wqn, wpp, wpn, k, method="hashgrid")   # warm
+            wp.synchronize_device(device)
+            t0 = time.perf_counter()
+            wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+            knn(wqp, wqn, wpp, wpn, k, method="hashgrid")
+            results = wp.timing_end()
+            wall = time.perf_counter() - t0
+            print(f"\nprofile of one kNN call, K={k}: wall {wall * 1e3:.2f} ms "
+                  f"(device activities below; the rest is host work and synchronisation)")
+            for r in results:
+                print(f"  {r.name[:70]:<70} {r.elapsed:9.3f} ms")
 
 
 if __name__ == "__main__":

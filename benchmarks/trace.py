@@ -5,6 +5,7 @@ Rows (all in one run, same device, same paths):
 * ``primitives``        a procedural room (analytic sphere/box/cylinder/quad/torus, no BVH)
 * ``primitives-tess``   baseline: the same room with every shape tessellated into the BVH
 * ``mesh-150k``         a procedural room plus a ~150k-triangle glass blob loaded from OBJ
+* ``mesh-150k-sah``     the same, BVH built with SAH (Warp's CUDA default is LBVH)
 * ``primitives-host``   ``trace_photons`` (device trace + copy of the photons to host numpy)
 
 Timings include the prefix-sum compaction of the photons in device memory and
@@ -101,6 +102,11 @@ def main() -> None:
         scenes = [("primitives", build_device_scene(base, device)),
                   ("primitives-tess", build_device_scene(base, device, analytic=False)),
                   ("mesh-150k", build_device_scene(mesh_scene(base, Path(tmp)), device))]
+        try:  # a CPU-built SAH tree copied to the device; not every Warp build may offer it
+            scenes.append(("mesh-150k-sah", build_device_scene(mesh_scene(base, Path(tmp)), device,
+                                                               bvh_constructor="sah")))
+        except Exception as e:  # noqa: BLE001 -- a benchmark row, reported and skipped
+            print(f"mesh-150k-sah skipped: {e}")
         for name, ds in scenes:
             dt, n = time_device(ds, n_paths, 1, args.repeat)
             rows.append((name, ds, dt, n))

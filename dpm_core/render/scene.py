@@ -109,7 +109,8 @@ def _mesh_shape_local(shape: m.Shape, root: str | None, n_minor: int):
 
 
 def build_device_scene(scene: m.Scene, device: str = "cpu", *, analytic: bool = True,
-                       torus_segments: int = 48, eps: float | None = None) -> DeviceScene:
+                       torus_segments: int = 48, eps: float | None = None,
+                       bvh_constructor: str | None = None) -> DeviceScene:
     """Upload ``scene`` to ``device`` (``cpu`` or ``cuda[:N]``).
 
     ``analytic=True``: sphere/quad/box/cylinder/torus are intersected analytically,
@@ -117,7 +118,9 @@ def build_device_scene(scene: m.Scene, device: str = "cpu", *, analytic: bool = 
     into the BVH (comparison and benchmark baseline); only then does
     ``torus_segments`` apply (segments around the tube, proportionally more around
     the ring). ``eps``: ray-origin offset in metres (default 1e-5 of the scene's
-    bounding-box diagonal, at least 1e-6).
+    bounding-box diagonal, at least 1e-6). ``bvh_constructor``: passed to ``wp.Mesh``
+    (None = Warp's default: SAH on the CPU, LBVH on CUDA; ``"sah"`` builds on the host and
+    should traverse faster on CUDA too -- see ``benchmarks/trace.py``'s ``mesh-150k-sah`` row).
     """
     wp.init()
     materials: list[Material] = []
@@ -221,7 +224,7 @@ def build_device_scene(scene: m.Scene, device: str = "cpu", *, analytic: bool = 
         F = np.concatenate(faces).astype(np.int32).ravel()
         N = np.concatenate(normals)
         N = (N / np.linalg.norm(N, axis=1, keepdims=True)).astype(np.float32)
-        mesh = wp.Mesh(points=arr(V, wp.vec3), indices=arr(F, wp.int32))
+        mesh = wp.Mesh(points=arr(V, wp.vec3), indices=arr(F, wp.int32), bvh_constructor=bvh_constructor)
         keep.append(mesh)
         d.mesh, d.has_mesh = mesh.id, 1
         d.mesh_indices = arr(F, wp.int32)
