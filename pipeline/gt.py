@@ -48,6 +48,10 @@ def _check(cfg: DictConfig) -> None:
     g = cfg.gt
     if int(g.paths) < 1 or int(g.paths_per_pass) < 1:
         raise UserError(f"gt.paths, gt.paths_per_pass: must be >= 1, got {g.paths}, {g.paths_per_pass}")
+    slots = min(int(g.paths_per_pass), int(g.paths)) * int(cfg.trace.max_stored)
+    if slots >= 2**31:
+        raise UserError(f"gt.paths_per_pass: at most {(2**31 - 1) // int(cfg.trace.max_stored)} paths per pass "
+                        f"(x trace.max_stored={cfg.trace.max_stored} photon slots < 2^31), got {g.paths_per_pass}")
     if not 0.0 < float(g.alpha) <= 1.0:
         raise UserError(f"gt.alpha: must be in (0, 1], got {g.alpha}")
     if not float(g.initial_radius_px) > 0:

@@ -44,6 +44,9 @@ def run(cfg: DictConfig) -> None:
     for key in ("max_depth", "max_stored", "camera_depth", "chunk_paths"):
         if int(t[key]) < 1:
             raise UserError(f"trace.{key}: must be >= 1, got {t[key]}")
+    if int(t.chunk_paths) * int(t.max_stored) >= 2**31:
+        raise UserError(f"trace.chunk_paths: at most {(2**31 - 1) // int(t.max_stored)} paths per chunk "
+                        f"(x trace.max_stored photon slots < 2^31), got {t.chunk_paths}")
     sets = photon_sets(cfg)
     stage = Stage(NAME, cfg, {"trace": OmegaConf.to_container(t, resolve=True), "seed": int(cfg.seed),
                               "device": device}, device=device)

@@ -121,6 +121,9 @@ def test_gt_killed_midway_resumes_to_identical_image(tmp_path):
 def test_gt_rejects_bad_config_and_missing_inputs(tmp_path):
     proc = run_cli("pipeline.gt", f"paths.out={tmp_path}", "gt.alpha=1.5", check=False)
     assert proc.returncode == 2 and "gt.alpha: must be in (0, 1], got 1.5" in proc.stderr
+    proc = run_cli("pipeline.gt", f"paths.out={tmp_path}", "gt.paths=1000000000", "gt.paths_per_pass=500000000",
+                   check=False)
+    assert proc.returncode == 2 and "gt.paths_per_pass: at most 429496729 paths per pass" in proc.stderr
     proc = run_cli("pipeline.gt", f"paths.out={tmp_path}", check=False)
     assert proc.returncode == 2 and "no scenes to work on" in proc.stderr
     run_cli("pipeline.scenes", f"paths.out={tmp_path}", "scenes.count=1")
