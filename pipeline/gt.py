@@ -104,6 +104,8 @@ def run(cfg: DictConfig) -> None:
             state, rows = resumed
             log(NAME, f"{scene_id}: resuming at pass {state.passes} ({state.n_emitted:.3g} paths)")
         else:
+            if ckpt.exists() and not stage.force:
+                log(NAME, f"{scene_id}: {ckpt.name} is unreadable or from another config/G-buffer; starting over")
             state = init_state(scene.camera, position, normal, float(g.initial_radius_px), float(g.alpha), device)
             rows = []
         dscene = build_device_scene(scene, device)

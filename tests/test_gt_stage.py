@@ -165,3 +165,16 @@ def test_gt_error_falls_at_the_ppm_rate(tmp_path):
     print("mean relative error", errs, "slope", slope)
     assert slope < -0.25, (errs, slope)
     assert errs[-1] < 0.01, errs
+
+
+def test_gt_ignores_a_corrupt_checkpoint_and_says_so(tmp_path):
+    src = _scene_file(tmp_path)
+    common = (f"scenes.file={src}", *NO_SETS, "gt.paths=40000", "gt.paths_per_pass=20000",
+              f"paths.out={tmp_path / 'run'}")
+    run_cli("pipeline.run", "stages=[trace]", *common)
+    ckpt = tmp_path / "run" / "scenes" / "mirror_closed_form" / "gt_state.npz"
+    ckpt.write_bytes(b"not a checkpoint")
+    proc = run_cli("pipeline.gt", *common)
+    assert "gt_state.npz is unreadable or from another config/G-buffer; starting over" in proc.stdout
+    _, header, _ = _gt(tmp_path / "run")
+    assert header["n_emitted"] == "40000" and not ckpt.exists()
