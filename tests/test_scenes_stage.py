@@ -1,7 +1,6 @@
 """Stage `scenes` through its real Hydra entry point: errors, resume, skip, force, fan-out."""
 
 import json
-import os
 import signal
 import subprocess
 import sys

@@ -3,7 +3,6 @@
 import math
 
 import numpy as np
-import pytest
 
 import dpm_core.density as D
 from density_helpers import plane_photons, up
