@@ -85,11 +85,10 @@ def run(cfg: DictConfig) -> None:
     budget_keys = ("time_budget_s", "checkpoint_every_s")
     # The time budget and checkpoint cadence do not change a converged image's definition
     # (paths, seeds, alpha do), so they stay out of the hash.
-    hashed = {"gt": {k: v for k, v in OmegaConf.to_container(g, resolve=True).items() if k not in budget_keys},
-              "trace": {k: int(t[k]) for k in ("max_depth", "max_stored", "rr_depth")},
-              "seed": int(cfg.seed), "device": device}
-    stage = Stage(NAME, cfg, hashed, device=device)
     trace_kw = {k: int(t[k]) for k in ("max_depth", "max_stored", "rr_depth")}
+    hashed = {"gt": {k: v for k, v in OmegaConf.to_container(g, resolve=True).items() if k not in budget_keys},
+              "trace": trace_kw, "seed": int(cfg.seed), "device": device}
+    stage = Stage(NAME, cfg, hashed, device=device)
 
     def work(scene_id: str, d: Path) -> tuple[list[str], dict]:
         scene = load_scene(d / "scene.yaml")
