@@ -94,10 +94,10 @@ def heap_push(dist2: wp.array2d(dtype=float), index: wp.array2d(dtype=int), q: i
 
 
 @wp.func
-def heap_sift_down(dist2: wp.array2d(dtype=float), index: wp.array2d(dtype=int), q: int, size: int,
-                   d: float, i: int):
-    """Place (d, i) at the root of the max-heap dist2[q, :size] and sift it down."""
-    c = int(0)
+def sift_down_at(dist2: wp.array2d(dtype=float), index: wp.array2d(dtype=int), q: int, start: int,
+                 size: int, d: float, i: int):
+    """Place (d, i) at node ``start`` of the max-heap dist2[q, :size] and sift it down."""
+    c = start
     while True:
         child = 2 * c + 1
         if child >= size:
@@ -115,6 +115,13 @@ def heap_sift_down(dist2: wp.array2d(dtype=float), index: wp.array2d(dtype=int),
         c = child
     dist2[q, c] = d
     index[q, c] = i
+
+
+@wp.func
+def heap_sift_down(dist2: wp.array2d(dtype=float), index: wp.array2d(dtype=int), q: int, size: int,
+                   d: float, i: int):
+    """Place (d, i) at the root of the max-heap dist2[q, :size] and sift it down."""
+    sift_down_at(dist2, index, q, 0, size, d, i)
 
 
 @wp.kernel
@@ -199,30 +206,6 @@ def knn_rowheap_kernel(
         dist2[q, j] = wp.inf
     count[q] = size
 
-
-
-@wp.func
-def sift_down_at(dist2: wp.array2d(dtype=float), index: wp.array2d(dtype=int), q: int, start: int,
-                 size: int, d: float, i: int):
-    """Place (d, i) at node ``start`` of the max-heap dist2[q, :size] and sift it down."""
-    c = start
-    while True:
-        child = 2 * c + 1
-        if child >= size:
-            break
-        dc = dist2[q, child]
-        if child + 1 < size:
-            dr = dist2[q, child + 1]
-            if dr > dc:
-                child = child + 1
-                dc = dr
-        if dc <= d:
-            break
-        dist2[q, c] = dc
-        index[q, c] = index[q, child]
-        c = child
-    dist2[q, c] = d
-    index[q, c] = i
 
 
 @wp.func
