@@ -17,7 +17,7 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from dpm_core.render import build_device_scene, gbuffer_preview, iter_photon_chunks, render_gbuffer
-from dpm_core.scene import load_scene, scene_hash
+from dpm_core.scene import load_scene
 from .errors import UserError
 from .exr import write_exr
 from .images import write_png
@@ -52,9 +52,8 @@ def run(cfg: DictConfig) -> None:
                               "device": device}, device=device)
 
     def work(scene_id: str, d: Path) -> tuple[list[str], dict]:
-        scene = load_scene(d / "scene.yaml")
-        h = scene_hash(scene)
-        dscene = build_device_scene(scene, device)
+        dscene = build_device_scene(load_scene(d / "scene.yaml"), device)
+        h = dscene.scene_hash
         gb = render_gbuffer(dscene, max_depth=int(t.camera_depth))
         write_exr(d / "gbuffer.exr", {"position.XYZ": gb.position, "normal.XYZ": gb.normal,
                                       "albedo.RGB": gb.albedo, "mask.Y": gb.mask},

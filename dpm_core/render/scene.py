@@ -180,7 +180,7 @@ def build_device_scene(scene: m.Scene, device: str = "cpu", *, analytic: bool = 
     if verts:
         points.append(np.concatenate(verts))
 
-    lights, cdf = [], []
+    lights = []
     sums = np.array([sum(l.power) for l in scene.lights], np.float64)
     total = sums.sum()
     if not len(scene.lights) or total <= 0:
@@ -227,7 +227,7 @@ def build_device_scene(scene: m.Scene, device: str = "cpu", *, analytic: bool = 
         mesh = wp.Mesh(points=arr(V, wp.vec3), indices=arr(F, wp.int32), bvh_constructor=bvh_constructor)
         keep.append(mesh)
         d.mesh, d.has_mesh = mesh.id, 1
-        d.mesh_indices = arr(F, wp.int32)
+        d.mesh_indices = mesh.indices  # the BVH's own copy: no second upload
         d.mesh_normals = arr(N, wp.vec3)
         d.face_prim = arr(np.concatenate(face_prim), wp.int32)
         n_tri = len(F) // 3
