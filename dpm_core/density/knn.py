@@ -140,6 +140,25 @@ def gather_points_kernel(points: wp.array(dtype=wp.vec3), ids: wp.array(dtype=in
     out[t] = points[ids[t]]
 
 
+@wp.func
+def search_limit(x: wp.vec3, box_lo: wp.vec3, box_hi: wp.vec3, max_radius: float):
+    """Largest ring worth searching around x: the farthest corner of the photon box (a ring
+    this large has seen every photon), or max_radius if smaller."""
+    far = wp.vec3(wp.max(wp.abs(x[0] - box_lo[0]), wp.abs(x[0] - box_hi[0])),
+                  wp.max(wp.abs(x[1] - box_lo[1]), wp.abs(x[1] - box_hi[1])),
+                  wp.max(wp.abs(x[2] - box_lo[2]), wp.abs(x[2] - box_hi[2])))
+    return wp.min(max_radius, wp.length(far) * 1.001 + 1.0e-6)
+
+
+@wp.func
+def next_ring(r: float, k: int, found: int, r_stop: float):
+    """Outer radius of the next ring: grow by ~sqrt(k / found) (surface densities), 1.25-4x."""
+    g = float(2.0)
+    if found > 0:
+        g = wp.clamp(1.1 * wp.sqrt(float(k) / float(found)), 1.25, 4.0)
+    return wp.min(r * g, r_stop)
+
+
 @wp.kernel
 def knn_rowheap_kernel(
     grid: wp.uint64,
@@ -162,11 +181,7 @@ def knn_rowheap_kernel(
     n_q = wp.normalize(query_normal[q])
     size = int(0)
     if wp.isfinite(x):
-        # farthest corner of the photon box: a ring this large has seen every photon
-        far = wp.vec3(wp.max(wp.abs(x[0] - box_lo[0]), wp.abs(x[0] - box_hi[0])),
-                      wp.max(wp.abs(x[1] - box_lo[1]), wp.abs(x[1] - box_hi[1])),
-                      wp.max(wp.abs(x[2] - box_lo[2]), wp.abs(x[2] - box_hi[2])))
-        r_stop = wp.min(max_radius, wp.length(far) * 1.001 + 1.0e-6)
+        r_stop = search_limit(x, box_lo, box_hi, max_radius)
         r = wp.min(cell_width, r_stop)
         lo2 = float(-1.0)
         top = float(wp.inf)
@@ -188,10 +203,7 @@ def knn_rowheap_kernel(
             if size >= k or r >= r_stop:
                 break
             lo2 = hi2
-            g = float(2.0)
-            if size > 0:
-                g = wp.clamp(1.1 * wp.sqrt(float(k) / float(size)), 1.25, 4.0)
-            r = wp.min(r * g, r_stop)
+            r = next_ring(r, k, size, r_stop)
         # heap sort in place: repeatedly move the max to the end of the shrinking heap
         n = size
         while n > 1:
@@ -317,10 +329,7 @@ def knn_select_kernel(
     m = int(0)
     # a zero normal (masked pixel) rejects every photon: skip the search
     if wp.isfinite(x) and wp.length_sq(n_q) > 0.0:
-        far = wp.vec3(wp.max(wp.abs(x[0] - box_lo[0]), wp.abs(x[0] - box_hi[0])),
-                      wp.max(wp.abs(x[1] - box_lo[1]), wp.abs(x[1] - box_hi[1])),
-                      wp.max(wp.abs(x[2] - box_lo[2]), wp.abs(x[2] - box_hi[2])))
-        r_stop = wp.min(max_radius, wp.length(far) * 1.001 + 1.0e-6)
+        r_stop = search_limit(x, box_lo, box_hi, max_radius)
         r = wp.min(pilot_radius(x, k, counts, box_lo, box_hi, h, dims, cell_width, margin), r_stop)
         lo2 = float(-1.0)
         top = float(wp.inf)  # the k-th distance once a selection has happened
@@ -341,10 +350,7 @@ def knn_select_kernel(
             if m >= k or r >= r_stop:
                 break
             lo2 = hi2
-            g = float(2.0)
-            if m > 0:
-                g = wp.clamp(1.1 * wp.sqrt(float(k) / float(m)), 1.25, 4.0)
-            r = wp.min(r * g, r_stop)
+            r = next_ring(r, k, m, r_stop)
     n = wp.min(m, k)
     count[q] = n
     if sort_here != 0:
