@@ -18,8 +18,10 @@ identical to the default's (differences are float32 distance ties).
 from __future__ import annotations
 
 import argparse
+import cProfile
 import math
 import os
+import pstats
 import sys
 import time
 
@@ -88,6 +90,14 @@ def main(argv=None):
                          "(wp.timing_begin), to see which phase dominates")
     ap.add_argument("--no-variants", action="store_true",
                     help="skip the non-default hash-grid variants (other sort, rowheap)")
+    ap.add_argument("--cell-scales", type=float, nargs="*", default=[],
+                    help="extra kNN rows: grid cell width = this times the estimated K-th radius (default 1)")
+    ap.add_argument("--margins", type=float, nargs="*", default=[],
+                    help="extra kNN rows: pilot radius margin (default 1.3)")
+    ap.add_argument("--sorts", nargs="*", default=[],
+                    help="extra kNN rows: finishing sort select | tile | thread")
+    ap.add_argument("--sort-blocks", type=int, nargs="*", default=[],
+                    help="extra kNN rows (CUDA): threads per block of the tile sort")
     args = ap.parse_args(argv)
 
     wp.config.quiet = True
@@ -103,6 +113,15 @@ def main(argv=None):
         t, res = timed(lambda: knn(wqp, wqn, wpp, wpn, k, method="hashgrid"), device, args.repeat)
         rows.append((f"kNN hashgrid K={k}", t, f"{Q / t / 1e6:.3g} Mquery/s"))
         idx, d2, cnt = res
+        tuning = [(f"cell_scale={c:g}", dict(cell_scale=c)) for c in args.cell_scales]
+        tuning += [(f"margin={c:g}", dict(margin=c)) for c in args.margins]
+        tuning += [(f"sort={c}", dict(sort=c)) for c in args.sorts]
+        tuning += [(f"sort block={b}", dict(sort_block_dim=b)) for b in args.sort_blocks]
+        for name, kw in tuning:
+            tv, rv = timed(lambda: _knn_hashgrid(wqp, wqn, wpp, wpn, k, **kw), device, args.repeat)
+            same = float((rv[0].numpy() == idx.numpy()).mean())
+            rows.append((f"kNN hashgrid K={k} {name}", tv, f"same indices as default {same:.4%}"))
+            del rv
         if not args.no_variants:
             default_sort = "tile" if wp.get_device(device).is_cuda and k <= 1024 else "thread"
             for name, kw in ((f"sort={'thread' if default_sort == 'tile' else 'tile'}",
@@ -157,6 +176,15 @@ def main(argv=None):
                   f"(device activities below; the rest is host work and synchronisation)")
             for r in results:
                 print(f"  {r.name[:70]:<70} {r.elapsed:9.3f} ms")
+            # host side of the same call: where the wall time outside the kernels goes
+            pr = cProfile.Profile()
+            pr.enable()
+            knn(wqp, wqn, wpp, wpn, k, method="hashgrid")
+            wp.synchronize_device(device)
+            pr.disable()
+            print(f"host profile (cProfile, cumulative), K={k}:")
+            pstats.Stats(pr).sort_stats("cumulative").print_stats(18)
+        print(f"mempool release threshold: {wp.get_mempool_release_threshold(device)} bytes")
 
 
 if __name__ == "__main__":

@@ -23,25 +23,29 @@ re-query that the side-of-surface rejection forces) by 2.5-4x for K = 50 and 500
 
 Mechanism of the hash-grid search (docs/density.md has the memory-traffic reasoning):
 
-* **Pilot radius.** Photons are counted on a dense grid of cells of the hash-grid width (one atomic
-  add each); a query reads the 27 cells around it as a surface density and starts its search at
-  ``r0 = PILOT_MARGIN * sqrt(K / (pi density))``, so that ~99% of the queries finish in one ring.
+* **Cell grid.** The photons are sorted into a dense grid over their bounding box
+  (``cellgrid.build_cell_grid``: radix sort by cell, copies of positions and normals in cell
+  order), so a thread scanning a cell reads consecutive addresses instead of gathering each
+  candidate from the caller's unsorted arrays as ``wp.HashGrid`` queries do (2x faster on an
+  H100). The cell width is ``CELL_SCALE`` x a median K-th-neighbour radius estimated on the
+  device from a subsample of the photons (2D density scaling); the grid never wraps.
+* **Pilot radius.** A query reads the photon counts of the 27 cells around it as a surface
+  density and starts its search at ``r0 = PILOT_MARGIN * sqrt(K / (pi density))``, so that ~99%
+  of the queries finish in one ring.
 * **Collect into a buffer, growing rings.** Each thread appends its same-side candidates with
-  ``d < r`` to its row of a [Q, cap] scratch buffer (cap = power of two >= 2K). While fewer than K
-  were found it searches the annulus ``r_prev <= d < r`` of a larger r (extrapolated from the count
-  assuming a 2D density, growth clamped to [1.25, 4]); every photon is tested in exactly one ring.
-  It stops when K are found, at ``max_radius``, or once the ring covers the photons' bounding box.
-  When the row is full a quickselect keeps the K smallest, and only closer candidates are appended
-  afterwards. Exact: every photon inside r was examined and every dropped one is farther than K
-  kept ones.
+  ``d < r`` to its row of a [Q, cap] scratch buffer (cap = power of two >= 2K), visiting the
+  cells of the ring's box except those wholly outside the ring (or beyond the K-th distance once
+  known) and those wholly inside the previous ring. While fewer than K were found it searches the
+  annulus ``r_prev <= d < r`` of a larger r (extrapolated from the count assuming a 2D density,
+  growth clamped to [1.25, 4]); every photon is tested in exactly one ring. It stops when K are
+  found, at ``max_radius``, or once the ring covers the photons' bounding box. When the row is
+  full a quickselect keeps the K smallest, and only closer candidates are appended afterwards.
+  Exact: every photon inside r was examined and every dropped one is farther than K kept ones.
 * **Sort.** On CUDA one block per query sorts its row in shared memory (``wp.tile_sort``) and stores
   the first K; on CPU (or cap > TILE_SORT_MAX) the thread quickselects and heapsorts its own row.
-  A max-heap per thread in global memory (the previous kernel, ``knn_rowheap_kernel``, kept as the
-  benchmark baseline) scatters every sift step across the warp's rows; the buffer is written
-  sequentially and read back whole.
-* The grid cell width is set from a median K-th-neighbour radius estimated on a subsample of the
-  photons (2D density scaling), and the grid dimensions from the photons' bounding box, so a
-  plane of photons uses a 2D slab of cells without hash collisions.
+  A max-heap per thread in global memory (the previous kernel, ``knn_rowheap_kernel`` over a
+  ``wp.HashGrid``, kept as the benchmark baseline) scatters every sift step across the warp's
+  rows; the buffer is written sequentially and read back whole.
 """
 
 from __future__ import annotations
@@ -53,6 +57,8 @@ import numpy as np
 import warp as wp
 
 from dpm_core.density._arrays import device_of, kind_of, to_kind, to_wp
+from dpm_core.density.cellgrid import (CellGrid, build_cell_grid, cell_index, cell_max_dist2,
+                                       cell_min_dist2, cell_range_hi, cell_range_lo, cell_width_floor)
 
 INF32 = float(np.float32(np.inf))
 
@@ -125,19 +131,44 @@ def heap_sift_down(dist2: wp.array2d(dtype=float), index: wp.array2d(dtype=int),
 
 
 @wp.kernel
-def bbox_kernel(points: wp.array(dtype=wp.vec3), lo: wp.array(dtype=float), hi: wp.array(dtype=float)):
+def bbox_kernel(points: wp.array(dtype=wp.vec3), n: int, stride: int, lo: wp.array(dtype=float),
+                hi: wp.array(dtype=float)):
+    """Thread t folds points t, t + stride, ... locally, then 6 atomics (few threads: little
+    contention on the 6 addresses)."""
     t = wp.tid()
-    p = points[t]
-    for a in range(3):
-        wp.atomic_min(lo, a, p[a])
-        wp.atomic_max(hi, a, p[a])
+    a = wp.vec3(wp.inf, wp.inf, wp.inf)
+    b = wp.vec3(-wp.inf, -wp.inf, -wp.inf)
+    for i in range(t, n, stride):
+        p = points[i]
+        a = wp.min(a, p)
+        b = wp.max(b, p)
+    for c in range(3):
+        wp.atomic_min(lo, c, a[c])
+        wp.atomic_max(hi, c, b[c])
+
+
+KNN_SAMPLE_NEIGHBOURS = 8
 
 
 @wp.kernel
-def gather_points_kernel(points: wp.array(dtype=wp.vec3), ids: wp.array(dtype=int),
-                         out: wp.array(dtype=wp.vec3)):
-    t = wp.tid()
-    out[t] = points[ids[t]]
+def subsample_knn_kernel(points: wp.array(dtype=wp.vec3), n_points: int, n_sub: int, n_probe: int,
+                         out: wp.array(dtype=float)):
+    """Squared distance from probe photon s to its 8th nearest among an evenly strided subsample of
+    ``n_sub`` photons (the probes are every ``n_sub // n_probe``-th of them; the probe itself, at
+    distance 0, is not counted). Brute force: n_probe x n_sub distances, trivial on a GPU."""
+    s = wp.tid()
+    step = float(n_points - 1) / float(wp.max(n_sub - 1, 1))
+    x = points[int(float(s * (n_sub // n_probe)) * step)]
+    best = wp.vector(wp.inf, length=9, dtype=float)  # ascending, best[0] = the probe itself
+    for j in range(n_sub):
+        d = wp.length_sq(points[int(float(j) * step)] - x)
+        if d < best[8]:
+            c = int(8)
+            while c > 0 and best[c - 1] > d:
+                best[c] = best[c - 1]
+                c -= 1
+            best[c] = d
+    out[s] = best[KNN_SAMPLE_NEIGHBOURS]
 
 
 @wp.func
@@ -254,62 +285,39 @@ def select_smallest(dist2: wp.array2d(dtype=float), index: wp.array2d(dtype=int)
 
 
 @wp.func
-def grid_coord(v: float, lo: float, inv_h: float, n: int):
-    return int(wp.clamp(wp.floor((v - lo) * inv_h), 0.0, float(n - 1)))
-
-
-@wp.kernel
-def count_grid_kernel(points: wp.array(dtype=wp.vec3), lo: wp.vec3, inv_h: float, dims: wp.vec3i,
-                      counts: wp.array(dtype=int)):
-    p = points[wp.tid()]
-    cx = grid_coord(p[0], lo[0], inv_h, dims[0])
-    cy = grid_coord(p[1], lo[1], inv_h, dims[1])
-    cz = grid_coord(p[2], lo[2], inv_h, dims[2])
-    wp.atomic_add(counts, (cx * dims[1] + cy) * dims[2] + cz, 1)
-
-
-@wp.func
-def pilot_radius(x: wp.vec3, k: int, counts: wp.array(dtype=int), lo: wp.vec3, hi: wp.vec3,
-                 h: float, dims: wp.vec3i, cell_width: float, margin: float):
-    """Initial search radius: photons counted in the 3x3x3 cells of width h around x, read as a
-    surface density n / (9 h^2), give r0 = margin * sqrt(k / (pi density)). Only a guess: the
-    ring search stays exact whatever r0 is."""
-    out = wp.vec3(wp.max(wp.max(lo[0] - x[0], x[0] - hi[0]), 0.0),
-                  wp.max(wp.max(lo[1] - x[1], x[1] - hi[1]), 0.0),
-                  wp.max(wp.max(lo[2] - x[2], x[2] - hi[2]), 0.0))
+def pilot_radius(g: CellGrid, x: wp.vec3, k: int, box_lo: wp.vec3, box_hi: wp.vec3, margin: float):
+    """Initial search radius: photons in the 3x3x3 cells of width w around x, read as a surface
+    density n / (9 w^2), give r0 = margin * sqrt(k / (pi density)). Only a guess: the ring
+    search stays exact whatever r0 is."""
+    out = wp.vec3(wp.max(wp.max(box_lo[0] - x[0], x[0] - box_hi[0]), 0.0),
+                  wp.max(wp.max(box_lo[1] - x[1], x[1] - box_hi[1]), 0.0),
+                  wp.max(wp.max(box_lo[2] - x[2], x[2] - box_hi[2]), 0.0))
     d_box = wp.length(out)  # no photon is closer than this
-    if d_box > h:
-        return d_box + cell_width
-    inv_h = 1.0 / h
-    cx = grid_coord(x[0], lo[0], inv_h, dims[0])
-    cy = grid_coord(x[1], lo[1], inv_h, dims[1])
-    cz = grid_coord(x[2], lo[2], inv_h, dims[2])
+    if d_box > g.w:
+        return d_box + g.w
+    c0 = cell_range_lo(g, x, g.w)
+    c1 = cell_range_hi(g, x, g.w)
     n = int(0)
-    for a in range(wp.max(cx - 1, 0), wp.min(cx + 2, dims[0])):
-        for b in range(wp.max(cy - 1, 0), wp.min(cy + 2, dims[1])):
-            for c in range(wp.max(cz - 1, 0), wp.min(cz + 2, dims[2])):
-                n += counts[(a * dims[1] + b) * dims[2] + c]
+    for a in range(c0[0], c1[0] + 1):
+        for b in range(c0[1], c1[1] + 1):
+            for c in range(c0[2], c1[2] + 1):
+                cell = cell_index(g, a, b, c)
+                n += g.cell_end[cell] - g.cell_start[cell]
     if n == 0:
-        return d_box + cell_width
-    return margin * h * wp.sqrt(9.0 * float(k) / (wp.pi * float(n)))
+        return d_box + g.w
+    return margin * g.w * wp.sqrt(9.0 * float(k) / (wp.pi * float(n)))
 
 
 @wp.kernel
 def knn_select_kernel(
-    grid: wp.uint64,
-    photon_position: wp.array(dtype=wp.vec3),
-    photon_normal: wp.array(dtype=wp.vec3),
+    g: CellGrid,
     query_position: wp.array(dtype=wp.vec3),
     query_normal: wp.array(dtype=wp.vec3),
     k: int,
-    cell_width: float,
     max_radius: float,
     plane_tolerance: float,
     box_lo: wp.vec3,
     box_hi: wp.vec3,
-    counts: wp.array(dtype=int),
-    h: float,
-    dims: wp.vec3i,
     margin: float,
     sort_here: int,
     buf_d: wp.array2d(dtype=float),
@@ -319,9 +327,11 @@ def knn_select_kernel(
     count: wp.array(dtype=int),
 ):
     """Collect the same-side candidates of query q in its buffer row (capacity cap >= 2k); on
-    overflow keep the k smallest (quickselect) and only accept closer ones from then on. With
-    ``sort_here`` the thread also sorts its k best and writes the outputs (CPU), else it pads the
-    row with (inf, -1) for the block-per-row tile sort (GPU)."""
+    overflow keep the k smallest (quickselect) and only accept closer ones from then on. Each
+    ring visits the cells of its box except those wholly beyond the ring (or the k-th distance)
+    and those wholly inside the previous ring (already examined). With ``sort_here`` the thread
+    also sorts its k best and writes the outputs (CPU), else it pads the row with (inf, -1) for
+    the block-per-row tile sort (GPU)."""
     q = wp.tid()
     cap = buf_d.shape[1]
     x = query_position[q]
@@ -330,23 +340,34 @@ def knn_select_kernel(
     # a zero normal (masked pixel) rejects every photon: skip the search
     if wp.isfinite(x) and wp.length_sq(n_q) > 0.0:
         r_stop = search_limit(x, box_lo, box_hi, max_radius)
-        r = wp.min(pilot_radius(x, k, counts, box_lo, box_hi, h, dims, cell_width, margin), r_stop)
+        r = wp.min(pilot_radius(g, x, k, box_lo, box_hi, margin), r_stop)
         lo2 = float(-1.0)
         top = float(wp.inf)  # the k-th distance once a selection has happened
         while True:
             hi2 = r * r
-            for i in wp.hash_grid_query(grid, x, r):
-                x_i = photon_position[i]
-                d = wp.length_sq(x_i - x)
-                if d >= lo2 and d < hi2 and d < top:
-                    if same_side(x, n_q, x_i, photon_normal[i], plane_tolerance):
-                        if m == cap:
-                            top = select_smallest(buf_d, buf_i, q, m, k)
-                            m = k
-                        if d < top:
-                            buf_d[q, m] = d
-                            buf_i[q, m] = i
-                            m += 1
+            c0 = cell_range_lo(g, x, r)
+            c1 = cell_range_hi(g, x, r)
+            for a in range(c0[0], c1[0] + 1):
+                for b in range(c0[1], c1[1] + 1):
+                    for c in range(c0[2], c1[2] + 1):
+                        if cell_min_dist2(g, x, a, b, c) > wp.min(hi2, top) * 1.00001:
+                            continue
+                        if cell_max_dist2(g, x, a, b, c) < lo2 * 0.99999:
+                            continue
+                        cell = cell_index(g, a, b, c)
+                        for j in range(g.cell_start[cell], g.cell_end[cell]):
+                            p4 = g.position[j]
+                            x_i = wp.vec3(p4[0], p4[1], p4[2])
+                            d = wp.length_sq(x_i - x)
+                            if d >= lo2 and d < hi2 and d < top:
+                                if same_side(x, n_q, x_i, g.normal[j], plane_tolerance):
+                                    if m == cap:
+                                        top = select_smallest(buf_d, buf_i, q, m, k)
+                                        m = k
+                                    if d < top:
+                                        buf_d[q, m] = d
+                                        buf_i[q, m] = g.ids[j]
+                                        m += 1
             if m >= k or r >= r_stop:
                 break
             lo2 = hi2
@@ -380,7 +401,6 @@ def knn_select_kernel(
 
 
 _TILE_SORT_KERNELS: dict = {}
-
 
 def tile_sort_kernel(cap: int):
     """Block-per-query kernel sorting one [cap] buffer row in shared memory (wp.tile_sort) and
@@ -452,21 +472,25 @@ def knn(query_position, query_normal, photon_position, photon_normal, k: int, *,
 
 def knn_hashgrid(query_position: wp.array, query_normal: wp.array, photon_position: wp.array,
                  photon_normal: wp.array, k: int, *, max_radius: float = math.inf,
-                 plane_tolerance: float = math.inf, cell_width: float | None = None,
-                 grid: wp.HashGrid | None = None):
+                 plane_tolerance: float = math.inf, cell_width: float | None = None):
     """Warp hash-grid kNN on wp.arrays (vec3); returns (index, dist2, count) wp.arrays.
 
-    Host round trips: one small read-back of the photon bounding box and of a <= 4096-photon
-    subsample to size the grid (skipped for the subsample when ``cell_width`` is given).
-    Scratch: a [Q, cap] candidate buffer (float32 + int32), cap = next power of two >= 2K.
+    Host round trip: one small read-back (the photon bounding box and the 8th-neighbour
+    distances of a 1024-photon subsample) to size the grid.
+    Scratch: the cell grid (sorted copies of the photons, 2 x 4 bytes per cell) and a [Q, cap]
+    candidate buffer (float32 + int32), cap = next power of two >= 2K.
     """
     return _knn_hashgrid(query_position, query_normal, photon_position, photon_normal, k,
                          max_radius=max_radius, plane_tolerance=plane_tolerance,
-                         cell_width=cell_width, grid=grid)
+                         cell_width=cell_width)
 
 
 TILE_SORT_MAX = 2048  # largest buffer row sorted by one block in shared memory (16 KB of pairs)
 PILOT_MARGIN = 1.3  # r0 = margin * estimated K-th radius: ~1.7K candidates expected in ring 1
+# Grid cell width = CELL_SCALE x the estimated median K-th-neighbour radius. Wider cells mean
+# fewer (mostly empty) cells per query box, narrower ones fewer photons tested; on an H100
+# (512x512 queries, 4M photons) 1.5 was best for K=50 and K=500 among 0.5-3 (docs/benchmarks.md).
+CELL_SCALE = 1.5
 
 
 def buffer_capacity(k: int) -> int:
@@ -476,12 +500,15 @@ def buffer_capacity(k: int) -> int:
 
 
 def _knn_hashgrid(query_position, query_normal, photon_position, photon_normal, k, *,
-                  max_radius=math.inf, plane_tolerance=math.inf, cell_width=None, grid=None,
-                  variant: str = "select", sort: str | None = None, margin: float = PILOT_MARGIN):
+                  max_radius=math.inf, plane_tolerance=math.inf, cell_width=None,
+                  variant: str = "select", sort: str | None = None, margin: float = PILOT_MARGIN,
+                  cell_scale: float = CELL_SCALE, sort_block_dim: int | None = None):
     """``variant="select"`` (default): pilot radius + candidate buffer + sort; ``"rowheap"``: the
     previous one-kernel max-heap in the output rows (kept as the benchmark baseline).
     ``sort``: ``tile`` (block per row, shared memory; default on CUDA) | ``thread`` (each thread
-    sorts its row; default on CPU and for K > TILE_SORT_MAX / 2)."""
+    sorts its row; default on CPU and for K > TILE_SORT_MAX / 2). Tuning knobs for the
+    benchmark: ``margin`` (pilot radius factor), ``cell_scale`` (grid cell width relative to the
+    estimated K-th-neighbour radius), ``sort_block_dim`` (threads per tile-sort block)."""
     device = query_position.device
     Q, P = query_position.shape[0], photon_position.shape[0]
     index = wp.empty((Q, k), dtype=wp.int32, device=device)
@@ -493,17 +520,18 @@ def _knn_hashgrid(query_position, query_normal, photon_position, photon_normal, 
         index.fill_(-1)
         dist2.fill_(INF32)
         return index, dist2, count
-    lo, hi = photon_bbox(photon_position)
     if cell_width is None:
-        cell_width = estimate_cell_width(photon_position, k, lo, hi)
-    cell_width = float(max(cell_width, 1e-7 * max(float(np.max(hi - lo)), 1e-30), 1e-30))
+        cell_width, lo, hi = estimate_cell_width(photon_position, k)
+        cell_width *= cell_scale
+    else:
+        lo, hi = photon_bbox(photon_position)
+    cell_width = max(float(cell_width), cell_width_floor(lo, hi))
     dims, cell_width = grid_layout(lo, hi, cell_width, max_grid_cells(device))
-    if grid is None:
-        grid = wp.HashGrid(*dims, device=device)
-    grid.build(photon_position, cell_width)
     max_r = float(min(max_radius, 3.0e38))
     plane = float(min(plane_tolerance, 3.0e38))
     if variant == "rowheap":
+        grid = wp.HashGrid(*dims, device=device)
+        grid.build(photon_position, cell_width)
         wp.launch(knn_rowheap_kernel, dim=Q, device=device,
                   inputs=[grid.id, photon_position, photon_normal, query_position, query_normal,
                           int(k), cell_width, max_r, plane, wp.vec3(*lo), wp.vec3(*hi)],
@@ -516,33 +544,31 @@ def _knn_hashgrid(query_position, query_normal, photon_position, photon_normal, 
         sort = "tile" if (wp.get_device(device).is_cuda and cap <= TILE_SORT_MAX) else "thread"
     if sort not in ("tile", "thread"):
         raise ValueError(f"knn_hashgrid: sort must be tile or thread, got {sort!r}")
-    # pilot: photon counts on a dense grid of cells ~ cell_width over the photons' box
-    dims = np.array(dims, np.int64)
-    ext = np.maximum(hi - lo, 0.0)
-    h = float(max(cell_width, np.max(np.where(dims > 1, ext / np.maximum(dims - 1, 1), 0.0))))
-    counts = wp.zeros(int(np.prod(dims)), dtype=wp.int32, device=device)
-    wdims = wp.vec3i(*(int(v) for v in dims))
-    wp.launch(count_grid_kernel, dim=P, device=device,
-              inputs=[photon_position, wp.vec3(*lo), 1.0 / h, wdims], outputs=[counts])
+    cells = build_cell_grid(photon_position, photon_normal, lo, hi, cell_width, dims)
     buf_d = wp.empty((Q, cap), dtype=wp.float32, device=device)
     buf_i = wp.empty((Q, cap), dtype=wp.int32, device=device)
     wp.launch(knn_select_kernel, dim=Q, device=device,
-              inputs=[grid.id, photon_position, photon_normal, query_position, query_normal, int(k),
-                      cell_width, max_r, plane, wp.vec3(*lo), wp.vec3(*hi), counts, h, wdims,
-                      float(margin), int(sort == "thread")],
+              inputs=[cells.grid, query_position, query_normal, int(k), max_r, plane,
+                      wp.vec3(*lo), wp.vec3(*hi), float(margin), int(sort == "thread")],
               outputs=[buf_d, buf_i, index, dist2, count])
     if sort == "tile":
         wp.launch_tiled(tile_sort_kernel(cap), dim=Q, inputs=[buf_d, buf_i], outputs=[index, dist2],
-                        block_dim=min(256, max(32, cap // 8)), device=device)
+                        block_dim=sort_block_dim or min(256, max(32, cap // 8)), device=device)
     return index, dist2, count
 
 
 def photon_bbox(points: wp.array) -> tuple[np.ndarray, np.ndarray]:
     """Axis-aligned bounding box (host numpy [3] each) of a wp.array of vec3, via one reduction."""
+    lo, hi = _bbox_device(points)
+    return lo.numpy().astype(np.float64), hi.numpy().astype(np.float64)
+
+
+def _bbox_device(points: wp.array):
     lo = wp.full(3, INF32, dtype=wp.float32, device=points.device)
     hi = wp.full(3, -INF32, dtype=wp.float32, device=points.device)
-    wp.launch(bbox_kernel, dim=points.shape[0], inputs=[points], outputs=[lo, hi], device=points.device)
-    lo, hi = lo.numpy().astype(np.float64), hi.numpy().astype(np.float64)
+    n = points.shape[0]
+    threads = min(n, 1 << 15) if points.device.is_cuda else 1
+    wp.launch(bbox_kernel, dim=threads, inputs=[points, n, threads], outputs=[lo, hi], device=points.device)
     return lo, hi
 
 
@@ -579,30 +605,29 @@ def grid_layout(lo: np.ndarray, hi: np.ndarray, cell_width: float, max_cells: in
     return (int(dims[0]), int(dims[1]), int(dims[2])), w
 
 
-def estimate_cell_width(points: wp.array, k: int, lo=None, hi=None, n_sample: int = 4096) -> float:
-    """Typical K-th-neighbour radius (metres) from a subsample, assuming a 2D (surface) density.
+def estimate_cell_width(points: wp.array, k: int, n_sample: int = 1024, n_probe: int = 1024
+                        ) -> tuple[float, np.ndarray, np.ndarray]:
+    """Typical K-th-neighbour radius (metres) of the photons, assuming a 2D (surface) density,
+    and their bounding box ``(lo, hi)`` (float64 [3]); one read-back for both.
 
-    The median distance to the 8th neighbour within an s-point subsample of P photons scales to the
-    full set as r_K ~ r_8 * sqrt(K s / (8 P)) for photons on surfaces.
+    The median distance to the 8th neighbour of ``n_probe`` photons within an evenly strided
+    s-photon subsample of the P photons scales to the full set as r_K ~ r_8 * sqrt(K s / (8 P)).
     """
-    from scipy.spatial import cKDTree
-
     P = points.shape[0]
     s = min(P, n_sample)
-    ids = wp.array(np.linspace(0, P - 1, s).astype(np.int32), dtype=wp.int32, device=points.device)
-    sub = wp.empty(s, dtype=wp.vec3, device=points.device)
-    wp.launch(gather_points_kernel, dim=s, inputs=[points, ids], outputs=[sub], device=points.device)
-    sub = sub.numpy().astype(np.float64)
-    if lo is None:
-        lo, hi = sub.min(0), sub.max(0)
-    extent = float(np.max(np.asarray(hi) - np.asarray(lo)))
-    if s < 2 or extent <= 0.0:
-        return max(extent, 1e-6)
-    ks = min(8, s - 1)
-    d, _ = cKDTree(sub).query(sub[:: max(1, s // 512)], k=ks + 1)
-    r_s = float(np.median(d[:, ks]))
-    r = r_s * math.sqrt(k * s / (ks * P))
-    return float(np.clip(r, extent / 4096.0, extent))
+    lo_d, hi_d = _bbox_device(points)
+    n_probe = max(1, min(n_probe, s))
+    r8 = wp.empty(n_probe, dtype=float, device=points.device)
+    if s > KNN_SAMPLE_NEIGHBOURS:
+        wp.launch(subsample_knn_kernel, dim=n_probe, inputs=[points, P, s, n_probe], outputs=[r8],
+                  device=points.device)
+    lo, hi = lo_d.numpy().astype(np.float64), hi_d.numpy().astype(np.float64)
+    extent = float(np.max(hi - lo))
+    if s <= KNN_SAMPLE_NEIGHBOURS or extent <= 0.0:
+        return max(extent, 1e-6), lo, hi
+    r_s = float(np.sqrt(np.median(r8.numpy())))
+    r = r_s * math.sqrt(k * s / (KNN_SAMPLE_NEIGHBOURS * P))
+    return float(np.clip(r, extent / 4096.0, extent)), lo, hi
 
 
 def knn_kdtree(query_position, query_normal, photon_position, photon_normal, k: int, *,

@@ -260,3 +260,24 @@ def test_grid_layout_never_wraps():
         assert all(d * cw >= e for d, e in zip(dims, ext))   # no two distant cells share a slot
         if np.prod(np.ceil(np.array(ext) / w) + 1) <= budget:
             assert cw == w                                    # not widened when it fits
+
+
+@pytest.mark.parametrize("variant", ["tile", "thread"])
+def test_ties_at_the_kth_distance(rng, variant):
+    """K = 50 (row of 128): 30 photons at one point and 60 coincident ones a little farther but
+    earlier in cell order (the row arrives unsorted and the last 20 neighbours are all tied);
+    also a row where the ties lie below the K-th place and one with fewer candidates than K."""
+    q = np.zeros((1, 3), np.float32)
+    near, far = np.float32([0.01, 0, 0]), np.float32([-0.0105, 0.001, 0])  # earlier in cell order
+    spread = plane_photons(rng, 60, half=0.5)[0] * np.float32([1, 1, 0]) + np.float32([0.05, 0.05, 0])
+    for pp in (np.r_[np.tile(near, (30, 1)), np.tile(far, (60, 1)), spread],
+               np.r_[np.tile(near, (90, 1)), spread],
+               np.r_[np.tile(near, (10, 1)), spread[:45]]):
+        pp = pp[rng.permutation(len(pp))]  # candidates arrive unsorted
+        g, t = both(q, up(1), pp, up(len(pp)), 50, variant)
+        np.testing.assert_array_equal(g.count, t.count)
+        np.testing.assert_allclose(g.dist2, t.dist2, rtol=2e-6)
+        found = g.index[0, : g.count[0]]
+        assert len(set(found)) == len(found)  # distinct photons, each at its listed distance
+        np.testing.assert_allclose(np.square(pp[found] - q[0]).sum(1), g.dist2[0, : g.count[0]], rtol=2e-6)
+        check_padding(g, 50)

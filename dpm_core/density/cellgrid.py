@@ -1,0 +1,185 @@
+"""A dense uniform grid over the photons' bounding box, photons stored sorted by cell.
+
+``wp.HashGrid`` returns each neighbour as an index into the caller's (unsorted) arrays, so a query
+reads every candidate's position from a random address. Here the build keeps a copy of the
+positions (``vec4``, one 16-byte load) and normals in cell order, so the photons of one cell are
+contiguous and a thread scanning it streams through consecutive addresses; ``ids`` maps a sorted
+slot back to the caller's index. The grid covers the box without wrapping (``grid_layout``), the
+cell ranges double as the photon-count grid of the kNN pilot radius, and a query can skip cells
+by their distance (``cell_min_dist2`` / ``cell_max_dist2``) because it knows the cell boxes.
+
+Build (all on the device, deterministic): cell key per photon, a stable radix sort of
+(key, index), the start/end of each cell's run, a gather into the sorted copies.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+
+@wp.struct
+class CellGrid:
+    lo: wp.vec3  # corner of cell (0, 0, 0)
+    w: float  # cell width (m)
+    inv_w: float
+    dims: wp.vec3i
+    pad: float  # slack (m) added around a cell box in distance culling: covers float rounding
+    cell_start: wp.array(dtype=int)  # [cells] first sorted slot of a cell (cell = (a*d1 + b)*d2 + c)
+    cell_end: wp.array(dtype=int)  # [cells] one past its last slot (start == end: empty)
+    position: wp.array(dtype=wp.vec4)  # [P] sorted positions (w unused)
+    normal: wp.array(dtype=wp.vec3)  # [P] sorted normals
+    ids: wp.array(dtype=int)  # [P] sorted slot -> caller's photon index
+
+
+@wp.func
+def cell_coord(v: float, lo: float, inv_w: float, n: int):
+    return int(wp.clamp(wp.floor((v - lo) * inv_w), 0.0, float(n - 1)))
+
+
+@wp.func
+def cell_index(g: CellGrid, a: int, b: int, c: int):
+    return (a * g.dims[1] + b) * g.dims[2] + c
+
+
+@wp.func
+def cell_range_lo(g: CellGrid, x: wp.vec3, r: float):
+    """First cell (per axis) of the box x +- r, clamped to the grid."""
+    return wp.vec3i(cell_coord(x[0] - r, g.lo[0], g.inv_w, g.dims[0]),
+                    cell_coord(x[1] - r, g.lo[1], g.inv_w, g.dims[1]),
+                    cell_coord(x[2] - r, g.lo[2], g.inv_w, g.dims[2]))
+
+
+@wp.func
+def cell_range_hi(g: CellGrid, x: wp.vec3, r: float):
+    """Last cell (per axis, inclusive) of the box x +- r, clamped to the grid."""
+    return wp.vec3i(cell_coord(x[0] + r, g.lo[0], g.inv_w, g.dims[0]),
+                    cell_coord(x[1] + r, g.lo[1], g.inv_w, g.dims[1]),
+                    cell_coord(x[2] + r, g.lo[2], g.inv_w, g.dims[2]))
+
+
+@wp.func
+def axis_gap(v: float, c0: float, c1: float):
+    return wp.max(wp.max(c0 - v, v - c1), 0.0)
+
+
+@wp.func
+def cell_min_dist2(g: CellGrid, x: wp.vec3, a: int, b: int, c: int):
+    """Squared distance from x to cell (a, b, c) grown by ``pad``: no photon of the cell is closer."""
+    x0 = g.lo[0] + float(a) * g.w - g.pad
+    y0 = g.lo[1] + float(b) * g.w - g.pad
+    z0 = g.lo[2] + float(c) * g.w - g.pad
+    s = g.w + 2.0 * g.pad
+    dx = axis_gap(x[0], x0, x0 + s)
+    dy = axis_gap(x[1], y0, y0 + s)
+    dz = axis_gap(x[2], z0, z0 + s)
+    return dx * dx + dy * dy + dz * dz
+
+
+@wp.func
+def cell_max_dist2(g: CellGrid, x: wp.vec3, a: int, b: int, c: int):
+    """Squared distance from x to the farthest corner of cell (a, b, c) grown by ``pad``."""
+    x0 = g.lo[0] + float(a) * g.w - g.pad
+    y0 = g.lo[1] + float(b) * g.w - g.pad
+    z0 = g.lo[2] + float(c) * g.w - g.pad
+    s = g.w + 2.0 * g.pad
+    dx = wp.max(wp.abs(x[0] - x0), wp.abs(x[0] - x0 - s))
+    dy = wp.max(wp.abs(x[1] - y0), wp.abs(x[1] - y0 - s))
+    dz = wp.max(wp.abs(x[2] - z0), wp.abs(x[2] - z0 - s))
+    return dx * dx + dy * dy + dz * dz
+
+
+@wp.kernel
+def _cell_keys_kernel(points: wp.array(dtype=wp.vec3), lo: wp.vec3, inv_w: float, dims: wp.vec3i,
+                      keys: wp.array(dtype=int), vals: wp.array(dtype=int)):
+    i = wp.tid()
+    p = points[i]
+    a = cell_coord(p[0], lo[0], inv_w, dims[0])
+    b = cell_coord(p[1], lo[1], inv_w, dims[1])
+    c = cell_coord(p[2], lo[2], inv_w, dims[2])
+    keys[i] = (a * dims[1] + b) * dims[2] + c
+    vals[i] = i
+
+
+@wp.kernel
+def _cell_ranges_kernel(keys: wp.array(dtype=int), n: int, cell_start: wp.array(dtype=int),
+                        cell_end: wp.array(dtype=int)):
+    j = wp.tid()
+    key = keys[j]
+    if j == 0:
+        cell_start[key] = j
+    elif keys[j - 1] != key:
+        cell_start[key] = j
+    if j == n - 1:
+        cell_end[key] = j + 1
+    elif keys[j + 1] != key:
+        cell_end[key] = j + 1
+
+
+@wp.kernel
+def _gather_sorted_kernel(vals: wp.array(dtype=int), points: wp.array(dtype=wp.vec3),
+                          normals: wp.array(dtype=wp.vec3), position: wp.array(dtype=wp.vec4),
+                          normal: wp.array(dtype=wp.vec3), ids: wp.array(dtype=int)):
+    j = wp.tid()
+    i = vals[j]
+    p = points[i]
+    position[j] = wp.vec4(p[0], p[1], p[2], 0.0)
+    normal[j] = normals[i]
+    ids[j] = i
+
+
+@dataclass
+class CellGridBuffers:
+    """The arrays behind a ``CellGrid`` (kept alive with it)."""
+
+    grid: CellGrid
+    dims: tuple[int, int, int]
+    cell_width: float
+    keep: tuple
+
+
+def build_cell_grid(points: wp.array, normals: wp.array, lo, hi, cell_width: float,
+                    dims: tuple[int, int, int]) -> CellGridBuffers:
+    """Sort ``points`` (and their ``normals``) into the ``dims`` cells of width ``cell_width``
+    from corner ``lo``; ``dims`` must cover the box ``lo..hi`` (see ``knn.grid_layout``)."""
+    device = points.device
+    P = points.shape[0]
+    n_cells = int(np.prod(dims))
+    keys = wp.empty(2 * P, dtype=wp.int32, device=device)
+    vals = wp.empty(2 * P, dtype=wp.int32, device=device)
+    wdims = wp.vec3i(*(int(v) for v in dims))
+    wlo = wp.vec3(*(float(v) for v in lo))
+    wp.launch(_cell_keys_kernel, dim=P, device=device,
+              inputs=[points, wlo, 1.0 / cell_width, wdims], outputs=[keys, vals])
+    wp.utils.radix_sort_pairs(keys, vals, P, end_bit=max(1, (n_cells - 1).bit_length()))
+    cell_start = wp.zeros(n_cells, dtype=wp.int32, device=device)
+    cell_end = wp.zeros(n_cells, dtype=wp.int32, device=device)
+    wp.launch(_cell_ranges_kernel, dim=P, device=device, inputs=[keys, P], outputs=[cell_start, cell_end])
+    position = wp.empty(P, dtype=wp.vec4, device=device)
+    normal = wp.empty(P, dtype=wp.vec3, device=device)
+    ids = wp.empty(P, dtype=wp.int32, device=device)
+    wp.launch(_gather_sorted_kernel, dim=P, device=device, inputs=[vals, points, normals],
+              outputs=[position, normal, ids])
+    g = CellGrid()
+    g.lo = wlo
+    g.w = float(cell_width)
+    g.inv_w = 1.0 / float(cell_width)
+    g.dims = wdims
+    # float32 rounding of (p - lo) / w can put a photon a few ulps outside its cell's box
+    scale = float(max(np.max(np.abs(lo)), np.max(np.abs(hi)), 0.0)) + cell_width * max(dims)
+    g.pad = float(1e-6 * scale + 1e-30)
+    g.cell_start, g.cell_end = cell_start, cell_end
+    g.position, g.normal, g.ids = position, normal, ids
+    return CellGridBuffers(grid=g, dims=tuple(int(v) for v in dims), cell_width=float(cell_width),
+                           keep=(cell_start, cell_end, position, normal, ids))
+
+
+def cell_width_floor(lo, hi) -> float:
+    """Smallest cell width worth using for the box lo..hi (a degenerate box gets a tiny one)."""
+    return float(max(1e-7 * max(float(np.max(np.asarray(hi) - np.asarray(lo))), 1e-30), 1e-30))
+
+
+__all__ = ["CellGrid", "CellGridBuffers", "build_cell_grid", "cell_coord", "cell_index",
+           "cell_max_dist2", "cell_min_dist2", "cell_range_hi", "cell_range_lo", "cell_width_floor"]
