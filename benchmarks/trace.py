@@ -5,7 +5,9 @@ Rows (all in one run, same device, same paths):
 * ``primitives``        a procedural room (analytic sphere/box/cylinder/quad/torus, no BVH)
 * ``primitives-tess``   baseline: the same room with every shape tessellated into the BVH
 * ``mesh-150k``         a procedural room plus a ~150k-triangle glass blob loaded from OBJ
-* ``mesh-150k-sah``     the same, BVH built with SAH (Warp's CUDA default is LBVH)
+* ``mesh-150k-<c>-<l>`` the same with the BVH built by constructor ``c`` with ``l`` triangles per
+                        leaf, for each ``--bvh c:l`` (default: SAH, 1 per leaf on CUDA; Warp's
+                        own CUDA default is LBVH with 4 per leaf)
 * ``primitives-host``   ``trace_photons`` (device trace + copy of the photons to host numpy)
 
 Timings include the prefix-sum compaction of the photons in device memory and
@@ -13,6 +15,7 @@ exclude compilation (one warm-up launch per row). Example:
 
     .venv/bin/python benchmarks/trace.py --device cpu --paths 200000
     .venv/bin/python benchmarks/trace.py --device cuda --paths 16777216
+    .venv/bin/python benchmarks/trace.py --device cuda --rows mesh --bvh lbvh:1 sah:1 sah:4
 """
 
 from __future__ import annotations
@@ -56,15 +59,16 @@ def mesh_scene(base: m.Scene, root: Path) -> m.Scene:
     return sc
 
 
-def time_device(ds, n_paths: int, seed: int, repeat: int):
+def time_device(ds, n_paths: int, seed: int, repeat: int, threads: int | None = None):
     buffers = PhotonBuffers(ds.device)
     trace_photons_device(ds, min(n_paths, 1024), seed, buffers=buffers)  # compile + allocate
-    trace_photons_device(ds, n_paths, seed, buffers=buffers)
+    trace_photons_device(ds, n_paths, seed, buffers=buffers, threads=threads)
     wp.synchronize_device(ds.device)
     best, n_stored = math.inf, 0
     for r in range(repeat):
         t0 = time.perf_counter()
-        dp = trace_photons_device(ds, n_paths, seed, path_offset=(r + 1) * n_paths, buffers=buffers)
+        dp = trace_photons_device(ds, n_paths, seed, path_offset=(r + 1) * n_paths, buffers=buffers,
+                                  threads=threads)
         wp.synchronize_device(ds.device)
         dt = time.perf_counter() - t0
         if dt < best:
@@ -92,6 +96,12 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0, help="procedural scene seed")
     ap.add_argument("--index", type=int, default=10, help="procedural scene index (10: 9 shapes, no torus)")
     ap.add_argument("--chunk", type=int, default=2 ** 20, help="chunk size of the host row")
+    ap.add_argument("--bvh", nargs="*", default=["lbvh:4"],
+                    help="extra mesh-150k rows, BVH constructor:leaf size each (lbvh, sah, median, cubql)")
+    ap.add_argument("--threads", type=int, nargs="*", default=[],
+                    help="also time every row at these launch sizes (row name@T<n>)")
+    ap.add_argument("--rows", nargs="*", default=None,
+                    help="only rows whose name starts with one of these (the first row is the ratio's base)")
     args = ap.parse_args()
     wp.config.quiet = True
     device = resolve_device(args.device)
@@ -99,27 +109,39 @@ def main() -> None:
     base = random_scene(args.seed, args.index)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        scenes = [("primitives", build_device_scene(base, device)),
-                  ("primitives-tess", build_device_scene(base, device, analytic=False)),
-                  ("mesh-150k", build_device_scene(mesh_scene(base, Path(tmp)), device))]
-        try:  # a CPU-built SAH tree copied to the device; not every Warp build may offer it
-            scenes.append(("mesh-150k-sah", build_device_scene(mesh_scene(base, Path(tmp)), device,
-                                                               bvh_constructor="sah")))
-        except Exception as e:  # noqa: BLE001 -- a benchmark row, reported and skipped
-            print(f"mesh-150k-sah skipped: {e}")
-        for name, ds in scenes:
-            dt, n = time_device(ds, n_paths, 1, args.repeat)
-            rows.append((name, ds, dt, n))
-        dt, n = time_host(scenes[0][1], n_paths, 1, args.repeat, args.chunk)
-        rows.append(("primitives-host", scenes[0][1], dt, n))
+        mesh = mesh_scene(base, Path(tmp))
+        builders = [("primitives", lambda: build_device_scene(base, device)),
+                    ("primitives-tess", lambda: build_device_scene(base, device, analytic=False)),
+                    ("mesh-150k", lambda: build_device_scene(mesh, device))]
+        for spec in args.bvh:
+            c, _, leaf = spec.partition(":")
+            builders.append((f"mesh-150k-{c}-{leaf or 'default'}",
+                             lambda c=c, leaf=leaf: build_device_scene(
+                                 mesh, device, bvh_constructor=c, bvh_leaf_size=int(leaf) if leaf else None)))
+        wanted = lambda name: args.rows is None or any(name.startswith(r) for r in args.rows)  # noqa: E731
+        for name, build in builders:
+            if not wanted(name):
+                continue
+            try:
+                ds = build()
+            except Exception as e:  # noqa: BLE001 -- not every Warp build offers every constructor
+                print(f"{name} skipped: {e}")
+                continue
+            for threads in [None, *args.threads]:
+                dt, n = time_device(ds, n_paths, 1, args.repeat, threads)
+                rows.append((name + (f"@T{threads}" if threads else ""), ds, dt, n))
+        if wanted("primitives-host"):
+            ds = build_device_scene(base, device)
+            dt, n = time_host(ds, n_paths, 1, args.repeat, args.chunk)
+            rows.append(("primitives-host", ds, dt, n))
     print(f"device {device}  ({wp.get_device(device).name}), {n_paths} paths per launch, best of {args.repeat}, "
           f"scene {base.name}")
-    print(f"{'scene':<17} {'analytic':>8} {'triangles':>9} {'stored':>9} {'seconds':>8} {'paths/s':>10} "
-          f"{'photons/s':>10} {'vs primitives':>13}")
-    ref = rows[0][2]
+    print(f"{'scene':<28} {'analytic':>8} {'triangles':>9} {'stored':>9} {'seconds':>8} {'paths/s':>10} "
+          f"{'photons/s':>10} {'vs first':>9}")
+    ref = rows[0][2] if rows else 0.0
     for name, ds, dt, n in rows:
-        print(f"{name:<17} {ds.n_analytic:>8} {ds.n_triangles:>9} {n:>9} {dt:>8.3f} {n_paths / dt:>10.3g} "
-              f"{n / dt:>10.3g} {ref / dt:>12.2f}x")
+        print(f"{name:<28} {ds.n_analytic:>8} {ds.n_triangles:>9} {n:>9} {dt:>8.3f} {n_paths / dt:>10.3g} "
+              f"{n / dt:>10.3g} {ref / dt:>8.2f}x")
 
 
 if __name__ == "__main__":

@@ -226,11 +226,13 @@ class DevicePhotons:
 
 
 def _threads(device: str) -> int:
-    """Launch size that fills the device: 8 resident warps of 32 threads per SM x 8.
-    On the CPU Warp runs a launch serially, so one thread per path is as good as any."""
+    """Launch size: 256 threads per SM. With path regeneration each thread traces many paths in
+    turn; fewer, longer-lived threads beat filling every SM slot (2048 per SM) by 18% on an
+    H100 (benchmarks/trace.py --threads, docs/benchmarks.md). On the CPU Warp runs a launch
+    serially, so one thread per path is as good as any."""
     if not str(device).startswith("cuda"):
         return 1 << 30
-    return int(wp.get_device(device).sm_count) * 2048
+    return int(wp.get_device(device).sm_count) * 256
 
 
 def _check(n_paths: int, path_offset: int, max_depth: int, max_stored: int, rr_depth: int) -> None:

@@ -110,7 +110,8 @@ def _mesh_shape_local(shape: m.Shape, root: str | None, n_minor: int):
 
 def build_device_scene(scene: m.Scene, device: str = "cpu", *, analytic: bool = True,
                        torus_segments: int = 48, eps: float | None = None,
-                       bvh_constructor: str | None = None) -> DeviceScene:
+                       bvh_constructor: str = "sah", bvh_leaf_size: int | None = None
+                       ) -> DeviceScene:
     """Upload ``scene`` to ``device`` (``cpu`` or ``cuda[:N]``).
 
     ``analytic=True``: sphere/quad/box/cylinder/torus are intersected analytically,
@@ -118,9 +119,10 @@ def build_device_scene(scene: m.Scene, device: str = "cpu", *, analytic: bool = 
     into the BVH (comparison and benchmark baseline); only then does
     ``torus_segments`` apply (segments around the tube, proportionally more around
     the ring). ``eps``: ray-origin offset in metres (default 1e-5 of the scene's
-    bounding-box diagonal, at least 1e-6). ``bvh_constructor``: passed to ``wp.Mesh``
-    (None = Warp's default: SAH on the CPU, LBVH on CUDA; ``"sah"`` builds on the host and
-    should traverse faster on CUDA too -- see ``benchmarks/trace.py``'s ``mesh-150k-sah`` row).
+    bounding-box diagonal, at least 1e-6). ``bvh_constructor`` and ``bvh_leaf_size``: passed
+    to ``wp.Mesh``. Default: SAH (built on the host, also for CUDA) with 1 triangle per leaf on
+    CUDA and Warp's 4 on the CPU; on an H100 that traced the 150k-triangle benchmark mesh 1.43x
+    faster than Warp's CUDA default (LBVH, 4 per leaf); ``benchmarks/trace.py --bvh`` compares.
     """
     wp.init()
     materials: list[Material] = []
@@ -224,18 +226,24 @@ def build_device_scene(scene: m.Scene, device: str = "cpu", *, analytic: bool = 
         F = np.concatenate(faces).astype(np.int32).ravel()
         N = np.concatenate(normals)
         N = (N / np.linalg.norm(N, axis=1, keepdims=True)).astype(np.float32)
-        mesh = wp.Mesh(points=arr(V, wp.vec3), indices=arr(F, wp.int32), bvh_constructor=bvh_constructor)
+        if bvh_leaf_size is None:
+            bvh_leaf_size = 1 if wp.get_device(dev).is_cuda else 4
+        mesh = wp.Mesh(points=arr(V, wp.vec3), indices=arr(F, wp.int32), bvh_constructor=bvh_constructor,
+                       bvh_leaf_size=bvh_leaf_size)
         keep.append(mesh)
         d.mesh, d.has_mesh = mesh.id, 1
         d.mesh_indices = mesh.indices  # the BVH's own copy: no second upload
         d.mesh_normals = arr(N, wp.vec3)
         d.face_prim = arr(np.concatenate(face_prim), wp.int32)
+        pad = 4.0 * float(eps)
+        d.mesh_lo, d.mesh_hi = wp.vec3(*(V.min(0) - pad)), wp.vec3(*(V.max(0) + pad))
         n_tri = len(F) // 3
     else:
         d.mesh, d.has_mesh = wp.uint64(0), 0
         d.mesh_indices = arr(np.zeros(3, np.int32), wp.int32)
         d.mesh_normals = arr(np.zeros((1, 3), np.float32), wp.vec3)
         d.face_prim = arr(np.zeros(1, np.int32), wp.int32)
+        d.mesh_lo, d.mesh_hi = wp.vec3(1.0, 1.0, 1.0), wp.vec3(-1.0, -1.0, -1.0)
     total_rgb = np.sum([l.power for l in scene.lights], axis=0).astype(np.float64)
     try:
         h = scene_hash(scene)
