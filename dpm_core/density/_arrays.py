@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from dpm_core.device import resolve_device
+from dpm_core.device import keep_device_memory, resolve_device
 
 
 def is_torch(x) -> bool:
@@ -29,9 +29,13 @@ def device_of(device: str, like=None) -> str:
     """``auto`` resolves to the device a wp.array/torch input already lives on, if any."""
     if device == "auto" and like is not None:
         if isinstance(like, wp.array):
+            keep_device_memory(str(like.device))
             return str(like.device)
         if is_torch(like):
-            return "cuda" if like.is_cuda else "cpu"
+            if not like.is_cuda:
+                return "cpu"
+            idx = like.device.index
+            return resolve_device("cuda" if idx is None else f"cuda:{idx}")
     return resolve_device(device)
 
 
