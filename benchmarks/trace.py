@@ -100,6 +100,8 @@ def main() -> None:
                     help="extra mesh-150k rows, BVH constructor:leaf size each (lbvh, sah, median, cubql)")
     ap.add_argument("--threads", type=int, nargs="*", default=[],
                     help="also time every row at these launch sizes (row name@T<n>)")
+    ap.add_argument("--profile", action="store_true",
+                    help="CUDA: per-kernel device times of one launch of each row (wp.timing_begin)")
     ap.add_argument("--rows", nargs="*", default=None,
                     help="only rows whose name starts with one of these (the first row is the ratio's base)")
     args = ap.parse_args()
@@ -107,7 +109,7 @@ def main() -> None:
     device = resolve_device(args.device)
     n_paths = args.paths or (2 ** 24 if device.startswith("cuda") else 2 ** 18)
     base = random_scene(args.seed, args.index)
-    rows = []
+    rows, profiles = [], []
     with tempfile.TemporaryDirectory() as tmp:
         mesh = mesh_scene(base, Path(tmp))
         builders = [("primitives", lambda: build_device_scene(base, device)),
@@ -130,6 +132,13 @@ def main() -> None:
             for threads in [None, *args.threads]:
                 dt, n = time_device(ds, n_paths, 1, args.repeat, threads)
                 rows.append((name + (f"@T{threads}" if threads else ""), ds, dt, n))
+            if args.profile and wp.get_device(device).is_cuda:
+                buffers = PhotonBuffers(ds.device)
+                trace_photons_device(ds, n_paths, 1, buffers=buffers)
+                wp.synchronize_device(device)
+                wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+                trace_photons_device(ds, n_paths, 1, path_offset=n_paths, buffers=buffers)
+                profiles.append((name, wp.timing_end()))
         if wanted("primitives-host"):
             ds = build_device_scene(base, device)
             dt, n = time_host(ds, n_paths, 1, args.repeat, args.chunk)
@@ -142,6 +151,10 @@ def main() -> None:
     for name, ds, dt, n in rows:
         print(f"{name:<28} {ds.n_analytic:>8} {ds.n_triangles:>9} {n:>9} {dt:>8.3f} {n_paths / dt:>10.3g} "
               f"{n / dt:>10.3g} {ref / dt:>8.2f}x")
+    for name, results in profiles:
+        print(f"\nprofile of one launch, {name} (device activities):")
+        for r in results:
+            print(f"  {r.name[:70]:<70} {r.elapsed:9.3f} ms")
 
 
 if __name__ == "__main__":
