@@ -7,6 +7,8 @@ contiguous and a thread scanning it streams through consecutive addresses; ``ids
 slot back to the caller's index. The grid covers the box without wrapping (``grid_layout``), the
 cell ranges double as the photon-count grid of the kNN pilot radius, and a query can skip cells
 by their distance (``cell_min_dist2`` / ``cell_max_dist2``) because it knows the cell boxes.
+Photons outside the box are clamped into the edge cells, whose boxes are open outward, so the
+skipping stays exact for any photons (the box only decides how well they spread over cells).
 
 Build (all on the device, deterministic): cell key per photon, a stable radix sort of
 (key, index), the start/end of each cell's run, a gather into the sorted copies.
@@ -66,28 +68,39 @@ def axis_gap(v: float, c0: float, c1: float):
 
 
 @wp.func
+def cell_lo(g: CellGrid, axis: int, a: int):
+    """Lower face of cell a along ``axis``, minus the pad; -inf for the first cell, which also
+    holds every photon below the grid (coordinates are clamped onto the grid)."""
+    if a == 0:
+        return -wp.inf
+    return g.lo[axis] + float(a) * g.w - g.pad
+
+
+@wp.func
+def cell_hi(g: CellGrid, axis: int, a: int):
+    """Upper face of cell a along ``axis``, plus the pad; +inf for the last cell."""
+    if a == g.dims[axis] - 1:
+        return wp.inf
+    return g.lo[axis] + float(a + 1) * g.w + g.pad
+
+
+@wp.func
 def cell_min_dist2(g: CellGrid, x: wp.vec3, a: int, b: int, c: int):
-    """Squared distance from x to cell (a, b, c) grown by ``pad``: no photon of the cell is closer."""
-    x0 = g.lo[0] + float(a) * g.w - g.pad
-    y0 = g.lo[1] + float(b) * g.w - g.pad
-    z0 = g.lo[2] + float(c) * g.w - g.pad
-    s = g.w + 2.0 * g.pad
-    dx = axis_gap(x[0], x0, x0 + s)
-    dy = axis_gap(x[1], y0, y0 + s)
-    dz = axis_gap(x[2], z0, z0 + s)
+    """Squared distance from x to cell (a, b, c) (its box grown by ``pad``, edge cells open to
+    infinity outward): no photon of the cell is closer, wherever the photons lie."""
+    dx = axis_gap(x[0], cell_lo(g, 0, a), cell_hi(g, 0, a))
+    dy = axis_gap(x[1], cell_lo(g, 1, b), cell_hi(g, 1, b))
+    dz = axis_gap(x[2], cell_lo(g, 2, c), cell_hi(g, 2, c))
     return dx * dx + dy * dy + dz * dz
 
 
 @wp.func
 def cell_max_dist2(g: CellGrid, x: wp.vec3, a: int, b: int, c: int):
-    """Squared distance from x to the farthest corner of cell (a, b, c) grown by ``pad``."""
-    x0 = g.lo[0] + float(a) * g.w - g.pad
-    y0 = g.lo[1] + float(b) * g.w - g.pad
-    z0 = g.lo[2] + float(c) * g.w - g.pad
-    s = g.w + 2.0 * g.pad
-    dx = wp.max(wp.abs(x[0] - x0), wp.abs(x[0] - x0 - s))
-    dy = wp.max(wp.abs(x[1] - y0), wp.abs(x[1] - y0 - s))
-    dz = wp.max(wp.abs(x[2] - z0), wp.abs(x[2] - z0 - s))
+    """Squared distance from x to the farthest point of cell (a, b, c) (as above; inf for an
+    edge cell): no photon of the cell is farther."""
+    dx = wp.max(wp.abs(x[0] - cell_lo(g, 0, a)), wp.abs(cell_hi(g, 0, a) - x[0]))
+    dy = wp.max(wp.abs(x[1] - cell_lo(g, 1, b)), wp.abs(cell_hi(g, 1, b) - x[1]))
+    dz = wp.max(wp.abs(x[2] - cell_lo(g, 2, c)), wp.abs(cell_hi(g, 2, c) - x[2]))
     return dx * dx + dy * dy + dz * dz
 
 

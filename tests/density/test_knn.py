@@ -10,7 +10,8 @@ import pytest
 import warp as wp
 
 from dpm_core.density import KnnResult, knn, knn_kdtree
-from dpm_core.density.knn import _knn_hashgrid, buffer_capacity
+from dpm_core.density.cellgrid import CellGrid, build_cell_grid, cell_coord, cell_index, cell_max_dist2, cell_min_dist2
+from dpm_core.density.knn import _knn_hashgrid, buffer_capacity, grid_layout
 from density_helpers import plane_photons, up
 
 VARIANTS = ["thread", "tile", "rowheap"]
@@ -281,3 +282,34 @@ def test_ties_at_the_kth_distance(rng, variant):
         assert len(set(found)) == len(found)  # distinct photons, each at its listed distance
         np.testing.assert_allclose(np.square(pp[found] - q[0]).sum(1), g.dist2[0, : g.count[0]], rtol=2e-6)
         check_padding(g, 50)
+
+
+@wp.kernel
+def _cell_bounds_probe(g: CellGrid, x: wp.array(dtype=wp.vec3), ok: wp.array(dtype=int)):
+    i, j = wp.tid()  # query i against sorted photon j
+    p4 = g.position[j]
+    p = wp.vec3(p4[0], p4[1], p4[2])
+    a = cell_coord(p[0], g.lo[0], g.inv_w, g.dims[0])
+    b = cell_coord(p[1], g.lo[1], g.inv_w, g.dims[1])
+    c = cell_coord(p[2], g.lo[2], g.inv_w, g.dims[2])
+    d = wp.length_sq(p - x[i])
+    inside = cell_min_dist2(g, x[i], a, b, c) <= d and d <= cell_max_dist2(g, x[i], a, b, c)
+    # the photon sits in the cell range its cell index says
+    cell = cell_index(g, a, b, c)
+    ranged = g.cell_start[cell] <= j and j < g.cell_end[cell]
+    ok[i * g.position.shape[0] + j] = int(inside and ranged)
+
+
+def test_cell_grid_bounds_hold_for_photons_outside_the_box(rng):
+    """Distance culling is exact only if no photon lies outside its cell's (padded) box: true for
+    photons clamped into edge cells from outside the grid's box too (edge cells open outward)."""
+    pp = rng.uniform(-1.0, 1.0, (3000, 3)).astype(np.float32)
+    pn = np.tile(np.float32([0, 0, 1]), (3000, 1))
+    lo, hi = np.array([-0.5, -0.5, -0.2]), np.array([0.5, 0.4, 0.3])  # most photons lie outside
+    dims, w = grid_layout(lo, hi, 0.1)
+    cells = build_cell_grid(wp.array(pp, dtype=wp.vec3), wp.array(pn, dtype=wp.vec3), lo, hi, w, dims)
+    x = rng.uniform(-1.5, 1.5, (40, 3)).astype(np.float32)
+    ok = wp.zeros(40 * 3000, dtype=int)
+    wp.launch(_cell_bounds_probe, dim=(40, 3000), inputs=[cells.grid, wp.array(x, dtype=wp.vec3)], outputs=[ok])
+    assert ok.numpy().all()
+    assert sorted(cells.grid.ids.numpy()) == list(range(3000))
