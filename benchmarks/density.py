@@ -64,6 +64,22 @@ def make_data(n_queries: int, n_photons: int, seed: int = 0):
     return qp, qn, pos, nrm, flux
 
 
+def make_sparse_room(seed: int = 0, n_photons: int = 5000, side: int = 64):
+    """Few, clustered photons: a caustic on the floor of a 5 m room (4% spread over the floor,
+    4% up a column), queries on a side x side grid over the whole floor. Most queries must grow
+    their ring far, across many empty cells (the case the cell budget of ~2 per photon bounds)."""
+    rng = np.random.default_rng(seed)
+    pp = np.c_[rng.normal(2.5, 0.05, n_photons), np.zeros(n_photons), rng.normal(2.5, 0.05, n_photons)]
+    pp[:200] = rng.uniform(0, 5, (200, 3)) * [1, 0, 1]
+    pp[200:400, 1] = rng.uniform(0, 5, 200)
+    pn = np.tile([0.0, 1.0, 0.0], (n_photons, 1))
+    g = np.linspace(0.05, 4.95, side)
+    qx, qz = np.meshgrid(g, g)
+    qp = np.c_[qx.ravel(), np.zeros(qx.size), qz.ravel()]
+    qn = np.tile([0.0, 1.0, 0.0], (len(qp), 1))
+    return [a.astype(np.float32) for a in (qp, qn, pp, pn)]
+
+
 def timed(fn, device, repeat):
     fn()  # warm-up: compile, allocations
     wp.synchronize_device(device)
@@ -143,6 +159,11 @@ def main(argv=None):
         if r_ppm is None:
             r_ppm = float(np.median(np.sqrt(d2.numpy()[:, -1])))  # ~K-th neighbour radius
         del Phi, res, idx, d2, cnt
+
+    sq = [d(a) for a in make_sparse_room()]
+    for k in args.k:
+        t, _ = timed(lambda: knn(*sq, k, method="hashgrid"), device, args.repeat)
+        rows.append((f"kNN hashgrid K={k}, sparse room (4096 queries, 5000 clustered photons)", t, ""))
 
     # PPM: radius ~ the K-th neighbour radius of the first K, one fresh photon map per pass
     state = progressive_init(wqp, wqn, r_ppm, device=device)

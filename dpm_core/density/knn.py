@@ -526,7 +526,9 @@ def _knn_hashgrid(query_position, query_normal, photon_position, photon_normal, 
     else:
         lo, hi = photon_bbox(photon_position)
     cell_width = max(float(cell_width), cell_width_floor(lo, hi))
-    dims, cell_width = grid_layout(lo, hi, cell_width, max_grid_cells(device))
+    # At most ~2 cells per photon: a query whose ring must grow far (few or clustered photons,
+    # e.g. K = 500 among 5k photons in a room) visits every cell of its ring's box, empty or not.
+    dims, cell_width = grid_layout(lo, hi, cell_width, min(max_grid_cells(device), max(2 * P, 4096)))
     max_r = float(min(max_radius, 3.0e38))
     plane = float(min(plane_tolerance, 3.0e38))
     if variant == "rowheap":
