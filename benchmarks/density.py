@@ -9,10 +9,11 @@ points are a regular grid over the square. Times are wall-clock per call after a
 (compile) call, with the device synchronised, inputs already on the device; the cKDTree
 baseline (scipy, host, all cores) runs in the same process on the same data.
 
-kNN rows: ``hashgrid`` is the default (pilot radius + candidate buffer, then the device's default
-finishing sort: ``tile`` on CUDA, ``thread`` on CPU); the other sort and the previous row-heap
-kernel (``rowheap``) are timed on the same data as baselines, with the fraction of indices
-identical to the default's (differences are float32 distance ties).
+kNN rows: ``hashgrid`` is the default (cell grid, pilot radius + candidate buffer, then the
+device's default finishing sort: ``tile`` on CUDA, ``thread`` on CPU); the other sort and any
+tuning rows asked for are timed on the same data, with the fraction of indices identical to the
+default's (differences are float32 distance ties). Baselines of earlier code: run this script
+from a checkout of that commit in the same session (docs/benchmarks.md does).
 """
 
 from __future__ import annotations
@@ -105,7 +106,7 @@ def main(argv=None):
                     help="CUDA only: per-kernel and per-copy times of one default kNN call per K "
                          "(wp.timing_begin), to see which phase dominates")
     ap.add_argument("--no-variants", action="store_true",
-                    help="skip the non-default hash-grid variants (other sort, rowheap)")
+                    help="skip the row of the non-default finishing sort")
     ap.add_argument("--cell-scales", type=float, nargs="*", default=[],
                     help="extra kNN rows: grid cell width = this times the estimated K-th radius (default 1)")
     ap.add_argument("--margins", type=float, nargs="*", default=[],
@@ -141,8 +142,7 @@ def main(argv=None):
         if not args.no_variants:
             default_sort = "tile" if wp.get_device(device).is_cuda and k <= 1024 else "thread"
             for name, kw in ((f"sort={'thread' if default_sort == 'tile' else 'tile'}",
-                              dict(sort="thread" if default_sort == "tile" else "tile")),
-                             ("rowheap (previous kernel)", dict(variant="rowheap"))):
+                              dict(sort="thread" if default_sort == "tile" else "tile")),):
                 tv, rv = timed(lambda: _knn_hashgrid(wqp, wqn, wpp, wpn, k, **kw), device, args.repeat)
                 same = float((rv[0].numpy() == idx.numpy()).mean())
                 rows.append((f"kNN hashgrid K={k} {name}", tv, f"same indices as default {same:.4%}"))

@@ -11,7 +11,8 @@ Euclidean in 3D (not projected onto the tangent plane), as in Jensen's photon ma
 
 Two implementations give the same neighbours (up to float32 rounding of near-ties):
 
-* ``method="hashgrid"`` -- Warp, one thread per shading point over a ``wp.HashGrid``; the GPU path.
+* ``method="hashgrid"`` -- Warp, one thread per shading point over a uniform grid of cells
+  (``cellgrid``); the GPU path.
 * ``method="kdtree"`` -- ``scipy.spatial.cKDTree`` on the host, exact, the reference.
 
 ``method="auto"`` picks ``hashgrid`` on every device. Measured with ``benchmarks/density.py``
@@ -19,7 +20,6 @@ on the 2-core CPU dev box (docs/density.md has the table): even with Warp runnin
 single CPU thread, the hash grid beat cKDTree (2 workers, including its tree build and the
 re-query that the side-of-surface rejection forces) by 2.5-4x for K = 50 and 500, 4k-16k queries,
 0.1M-1M plane-ish photons; on a GPU it is the only option that keeps the data on the device.
-``method="hashgrid_rowheap"`` runs the previous kernel (benchmark baseline only).
 
 Mechanism of the hash-grid search (docs/density.md has the memory-traffic reasoning):
 
@@ -43,9 +43,8 @@ Mechanism of the hash-grid search (docs/density.md has the memory-traffic reason
   Exact: every photon inside r was examined and every dropped one is farther than K kept ones.
 * **Sort.** On CUDA one block per query sorts its row in shared memory (``wp.tile_sort``) and stores
   the first K; on CPU (or cap > TILE_SORT_MAX) the thread quickselects and heapsorts its own row.
-  A max-heap per thread in global memory (the previous kernel, ``knn_rowheap_kernel`` over a
-  ``wp.HashGrid``, kept as the benchmark baseline) scatters every sift step across the warp's
-  rows; the buffer is written sequentially and read back whole.
+  A max-heap per thread in global memory (the first kernel, removed; docs/density.md) scattered
+  every sift step across the warp's rows; the buffer is written sequentially and read back whole.
 """
 
 from __future__ import annotations
@@ -84,22 +83,6 @@ def same_side(x: wp.vec3, n_q: wp.vec3, x_i: wp.vec3, n_i: wp.vec3, plane_tolera
 
 
 @wp.func
-def heap_push(dist2: wp.array2d(dtype=float), index: wp.array2d(dtype=int), q: int, size: int,
-              d: float, i: int):
-    """Insert (d, i) into the max-heap occupying dist2[q, :size] (sift up)."""
-    c = size
-    while c > 0:
-        p = (c - 1) // 2
-        if dist2[q, p] >= d:
-            break
-        dist2[q, c] = dist2[q, p]
-        index[q, c] = index[q, p]
-        c = p
-    dist2[q, c] = d
-    index[q, c] = i
-
-
-@wp.func
 def sift_down_at(dist2: wp.array2d(dtype=float), index: wp.array2d(dtype=int), q: int, start: int,
                  size: int, d: float, i: int):
     """Place (d, i) at node ``start`` of the max-heap dist2[q, :size] and sift it down."""
@@ -121,13 +104,6 @@ def sift_down_at(dist2: wp.array2d(dtype=float), index: wp.array2d(dtype=int), q
         c = child
     dist2[q, c] = d
     index[q, c] = i
-
-
-@wp.func
-def heap_sift_down(dist2: wp.array2d(dtype=float), index: wp.array2d(dtype=int), q: int, size: int,
-                   d: float, i: int):
-    """Place (d, i) at the root of the max-heap dist2[q, :size] and sift it down."""
-    sift_down_at(dist2, index, q, 0, size, d, i)
 
 
 @wp.kernel
@@ -188,67 +164,6 @@ def next_ring(r: float, k: int, found: int, r_stop: float):
     if found > 0:
         g = wp.clamp(1.1 * wp.sqrt(float(k) / float(found)), 1.25, 4.0)
     return wp.min(r * g, r_stop)
-
-
-@wp.kernel
-def knn_rowheap_kernel(
-    grid: wp.uint64,
-    photon_position: wp.array(dtype=wp.vec3),
-    photon_normal: wp.array(dtype=wp.vec3),
-    query_position: wp.array(dtype=wp.vec3),
-    query_normal: wp.array(dtype=wp.vec3),
-    k: int,
-    cell_width: float,
-    max_radius: float,
-    plane_tolerance: float,
-    box_lo: wp.vec3,
-    box_hi: wp.vec3,
-    index: wp.array2d(dtype=int),
-    dist2: wp.array2d(dtype=float),
-    count: wp.array(dtype=int),
-):
-    q = wp.tid()
-    x = query_position[q]
-    n_q = wp.normalize(query_normal[q])
-    size = int(0)
-    if wp.isfinite(x):
-        r_stop = search_limit(x, box_lo, box_hi, max_radius)
-        r = wp.min(cell_width, r_stop)
-        lo2 = float(-1.0)
-        top = float(wp.inf)
-        while True:
-            hi2 = r * r
-            for i in wp.hash_grid_query(grid, x, r):
-                x_i = photon_position[i]
-                d = wp.length_sq(x_i - x)
-                if d >= lo2 and d < hi2:
-                    if same_side(x, n_q, x_i, photon_normal[i], plane_tolerance):
-                        if size < k:
-                            heap_push(dist2, index, q, size, d, i)
-                            size += 1
-                            if size == k:
-                                top = dist2[q, 0]
-                        elif d < top:
-                            heap_sift_down(dist2, index, q, size, d, i)
-                            top = dist2[q, 0]
-            if size >= k or r >= r_stop:
-                break
-            lo2 = hi2
-            r = next_ring(r, k, size, r_stop)
-        # heap sort in place: repeatedly move the max to the end of the shrinking heap
-        n = size
-        while n > 1:
-            n -= 1
-            d_last = dist2[q, n]
-            i_last = index[q, n]
-            dist2[q, n] = dist2[q, 0]
-            index[q, n] = index[q, 0]
-            heap_sift_down(dist2, index, q, n, d_last, i_last)
-    for j in range(size, k):
-        index[q, j] = -1
-        dist2[q, j] = wp.inf
-    count[q] = size
-
 
 
 @wp.func
@@ -448,9 +363,6 @@ def knn(query_position, query_normal, photon_position, photon_normal, k: int, *,
     device = device_of(device, query_position)
     if method == "auto":
         method = "hashgrid"
-    variant = "select"
-    if method == "hashgrid_rowheap":  # the previous kernel, kept as the benchmark baseline
-        method, variant = "hashgrid", "rowheap"
     if method == "kdtree":
         idx, d2, cnt = knn_kdtree(*(_host(a) for a in (query_position, query_normal,
                                                        photon_position, photon_normal)),
@@ -466,7 +378,7 @@ def knn(query_position, query_normal, photon_position, photon_normal, k: int, *,
                         to_wp(photon_position, wp.vec3, device, (3,)),
                         to_wp(photon_normal, wp.vec3, device, (3,)),
                         k, max_radius=max_radius, plane_tolerance=plane_tolerance,
-                        cell_width=cell_width, variant=variant)
+                        cell_width=cell_width)
     return KnnResult(*(to_kind(a, kind) for a in out))
 
 
@@ -501,10 +413,9 @@ def buffer_capacity(k: int) -> int:
 
 def _knn_hashgrid(query_position, query_normal, photon_position, photon_normal, k, *,
                   max_radius=math.inf, plane_tolerance=math.inf, cell_width=None,
-                  variant: str = "select", sort: str | None = None, margin: float = PILOT_MARGIN,
+                  sort: str | None = None, margin: float = PILOT_MARGIN,
                   cell_scale: float = CELL_SCALE, sort_block_dim: int | None = None):
-    """``variant="select"`` (default): pilot radius + candidate buffer + sort; ``"rowheap"``: the
-    previous one-kernel max-heap in the output rows (kept as the benchmark baseline).
+    """Pilot radius + candidate buffer + sort over a cell grid (module doc).
     ``sort``: ``tile`` (block per row, shared memory; default on CUDA) | ``thread`` (each thread
     sorts its row; default on CPU and for K > TILE_SORT_MAX / 2). Tuning knobs for the
     benchmark: ``margin`` (pilot radius factor), ``cell_scale`` (grid cell width relative to the
@@ -531,16 +442,6 @@ def _knn_hashgrid(query_position, query_normal, photon_position, photon_normal, 
     dims, cell_width = grid_layout(lo, hi, cell_width, min(max_grid_cells(device), max(2 * P, 4096)))
     max_r = float(min(max_radius, 3.0e38))
     plane = float(min(plane_tolerance, 3.0e38))
-    if variant == "rowheap":
-        grid = wp.HashGrid(*dims, device=device)
-        grid.build(photon_position, cell_width)
-        wp.launch(knn_rowheap_kernel, dim=Q, device=device,
-                  inputs=[grid.id, photon_position, photon_normal, query_position, query_normal,
-                          int(k), cell_width, max_r, plane, wp.vec3(*lo), wp.vec3(*hi)],
-                  outputs=[index, dist2, count])
-        return index, dist2, count
-    if variant != "select":
-        raise ValueError(f"knn_hashgrid: unknown variant {variant!r}")
     cap = buffer_capacity(k)
     if sort is None:
         sort = "tile" if (wp.get_device(device).is_cuda and cap <= TILE_SORT_MAX) else "thread"
@@ -575,20 +476,20 @@ def _bbox_device(points: wp.array):
 
 
 def max_grid_cells(device) -> int:
-    """Cell budget of one hash grid: 2^25 cells (256 MB of cell ranges) on a GPU, 2^22 on the
-    CPU, where every build clears the whole table on one thread."""
+    """Cell budget of one grid: 2^25 cells (256 MB of cell ranges) on a GPU, 2^22 on the CPU,
+    where every build clears the whole table on one thread."""
     return 1 << 25 if wp.get_device(device).is_cuda else 1 << 22
 
 
 def grid_layout(lo: np.ndarray, hi: np.ndarray, cell_width: float, max_cells: int = 1 << 22
                 ) -> tuple[tuple[int, int, int], float]:
-    """Hash-grid ``(dims, cell_width)`` covering the box ``lo..hi`` without wrapping.
+    """Cell-grid ``(dims, cell_width)`` covering the box ``lo..hi`` in at most ``max_cells`` cells.
 
-    ``wp.HashGrid`` maps cell (i, j, k) to (i mod dim_x, j mod dim_y, k mod dim_z): a grid whose
-    dims times cell width is smaller than the box folds distant parts of the scene onto the same
-    cells, and every query then scans photons from all of them (seen on an H100: a 512x512 PPM
-    run in an 8 m room slowed down ~100x as its radii shrank). So the cell width is widened
-    until the box fits in ``max_cells`` cells; it is never narrowed below ``cell_width``.
+    A grid smaller than the box would pile the photons of the rest of the scene into its edge
+    cells (``wp.HashGrid``, used before, folded them modulo its dims onto every cell instead: a
+    512x512 PPM run in an 8 m room slowed down ~100x on an H100 as its radii shrank). So the cell
+    width is widened until the box fits in ``max_cells`` cells; it is never narrowed below
+    ``cell_width``.
     """
     ext = np.maximum(np.asarray(hi, np.float64) - np.asarray(lo, np.float64), 0.0)
     w = float(cell_width)

@@ -7,8 +7,8 @@ passes with N_e emitted paths in total the estimates are::
     E(x) = tau / (N_e * pi * R^2)          irradiance, W/m^2
     L(x) = albedo / pi * E(x)              outgoing radiance of a diffuse point, W/m^2/sr
 
-One pass: a fresh photon map (this pass's photons, with its ``n_emitted`` paths) is put in a
-``wp.HashGrid``; each shading point gathers the photons within its own R that pass the
+One pass: a fresh photon map (this pass's photons, with its ``n_emitted`` paths) is sorted into
+the cell grid of ``dpm_core.density.cellgrid``; each shading point gathers the photons within its own R that pass the
 side-of-surface test of ``dpm_core.density.knn`` (photon normal . n_q > 0, optional plane
 tolerance), giving M (count) and Phi_M (their flux sum, float64, *only photons with d < R*);
 then, in the same Warp kernel, the update:
@@ -49,7 +49,7 @@ then, in the same Warp kernel, the update:
   to [``min_radius_fraction`` * R0, R0], and the first ``warmup`` passes use the PPM rule while
   the statistics build up. N follows the PPM rule throughout (bookkeeping only).
 
-Host round trips: none per pass, except the hash-grid cell width, which tracks the median R and
+Host round trips: none per pass, except the grid's cell width, which tracks the median R and
 is re-read every ``refresh_every`` passes (one [Q] float64 copy). State lives in wp.arrays on the
 state's device; ``to_dict``/``from_dict`` serialise it as numpy arrays.
 """
@@ -63,6 +63,8 @@ import numpy as np
 import warp as wp
 
 from dpm_core.density._arrays import device_of, to_wp
+from dpm_core.density.cellgrid import (CellGrid, build_cell_grid, cell_index, cell_min_dist2, cell_range_hi,
+                                       cell_range_lo)
 from dpm_core.density.knn import grid_layout, max_grid_cells, photon_bbox, same_side
 
 PI64 = wp.constant(wp.float64(math.pi))  # wp.pi is float32: 3e-8 off
@@ -96,11 +98,10 @@ class ProgressiveState:
     n_emitted: int = 0
     cell_width: float = 0.0
     device: str = "cpu"
-    _grid: object = field(default=None, repr=False, compare=False)
-    # The hash grid's box ([2,3] lo/hi, m), fixed at the first pass and saved with the state, so a
+    _grid: object = field(default=None, repr=False, compare=False)  # (dims, cell width) of the grid
+    # The grid's box ([2,3] lo/hi, m), fixed at the first pass and saved with the state, so a
     # resumed run builds the same grids (same gather order, same float64 sums) as an unbroken one.
     grid_box: object = field(default=None, repr=False, compare=False)
-    _grid_width: float = field(default=0.0, repr=False, compare=False)  # >= cell_width: no wrap
     _ones: object = field(default=None, repr=False, compare=False)
 
     ARRAYS = ("position", "normal", "radius", "count", "tau", "radius0", "psi", "lap")
@@ -159,20 +160,30 @@ def progressive_init(position, normal, radius, *, alpha: float = 2.0 / 3.0,
 
 
 @wp.func
-def gather_disk(grid: wp.uint64, photon_position: wp.array(dtype=wp.vec3),
-                photon_normal: wp.array(dtype=wp.vec3), photon_flux: wp.array(dtype=wp.vec3),
-                x: wp.vec3, n_q: wp.vec3, R: wp.float64, plane_tolerance: float):
-    """M and Phi_M (float64) of the same-side photons with d < R around x."""
+def gather_disk(g: CellGrid, photon_flux: wp.array(dtype=wp.vec3), x: wp.vec3, n_q: wp.vec3, R: wp.float64,
+                plane_tolerance: float):
+    """M and Phi_M (float64) of the same-side photons with d < R around x (cells wholly
+    beyond R skipped; photons in cell order, ``photon_flux`` in the caller's order)."""
     m = wp.float64(0.0)
     phi = wp.vec3d()
     R2 = R * R
-    for i in wp.hash_grid_query(grid, x, float(R)):
-        x_i = photon_position[i]
-        if wp.float64(wp.length_sq(x_i - x)) < R2:
-            if same_side(x, n_q, x_i, photon_normal[i], plane_tolerance):
-                f = photon_flux[i]
-                m += wp.float64(1.0)
-                phi += wp.vec3d(wp.float64(f[0]), wp.float64(f[1]), wp.float64(f[2]))
+    r = float(R)
+    c0 = cell_range_lo(g, x, r)
+    c1 = cell_range_hi(g, x, r)
+    for a in range(c0[0], c1[0] + 1):
+        for b in range(c0[1], c1[1] + 1):
+            for c in range(c0[2], c1[2] + 1):
+                if cell_min_dist2(g, x, a, b, c) > r * r * 1.00001:
+                    continue
+                cell = cell_index(g, a, b, c)
+                for j in range(g.cell_start[cell], g.cell_end[cell]):
+                    p4 = g.position[j]
+                    x_i = wp.vec3(p4[0], p4[1], p4[2])
+                    if wp.float64(wp.length_sq(x_i - x)) < R2:
+                        if same_side(x, n_q, x_i, g.normal[j], plane_tolerance):
+                            f = photon_flux[g.ids[j]]
+                            m += wp.float64(1.0)
+                            phi += wp.vec3d(wp.float64(f[0]), wp.float64(f[1]), wp.float64(f[2]))
     return m, phi
 
 
@@ -191,9 +202,7 @@ def ppm_update(q: int, m: wp.float64, phi: wp.vec3d, alpha: wp.float64, radius: 
 
 @wp.kernel
 def ppm_pass_kernel(
-    grid: wp.uint64,
-    photon_position: wp.array(dtype=wp.vec3),
-    photon_normal: wp.array(dtype=wp.vec3),
+    g: CellGrid,
     photon_flux: wp.array(dtype=wp.vec3),
     shading_position: wp.array(dtype=wp.vec3),
     shading_normal: wp.array(dtype=wp.vec3),
@@ -205,8 +214,8 @@ def ppm_pass_kernel(
     tau: wp.array(dtype=wp.vec3d),
 ):
     q = wp.tid()
-    m, phi = gather_disk(grid, photon_position, photon_normal, photon_flux, shading_position[q],
-                         wp.normalize(shading_normal[q]), radius[q], plane_tolerance)
+    m, phi = gather_disk(g, photon_flux, shading_position[q], wp.normalize(shading_normal[q]), radius[q],
+                         plane_tolerance)
     w = weight[q]
     phi = wp.cw_mul(phi, wp.vec3d(wp.float64(w[0]), wp.float64(w[1]), wp.float64(w[2])))
     ppm_update(q, m, phi, alpha, radius, count, tau)
@@ -222,9 +231,7 @@ def ppm_accumulate_kernel(M: wp.array(dtype=wp.float64), Phi_M: wp.array(dtype=w
 
 @wp.kernel
 def appm_pass_kernel(
-    grid: wp.uint64,
-    photon_position: wp.array(dtype=wp.vec3),
-    photon_normal: wp.array(dtype=wp.vec3),
+    g: CellGrid,
     photon_flux: wp.array(dtype=wp.vec3),
     shading_position: wp.array(dtype=wp.vec3),
     shading_normal: wp.array(dtype=wp.vec3),
@@ -252,20 +259,30 @@ def appm_pass_kernel(
     phi = wp.vec3d()
     s2 = wp.float64(0.0)
     sl = wp.float64(0.0)
-    for i in wp.hash_grid_query(grid, x, float(wp.max(R, R0))):
-        x_i = photon_position[i]
-        d2 = wp.float64(wp.length_sq(x_i - x))
-        if d2 < wp.max(R2, RL2):
-            if same_side(x, n_q, x_i, photon_normal[i], plane_tolerance):
-                f = photon_flux[i]
-                f64 = wp.vec3d(wp.float64(f[0]), wp.float64(f[1]), wp.float64(f[2]))
-                y = wp.dot(f64, LUMINANCE)
-                if d2 < R2:
-                    m += wp.float64(1.0)
-                    phi += f64
-                    s2 += y * y
-                if d2 < RL2:
-                    sl += y * (wp.float64(1.0) - wp.float64(2.0) * d2 / RL2)
+    r_search = float(wp.max(R, R0))
+    c0 = cell_range_lo(g, x, r_search)
+    c1 = cell_range_hi(g, x, r_search)
+    for a in range(c0[0], c1[0] + 1):
+        for b in range(c0[1], c1[1] + 1):
+            for c in range(c0[2], c1[2] + 1):
+                if cell_min_dist2(g, x, a, b, c) > r_search * r_search * 1.00001:
+                    continue
+                cell = cell_index(g, a, b, c)
+                for j in range(g.cell_start[cell], g.cell_end[cell]):
+                    p4 = g.position[j]
+                    x_i = wp.vec3(p4[0], p4[1], p4[2])
+                    d2 = wp.float64(wp.length_sq(x_i - x))
+                    if d2 < wp.max(R2, RL2):
+                        if same_side(x, n_q, x_i, g.normal[j], plane_tolerance):
+                            f = photon_flux[g.ids[j]]
+                            f64 = wp.vec3d(wp.float64(f[0]), wp.float64(f[1]), wp.float64(f[2]))
+                            y = wp.dot(f64, LUMINANCE)
+                            if d2 < R2:
+                                m += wp.float64(1.0)
+                                phi += f64
+                                s2 += y * y
+                            if d2 < RL2:
+                                sl += y * (wp.float64(1.0) - wp.float64(2.0) * d2 / RL2)
     pi = PI64
     psi_new = psi[q] + s2 / (pi * R2)
     lap_new = lap[q] - wp.float64(24.0) / (pi * RL2 * RL2) * sl
@@ -376,20 +393,19 @@ def _pass(state, shading_position, shading_normal, weight, photon_position, phot
         _refresh_grid(state)
     if state._grid is None:
         state._grid = _make_grid(state, pp)
-    if pp.shape[0] > 0:
-        state._grid.build(pp, state._grid_width)
-        if mode == "ppm":
-            wp.launch(ppm_pass_kernel, dim=Q, device=d,
-                      inputs=[state._grid.id, pp, pn, pf, sp, sn, weight, wp.float64(state.alpha),
-                              float(min(state.plane_tolerance, 3.0e38))],
-                      outputs=[state.radius, state.count, state.tau])
-            return state
-    if mode == "appm":
+    if pp.shape[0] == 0:  # nothing to gather: the pass still counts (N_e grew)
+        return state
+    dims, width = state._grid
+    cells = build_cell_grid(pp, pn, state.grid_box[0], state.grid_box[1], width, dims)
+    if mode == "ppm":
+        wp.launch(ppm_pass_kernel, dim=Q, device=d,
+                  inputs=[cells.grid, pf, sp, sn, weight, wp.float64(state.alpha),
+                          float(min(state.plane_tolerance, 3.0e38))],
+                  outputs=[state.radius, state.count, state.tau])
+    else:
         warmup, lap_floor, min_frac = appm
-        if pp.shape[0] == 0:  # nothing to gather: still count the pass (N_e grew)
-            return state
         wp.launch(appm_pass_kernel, dim=Q, device=d,
-                  inputs=[state._grid.id, pp, pn, pf, sp, sn, wp.float64(state.alpha),
+                  inputs=[cells.grid, pf, sp, sn, wp.float64(state.alpha),
                           float(min(state.plane_tolerance, 3.0e38)), int(state.passes > warmup),
                           wp.float64(state.n_emitted), wp.float64(lap_floor), wp.float64(min_frac),
                           state.radius0],
@@ -398,8 +414,8 @@ def _pass(state, shading_position, shading_normal, weight, photon_position, phot
 
 
 def _make_grid(state, photon_position):
-    """A grid over the shading points and this pass's photons: photons outside the grid's box
-    would wrap onto its cells (see ``grid_layout``); later passes land in the same scene."""
+    """(dims, cell width) of a grid over the shading points and this pass's photons, fixed then
+    (``grid_box``; later passes' photons outside it fall into its open edge cells)."""
     if state.grid_box is None:
         pos = state.position.numpy()
         ok = np.isfinite(pos).all(1)
@@ -410,8 +426,7 @@ def _make_grid(state, photon_position):
             lo, hi = np.minimum(lo, plo), np.maximum(hi, phi)
         state.grid_box = np.stack([lo, hi]).astype(np.float64)
     lo, hi = state.grid_box
-    dims, state._grid_width = grid_layout(lo, hi, state.cell_width, max_grid_cells(state.device))
-    return wp.HashGrid(*dims, device=state.device)
+    return grid_layout(lo, hi, state.cell_width, max_grid_cells(state.device))
 
 
 def _refresh_grid(state):

@@ -1,9 +1,8 @@
 """Warp hash-grid kNN against the exact cKDTree reference, and the side-of-surface rules.
 
-Every hash-grid variant is checked: the default pilot-radius + candidate-buffer search with its two
-finishing sorts (``thread``: each thread sorts its row, the CPU default; ``tile``: one block per row
-sorts in shared memory with wp.tile_sort, the CUDA default) and the previous row-heap kernel (the
-benchmark baseline)."""
+Both finishing sorts of the pilot-radius + candidate-buffer search are checked (``thread``: each
+thread sorts its row, the CPU default; ``tile``: one block per row sorts in shared memory with
+wp.tile_sort, the CUDA default)."""
 
 import numpy as np
 import pytest
@@ -14,7 +13,7 @@ from dpm_core.density.cellgrid import CellGrid, build_cell_grid, cell_coord, cel
 from dpm_core.density.knn import _knn_hashgrid, buffer_capacity, grid_layout
 from density_helpers import plane_photons, up
 
-VARIANTS = ["thread", "tile", "rowheap"]
+VARIANTS = ["thread", "tile"]
 
 
 def assert_same_neighbours(a, b, qp=None, pp=None):
@@ -40,7 +39,7 @@ def assert_same_neighbours(a, b, qp=None, pp=None):
 def hashgrid(qp, qn, pp, pn, k, variant="thread", margin=None, **kw):
     """One hash-grid variant on CPU, numpy out."""
     arr = lambda a: wp.array(np.asarray(a, np.float32).reshape(-1, 3), dtype=wp.vec3, device="cpu")  # noqa: E731
-    opts = dict(variant="rowheap") if variant == "rowheap" else dict(variant="select", sort=variant)
+    opts = dict(sort=variant)
     if margin is not None:
         opts["margin"] = margin
     out = _knn_hashgrid(arr(qp), arr(qn), arr(pp), arr(pn), k, **opts, **kw)
@@ -248,7 +247,7 @@ def test_k_above_photon_count_exactly_at_buffer_edge(rng, variant):
 
 
 def test_grid_layout_never_wraps():
-    """wp.HashGrid folds cells modulo its dims: the layout must cover the box within budget."""
+    """The layout must cover the box within budget (no photons piled into edge cells)."""
     from dpm_core.density.knn import grid_layout
 
     for ext, w, budget in (((8.0, 6.0, 8.0), 0.002, 1 << 22), ((1.0, 1.0, 1e-3), 1e-3, 1 << 22),
