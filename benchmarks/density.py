@@ -32,20 +32,9 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 import warp as wp  # noqa: E402
 
-from dpm_core.density import kernel_estimate, knn, ppm_pass, progressive_init  # noqa: E402
+from dpm_core.density import gather_neighbours, kernel_estimate, knn, ppm_pass, progressive_init  # noqa: E402
 from dpm_core.density.knn import _knn_hashgrid, knn_kdtree  # noqa: E402
 from dpm_core.device import resolve_device  # noqa: E402
-
-
-@wp.kernel
-def gather_flux_kernel(index: wp.array2d(dtype=int), flux: wp.array(dtype=wp.vec3),
-                       out: wp.array2d(dtype=wp.vec3)):
-    q, j = wp.tid()
-    i = index[q, j]
-    if i >= 0:
-        out[q, j] = flux[i]
-    else:
-        out[q, j] = wp.vec3()
 
 
 def make_data(n_queries: int, n_photons: int, seed: int = 0):
@@ -151,8 +140,7 @@ def main(argv=None):
             tk, ref = timed(lambda: knn_kdtree(qp, qn, pp, pn, k), "cpu", 1)
             same = float((ref[0] == idx.numpy()).mean())
             rows.append((f"kNN cKDTree K={k} (host, build+query)", tk, f"same indices {same:.4%}"))
-        Phi = wp.empty((Q, k), dtype=wp.vec3, device=device)
-        wp.launch(gather_flux_kernel, dim=(Q, k), inputs=[idx, wflux], outputs=[Phi], device=device)
+        Phi = gather_neighbours(idx, wflux)
         for kernel in ("uniform", "epanechnikov"):
             te, _ = timed(lambda: kernel_estimate(Phi, d2, P, kernel=kernel), device, args.repeat)
             rows.append((f"{kernel} estimate K={k}", te, f"{Q * k / te / 1e9:.3g} Gphoton/s"))

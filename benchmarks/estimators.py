@@ -7,8 +7,8 @@ light paths) it runs, on the same shading points and against the same PPM refere
   (paper Sec. 3; the DPM network replaces exactly this kernel);
 * PPM, SPPM, APPM: the same number of emitted paths split into passes.
 
-Time = estimate time including photon tracing and kNN (photons of the PM rows are traced once and
-timed once). Error over the shading points where the reference is non-zero: relative mean
+Time = estimate time including photon tracing and kNN, all on the device (photons of the PM rows are
+traced once and timed once; only the image comes back to the host). Error over the shading points where the reference is non-zero: relative mean
 absolute error, and PSNR with the reference's maximum as peak. Example::
 
     python benchmarks/estimators.py --device cpu --scene data/scenes/glass_ball.yaml --size 48
@@ -27,11 +27,11 @@ import warp as wp
 
 wp.config.log_level = wp.LOG_WARNING
 
-from dpm_core.density import appm_pass, kernel_estimate, knn, ppm_pass, radiance, sppm_pass  # noqa: E402
+from dpm_core.density import (appm_pass, gather_neighbours, kernel_estimate, knn, ppm_pass,  # noqa: E402
+                              radiance, sppm_pass)
 from dpm_core.device import resolve_device  # noqa: E402
 from dpm_core.groundtruth import init_state, ppm_ground_truth_pass  # noqa: E402
-from dpm_core.render import (PhotonBuffers, build_device_scene, render_gbuffer,  # noqa: E402
-                             trace_photons, trace_photons_device)
+from dpm_core.render import PhotonBuffers, build_device_scene, render_gbuffer, trace_photons_device  # noqa: E402
 from dpm_core.scene import load_scene  # noqa: E402
 
 
@@ -62,6 +62,7 @@ def main() -> None:
     gb = render_gbuffer(ds)
     m = gb.mask > 0.5
     x, n, albedo = gb.position[m], gb.normal[m], gb.albedo[m]
+    wx, wn = (wp.array(a.astype(np.float32), dtype=wp.vec3, device=device) for a in (x, n))
 
     # Reference: PPM with many more paths than any budget, passes of 1/64 of it.
     t0 = time.perf_counter()
@@ -76,28 +77,31 @@ def main() -> None:
     print(f"{'estimator':<22} {'paths':>9} {'photons':>9} {'time s':>8} {'rel MAE':>8} {'PSNR dB':>8}")
 
     # Warm-up: compile every kernel outside the timed region.
-    ps = trace_photons(ds, 1000, seed=0)
-    nb = knn(x, n, ps.position, ps.normal, a.k[0], device=device)
-    kernel_estimate(np.zeros(nb.index.shape + (3,)), np.asarray(nb.dist2), 1000, device=device)
+    pm_buffers = PhotonBuffers(device)
+    ps = trace_photons_device(ds, 1000, 0, buffers=pm_buffers)
+    for k in a.k:
+        nb = knn(wx, wn, ps.position, ps.normal, k)
+        kernel_estimate(gather_neighbours(nb.index, ps.flux), nb.dist2, 1000)
     for fn in (ppm_pass, appm_pass):
         fn(init_state(scene.camera, x, n, 2.0, 2 / 3, device), ps.position, ps.flux, ps.normal, n_emitted=1000)
     for budget in (int(b) for b in a.budgets):
         wp.synchronize_device(device)
         t0 = time.perf_counter()
-        ps = trace_photons(ds, budget, seed=1)
+        ps = trace_photons_device(ds, budget, 1, buffers=pm_buffers)
         t_trace = time.perf_counter() - t0
         for k in a.k:
             t0 = time.perf_counter()
-            nb = knn(x, n, ps.position, ps.normal, k, device=device)
+            nb = knn(wx, wn, ps.position, ps.normal, k)
+            flux = gather_neighbours(nb.index, ps.flux)
+            wp.synchronize_device(device)
             t_knn = time.perf_counter() - t0
-            idx = np.asarray(nb.index)
-            flux = np.where(idx[..., None] >= 0, ps.flux[np.maximum(idx, 0)], 0.0)
             for kernel in ("uniform", "cone", "epanechnikov"):
                 t0 = time.perf_counter()
-                E = kernel_estimate(flux, np.asarray(nb.dist2), budget, kernel=kernel, device=device)
+                E = kernel_estimate(flux, nb.dist2, budget, kernel=kernel).numpy()
                 dt = t_trace + t_knn + time.perf_counter() - t0
-                rel, psnr = errors(albedo / math.pi * np.asarray(E), ref)
-                print(f"{'PM ' + kernel[:5] + f' K={k}':<22} {budget:>9} {len(ps):>9} {dt:>8.3f} {rel:>8.4f} {psnr:>8.2f}")
+                rel, psnr = errors(albedo / math.pi * E, ref)
+                print(f"{'PM ' + kernel[:5] + f' K={k}':<22} {budget:>9} {ps.n_photons:>9} {dt:>8.3f} {rel:>8.4f} "
+                      f"{psnr:>8.2f}")
         per_pass = max(1, budget // a.passes)
         for name in ("PPM", "SPPM", "APPM"):
             wp.synchronize_device(device)

@@ -15,7 +15,7 @@ from dpm_core.density.kernels import (
     second_moment,
     uniform_estimate,
 )
-from dpm_core.density.knn import KnnResult, knn, knn_hashgrid, knn_kdtree
+from dpm_core.density.knn import KnnResult, gather_neighbours, knn, knn_hashgrid, knn_kdtree
 from dpm_core.density.progressive import (
     ProgressiveState,
     appm_pass,
@@ -29,7 +29,7 @@ from dpm_core.density.progressive import (
 
 __all__ = [
     "DEFAULT_MIN_RADIUS", "KnnResult", "ProgressiveState", "appm_pass", "cone_estimate",
-    "epanechnikov_estimate", "irradiance", "kernel_estimate", "kernel_value", "knn", "knn_hashgrid",
+    "epanechnikov_estimate", "gather_neighbours", "irradiance", "kernel_estimate", "kernel_value", "knn", "knn_hashgrid",
     "knn_kdtree", "learned_estimate", "normalisation", "ppm_accumulate", "ppm_pass",
     "progressive_init", "radiance", "second_moment", "sppm_pass", "uniform_estimate",
 ]

@@ -533,6 +533,33 @@ def estimate_cell_width(points: wp.array, k: int, n_sample: int = 1024, n_probe:
     return float(np.clip(r, extent / 4096.0, extent)), lo, hi
 
 
+@wp.kernel
+def gather_neighbours_kernel(index: wp.array2d(dtype=int), values: wp.array(dtype=wp.vec3),
+                             out: wp.array2d(dtype=wp.vec3)):
+    q, j = wp.tid()
+    i = index[q, j]
+    if i >= 0:
+        out[q, j] = values[i]
+    else:
+        out[q, j] = wp.vec3()
+
+
+def gather_neighbours(index, values, *, device: str = "auto"):
+    """Per-neighbour rows of a photon attribute: ``values`` [P,3] (e.g. flux) at ``index`` [Q,K]
+    (a ``knn`` result) -> [Q,K,3], zero where the index is -1. Arrays in the kind of ``index``
+    (numpy, torch or wp.array), on its device; the gather runs there."""
+    kind = kind_of(index)
+    device = device_of(device, index)
+    idx = to_wp(index, wp.int32, device)
+    if idx.ndim != 2:
+        raise ValueError(f"gather_neighbours: index must be [Q,K], got shape {idx.shape}")
+    vals = to_wp(values, wp.vec3, device, (3,))
+    out = wp.empty(idx.shape, dtype=wp.vec3, device=device)
+    if idx.size:
+        wp.launch(gather_neighbours_kernel, dim=idx.shape, inputs=[idx, vals], outputs=[out], device=device)
+    return to_kind(out, kind)
+
+
 def knn_kdtree(query_position, query_normal, photon_position, photon_normal, k: int, *,
                max_radius: float = math.inf, plane_tolerance: float = math.inf):
     """Exact host reference with the same side-of-surface rules (numpy in, numpy out).

@@ -312,3 +312,23 @@ def test_cell_grid_bounds_hold_for_photons_outside_the_box(rng):
     wp.launch(_cell_bounds_probe, dim=(40, 3000), inputs=[cells.grid, wp.array(x, dtype=wp.vec3)], outputs=[ok])
     assert ok.numpy().all()
     assert sorted(cells.grid.ids.numpy()) == list(range(3000))
+
+
+def test_gather_neighbours_numpy_torch_warp(rng):
+    """Per-neighbour attribute rows equal numpy fancy indexing, zero where fewer than K."""
+    import torch
+
+    from dpm_core.density import gather_neighbours
+
+    pp, pn = plane_photons(rng, 40)
+    qp, _ = plane_photons(rng, 7)
+    res = knn(qp, up(7), pp[:30], pn[:30], 35, device="cpu")  # 30 photons < K: padded with -1
+    flux = rng.uniform(0, 1, (30, 3)).astype(np.float32)
+    expect = np.where(res.index[..., None] >= 0, flux[np.maximum(res.index, 0)], 0.0)
+    np.testing.assert_array_equal(gather_neighbours(res.index, flux), expect)
+    got_t = gather_neighbours(torch.from_numpy(res.index), torch.from_numpy(flux))
+    np.testing.assert_array_equal(got_t.numpy(), expect)
+    got_w = gather_neighbours(wp.array(res.index, dtype=wp.int32), wp.array(flux, dtype=wp.vec3))
+    assert isinstance(got_w, wp.array) and got_w.shape == (7, 35)
+    np.testing.assert_array_equal(got_w.numpy(), expect)
+    assert (res.index == -1).any()
