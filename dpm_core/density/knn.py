@@ -134,10 +134,11 @@ def subsample_knn_kernel(points: wp.array(dtype=wp.vec3), n_points: int, n_sub: 
     distance 0, is not counted). Brute force: n_probe x n_sub distances, trivial on a GPU."""
     s = wp.tid()
     step = float(n_points - 1) / float(wp.max(n_sub - 1, 1))
-    x = points[int(float(s * (n_sub // n_probe)) * step)]
+    last = n_points - 1  # float32 rounding of j * step may land one past the end for P > 2^24
+    x = points[wp.min(int(float(s * (n_sub // n_probe)) * step), last)]
     best = wp.vector(wp.inf, length=9, dtype=float)  # ascending, best[0] = the probe itself
     for j in range(n_sub):
-        d = wp.length_sq(points[int(float(j) * step)] - x)
+        d = wp.length_sq(points[wp.min(int(float(j) * step), last)] - x)
         if d < best[8]:
             c = int(8)
             while c > 0 and best[c - 1] > d:
@@ -316,6 +317,7 @@ def knn_select_kernel(
 
 
 _TILE_SORT_KERNELS: dict = {}
+
 
 def tile_sort_kernel(cap: int):
     """Block-per-query kernel sorting one [cap] buffer row in shared memory (wp.tile_sort) and
