@@ -11,7 +11,7 @@ Time = estimate time including photon tracing and kNN, all on the device (photon
 traced once and timed once; only the image comes back to the host). Error over the shading points where the reference is non-zero: relative mean
 absolute error, and PSNR with the reference's maximum as peak. Example::
 
-    python benchmarks/estimators.py --device cpu --scene data/scenes/glass_ball.yaml --size 48
+    python benchmarks/estimators.py --device cpu --scene data/scenes/glass_ball.yaml data/scenes/rings.yaml --size 48
     python benchmarks/estimators.py --device cuda --size 512 --budgets 1e5 1e6 1e7 --reference 1e9
 """
 
@@ -46,7 +46,8 @@ def errors(L: np.ndarray, ref: np.ndarray) -> tuple[float, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="auto")
-    ap.add_argument("--scene", default="data/scenes/glass_ball.yaml")
+    ap.add_argument("--scene", nargs="+", default=["data/scenes/glass_ball.yaml"],
+                    help="one table per scene, all with the same budgets, K and passes")
     ap.add_argument("--size", type=int, default=64, help="image width = height (shading points)")
     ap.add_argument("--budgets", type=float, nargs="+", default=[2e4, 1e5, 5e5], help="emitted paths")
     ap.add_argument("--reference", type=float, default=2e7, help="emitted paths of the PPM reference")
@@ -56,13 +57,19 @@ def main() -> None:
                     help="initial radius of PPM/SPPM/APPM, in pixel footprints (the reference uses 2)")
     a = ap.parse_args()
     device = resolve_device(a.device)
-    scene = load_scene(a.scene)
+    for path in a.scene:
+        run_scene(path, a, device)
+
+
+def run_scene(path: str, a, device: str) -> None:
+    """Print the error/time table of every estimator on the scene file ``path``."""
+    scene = load_scene(path)
     scene = dataclasses.replace(scene, camera=dataclasses.replace(scene.camera, width=a.size, height=a.size))
     ds = build_device_scene(scene, device)
     gb = render_gbuffer(ds)
     m = gb.mask > 0.5
     x, n, albedo = gb.position[m], gb.normal[m], gb.albedo[m]
-    wx, wn = (wp.array(a.astype(np.float32), dtype=wp.vec3, device=device) for a in (x, n))
+    wx, wn = (wp.array(v.astype(np.float32), dtype=wp.vec3, device=device) for v in (x, n))
 
     # Reference: PPM with many more paths than any budget, passes of 1/64 of it.
     t0 = time.perf_counter()
@@ -72,7 +79,7 @@ def main() -> None:
     for p in range(64):
         ppm_ground_truth_pass(ds, ref_state, per, 10_000 + p, buffers)
     ref = radiance(ref_state, albedo)
-    print(f"device {device}; scene {a.scene} at {a.size}x{a.size}, {len(x)} shading points; reference "
+    print(f"device {device}; scene {path} at {a.size}x{a.size}, {len(x)} shading points; reference "
           f"PPM {64 * per:.3g} paths in {time.perf_counter() - t0:.1f} s")
     print(f"{'estimator':<22} {'paths':>9} {'photons':>9} {'time s':>8} {'rel MAE':>8} {'PSNR dB':>8}")
 
