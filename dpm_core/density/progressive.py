@@ -161,13 +161,18 @@ def progressive_init(position, normal, radius, *, alpha: float = 2.0 / 3.0,
 
 @wp.func
 def gather_disk(g: CellGrid, photon_flux: wp.array(dtype=wp.vec3), x: wp.vec3, n_q: wp.vec3, R: wp.float64,
-                plane_tolerance: float):
-    """M and Phi_M (float64) of the same-side photons with d < R around x (cells wholly
-    beyond R skipped; photons in cell order, ``photon_flux`` in the caller's order)."""
+                RL: wp.float64, plane_tolerance: float):
+    """Sums over the same-side photons around x (float64; cells wholly beyond both radii skipped;
+    photons in cell order, ``photon_flux`` in the caller's order): within R the count M, the flux
+    Phi_M and the sum of squared flux luminances (APPM's variance); within RL the biweight
+    Laplacian sum sum_i lum_i (1 - 2 d_i^2 / RL^2) (APPM). PPM passes RL = R and uses M, Phi_M."""
     m = wp.float64(0.0)
     phi = wp.vec3d()
+    s2 = wp.float64(0.0)
+    sl = wp.float64(0.0)
     R2 = R * R
-    r = float(R)
+    RL2 = RL * RL
+    r = float(wp.max(R, RL))
     c0 = cell_range_lo(g, x, r)
     c1 = cell_range_hi(g, x, r)
     for a in range(c0[0], c1[0] + 1):
@@ -179,12 +184,19 @@ def gather_disk(g: CellGrid, photon_flux: wp.array(dtype=wp.vec3), x: wp.vec3, n
                 for j in range(g.cell_start[cell], g.cell_end[cell]):
                     p4 = g.position[j]
                     x_i = wp.vec3(p4[0], p4[1], p4[2])
-                    if wp.float64(wp.length_sq(x_i - x)) < R2:
+                    d2 = wp.float64(wp.length_sq(x_i - x))
+                    if d2 < wp.max(R2, RL2):
                         if same_side(x, n_q, x_i, g.normal[j], plane_tolerance):
                             f = photon_flux[g.ids[j]]
-                            m += wp.float64(1.0)
-                            phi += wp.vec3d(wp.float64(f[0]), wp.float64(f[1]), wp.float64(f[2]))
-    return m, phi
+                            f64 = wp.vec3d(wp.float64(f[0]), wp.float64(f[1]), wp.float64(f[2]))
+                            y = wp.dot(f64, LUMINANCE)
+                            if d2 < R2:
+                                m += wp.float64(1.0)
+                                phi += f64
+                                s2 += y * y
+                            if d2 < RL2:
+                                sl += y * (wp.float64(1.0) - wp.float64(2.0) * d2 / RL2)
+    return m, phi, s2, sl
 
 
 @wp.func
@@ -214,8 +226,9 @@ def ppm_pass_kernel(
     tau: wp.array(dtype=wp.vec3d),
 ):
     q = wp.tid()
-    m, phi = gather_disk(g, photon_flux, shading_position[q], wp.normalize(shading_normal[q]), radius[q],
-                         plane_tolerance)
+    R = radius[q]
+    m, phi, s2, sl = gather_disk(g, photon_flux, shading_position[q], wp.normalize(shading_normal[q]), R, R,
+                                 plane_tolerance)
     w = weight[q]
     phi = wp.cw_mul(phi, wp.vec3d(wp.float64(w[0]), wp.float64(w[1]), wp.float64(w[2])))
     ppm_update(q, m, phi, alpha, radius, count, tau)
@@ -255,34 +268,7 @@ def appm_pass_kernel(
     R2 = R * R
     R0 = radius0[q]
     RL2 = R0 * R0  # the Laplacian's bandwidth: see the module doc
-    m = wp.float64(0.0)
-    phi = wp.vec3d()
-    s2 = wp.float64(0.0)
-    sl = wp.float64(0.0)
-    r_search = float(wp.max(R, R0))
-    c0 = cell_range_lo(g, x, r_search)
-    c1 = cell_range_hi(g, x, r_search)
-    for a in range(c0[0], c1[0] + 1):
-        for b in range(c0[1], c1[1] + 1):
-            for c in range(c0[2], c1[2] + 1):
-                if cell_min_dist2(g, x, a, b, c) > r_search * r_search * 1.00001:
-                    continue
-                cell = cell_index(g, a, b, c)
-                for j in range(g.cell_start[cell], g.cell_end[cell]):
-                    p4 = g.position[j]
-                    x_i = wp.vec3(p4[0], p4[1], p4[2])
-                    d2 = wp.float64(wp.length_sq(x_i - x))
-                    if d2 < wp.max(R2, RL2):
-                        if same_side(x, n_q, x_i, g.normal[j], plane_tolerance):
-                            f = photon_flux[g.ids[j]]
-                            f64 = wp.vec3d(wp.float64(f[0]), wp.float64(f[1]), wp.float64(f[2]))
-                            y = wp.dot(f64, LUMINANCE)
-                            if d2 < R2:
-                                m += wp.float64(1.0)
-                                phi += f64
-                                s2 += y * y
-                            if d2 < RL2:
-                                sl += y * (wp.float64(1.0) - wp.float64(2.0) * d2 / RL2)
+    m, phi, s2, sl = gather_disk(g, photon_flux, x, n_q, R, R0, plane_tolerance)
     pi = PI64
     psi_new = psi[q] + s2 / (pi * R2)
     lap_new = lap[q] - wp.float64(24.0) / (pi * RL2 * RL2) * sl
