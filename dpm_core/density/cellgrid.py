@@ -16,10 +16,12 @@ Build (all on the device, deterministic): cell key per photon, a stable radix so
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
 
 import numpy as np
 import warp as wp
+
+INF32 = float(np.float32(np.inf))
 
 
 @wp.struct
@@ -105,6 +107,23 @@ def cell_max_dist2(g: CellGrid, x: wp.vec3, a: int, b: int, c: int):
 
 
 @wp.kernel
+def bbox_kernel(points: wp.array(dtype=wp.vec3), n: int, stride: int, lo: wp.array(dtype=float),
+                hi: wp.array(dtype=float)):
+    """Thread t folds points t, t + stride, ... locally, then 6 atomics (few threads: little
+    contention on the 6 addresses)."""
+    t = wp.tid()
+    a = wp.vec3(wp.inf, wp.inf, wp.inf)
+    b = wp.vec3(-wp.inf, -wp.inf, -wp.inf)
+    for i in range(t, n, stride):
+        p = points[i]
+        a = wp.min(a, p)
+        b = wp.max(b, p)
+    for c in range(3):
+        wp.atomic_min(lo, c, a[c])
+        wp.atomic_max(hi, c, b[c])
+
+
+@wp.kernel
 def _cell_keys_kernel(points: wp.array(dtype=wp.vec3), lo: wp.vec3, inv_w: float, dims: wp.vec3i,
                       keys: wp.array(dtype=int), vals: wp.array(dtype=int)):
     i = wp.tid()
@@ -143,20 +162,11 @@ def _gather_sorted_kernel(vals: wp.array(dtype=int), points: wp.array(dtype=wp.v
     ids[j] = i
 
 
-@dataclass
-class CellGridBuffers:
-    """The arrays behind a ``CellGrid`` (kept alive with it)."""
-
-    grid: CellGrid
-    dims: tuple[int, int, int]
-    cell_width: float
-    keep: tuple
-
-
 def build_cell_grid(points: wp.array, normals: wp.array, lo, hi, cell_width: float,
-                    dims: tuple[int, int, int]) -> CellGridBuffers:
+                    dims: tuple[int, int, int]) -> CellGrid:
     """Sort ``points`` (and their ``normals``) into the ``dims`` cells of width ``cell_width``
-    from corner ``lo``; ``dims`` must cover the box ``lo..hi`` (see ``knn.grid_layout``)."""
+    from corner ``lo``; ``dims`` should cover the box ``lo..hi`` (``grid_layout``). The struct
+    holds (and keeps alive) its arrays."""
     device = points.device
     P = points.shape[0]
     n_cells = int(np.prod(dims))
@@ -185,8 +195,55 @@ def build_cell_grid(points: wp.array, normals: wp.array, lo, hi, cell_width: flo
     g.pad = float(1e-6 * scale + 1e-30)
     g.cell_start, g.cell_end = cell_start, cell_end
     g.position, g.normal, g.ids = position, normal, ids
-    return CellGridBuffers(grid=g, dims=tuple(int(v) for v in dims), cell_width=float(cell_width),
-                           keep=(cell_start, cell_end, position, normal, ids))
+    return g
+
+
+def photon_bbox(points: wp.array) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned bounding box (host numpy [3] each) of a wp.array of vec3, via one reduction."""
+    lo, hi = bbox_device(points)
+    return lo.numpy().astype(np.float64), hi.numpy().astype(np.float64)
+
+
+def bbox_device(points: wp.array):
+    lo = wp.full(3, INF32, dtype=wp.float32, device=points.device)
+    hi = wp.full(3, -INF32, dtype=wp.float32, device=points.device)
+    n = points.shape[0]
+    threads = min(n, 1 << 15) if points.device.is_cuda else 1
+    wp.launch(bbox_kernel, dim=threads, inputs=[points, n, threads], outputs=[lo, hi], device=points.device)
+    return lo, hi
+
+
+def max_grid_cells(device) -> int:
+    """Cell budget of one grid: 2^25 cells (256 MB of cell ranges) on a GPU, 2^22 on the CPU,
+    where every build clears the whole table on one thread."""
+    return 1 << 25 if wp.get_device(device).is_cuda else 1 << 22
+
+
+def grid_layout(lo: np.ndarray, hi: np.ndarray, cell_width: float, max_cells: int = 1 << 22
+                ) -> tuple[tuple[int, int, int], float]:
+    """Cell-grid ``(dims, cell_width)`` covering the box ``lo..hi`` in at most ``max_cells`` cells.
+
+    A grid smaller than the box would pile the photons of the rest of the scene into its edge
+    cells (``wp.HashGrid``, used before, folded them modulo its dims onto every cell instead: a
+    512x512 PPM run in an 8 m room slowed down ~100x on an H100 as its radii shrank). So the cell
+    width is widened until the box fits in ``max_cells`` cells; it is never narrowed below
+    ``cell_width``.
+    """
+    ext = np.maximum(np.asarray(hi, np.float64) - np.asarray(lo, np.float64), 0.0)
+    w = float(cell_width)
+    dims = np.ceil(ext / w) + 1
+    if np.prod(dims) > max_cells:
+        # Solve prod(ext_i / w + 1) <= max_cells for w by bisection on log w.
+        lo_w, hi_w = w, max(float(ext.max()), w) * 2.0
+        for _ in range(60):
+            mid = math.sqrt(lo_w * hi_w)
+            if np.prod(np.ceil(ext / mid) + 1) > max_cells:
+                lo_w = mid
+            else:
+                hi_w = mid
+        w = hi_w
+        dims = np.ceil(ext / w) + 1
+    return (int(dims[0]), int(dims[1]), int(dims[2])), w
 
 
 def cell_width_floor(lo, hi) -> float:
@@ -194,5 +251,6 @@ def cell_width_floor(lo, hi) -> float:
     return float(max(1e-7 * max(float(np.max(np.asarray(hi) - np.asarray(lo))), 1e-30), 1e-30))
 
 
-__all__ = ["CellGrid", "CellGridBuffers", "build_cell_grid", "cell_coord", "cell_index",
-           "cell_max_dist2", "cell_min_dist2", "cell_range_hi", "cell_range_lo", "cell_width_floor"]
+__all__ = ["CellGrid", "bbox_device", "build_cell_grid", "cell_coord", "cell_index", "cell_max_dist2",
+           "cell_min_dist2", "cell_range_hi", "cell_range_lo", "cell_width_floor", "grid_layout",
+           "max_grid_cells", "photon_bbox"]

@@ -56,10 +56,10 @@ import numpy as np
 import warp as wp
 
 from dpm_core.density._arrays import device_of, kind_of, to_kind, to_wp
-from dpm_core.density.cellgrid import (CellGrid, build_cell_grid, cell_index, cell_max_dist2,
-                                       cell_min_dist2, cell_range_hi, cell_range_lo, cell_width_floor)
+from dpm_core.density.cellgrid import (INF32, CellGrid, bbox_device, build_cell_grid, cell_index,
+                                       cell_max_dist2, cell_min_dist2, cell_range_hi, cell_range_lo,
+                                       cell_width_floor, grid_layout, max_grid_cells, photon_bbox)
 
-INF32 = float(np.float32(np.inf))
 
 
 class KnnResult(NamedTuple):
@@ -104,23 +104,6 @@ def sift_down_at(dist2: wp.array2d(dtype=float), index: wp.array2d(dtype=int), q
         c = child
     dist2[q, c] = d
     index[q, c] = i
-
-
-@wp.kernel
-def bbox_kernel(points: wp.array(dtype=wp.vec3), n: int, stride: int, lo: wp.array(dtype=float),
-                hi: wp.array(dtype=float)):
-    """Thread t folds points t, t + stride, ... locally, then 6 atomics (few threads: little
-    contention on the 6 addresses)."""
-    t = wp.tid()
-    a = wp.vec3(wp.inf, wp.inf, wp.inf)
-    b = wp.vec3(-wp.inf, -wp.inf, -wp.inf)
-    for i in range(t, n, stride):
-        p = points[i]
-        a = wp.min(a, p)
-        b = wp.max(b, p)
-    for c in range(3):
-        wp.atomic_min(lo, c, a[c])
-        wp.atomic_max(hi, c, b[c])
 
 
 KNN_SAMPLE_NEIGHBOURS = 8
@@ -453,61 +436,13 @@ def _knn_hashgrid(query_position, query_normal, photon_position, photon_normal, 
     buf_d = wp.empty((Q, cap), dtype=wp.float32, device=device)
     buf_i = wp.empty((Q, cap), dtype=wp.int32, device=device)
     wp.launch(knn_select_kernel, dim=Q, device=device,
-              inputs=[cells.grid, query_position, query_normal, int(k), max_r, plane,
+              inputs=[cells, query_position, query_normal, int(k), max_r, plane,
                       wp.vec3(*lo), wp.vec3(*hi), float(margin), int(sort == "thread")],
               outputs=[buf_d, buf_i, index, dist2, count])
     if sort == "tile":
         wp.launch_tiled(tile_sort_kernel(cap), dim=Q, inputs=[buf_d, buf_i], outputs=[index, dist2],
                         block_dim=sort_block_dim or min(256, max(32, cap // 8)), device=device)
     return index, dist2, count
-
-
-def photon_bbox(points: wp.array) -> tuple[np.ndarray, np.ndarray]:
-    """Axis-aligned bounding box (host numpy [3] each) of a wp.array of vec3, via one reduction."""
-    lo, hi = _bbox_device(points)
-    return lo.numpy().astype(np.float64), hi.numpy().astype(np.float64)
-
-
-def _bbox_device(points: wp.array):
-    lo = wp.full(3, INF32, dtype=wp.float32, device=points.device)
-    hi = wp.full(3, -INF32, dtype=wp.float32, device=points.device)
-    n = points.shape[0]
-    threads = min(n, 1 << 15) if points.device.is_cuda else 1
-    wp.launch(bbox_kernel, dim=threads, inputs=[points, n, threads], outputs=[lo, hi], device=points.device)
-    return lo, hi
-
-
-def max_grid_cells(device) -> int:
-    """Cell budget of one grid: 2^25 cells (256 MB of cell ranges) on a GPU, 2^22 on the CPU,
-    where every build clears the whole table on one thread."""
-    return 1 << 25 if wp.get_device(device).is_cuda else 1 << 22
-
-
-def grid_layout(lo: np.ndarray, hi: np.ndarray, cell_width: float, max_cells: int = 1 << 22
-                ) -> tuple[tuple[int, int, int], float]:
-    """Cell-grid ``(dims, cell_width)`` covering the box ``lo..hi`` in at most ``max_cells`` cells.
-
-    A grid smaller than the box would pile the photons of the rest of the scene into its edge
-    cells (``wp.HashGrid``, used before, folded them modulo its dims onto every cell instead: a
-    512x512 PPM run in an 8 m room slowed down ~100x on an H100 as its radii shrank). So the cell
-    width is widened until the box fits in ``max_cells`` cells; it is never narrowed below
-    ``cell_width``.
-    """
-    ext = np.maximum(np.asarray(hi, np.float64) - np.asarray(lo, np.float64), 0.0)
-    w = float(cell_width)
-    dims = np.ceil(ext / w) + 1
-    if np.prod(dims) > max_cells:
-        # Solve prod(ext_i / w + 1) <= max_cells for w by bisection on log w.
-        lo_w, hi_w = w, max(float(ext.max()), w) * 2.0
-        for _ in range(60):
-            mid = math.sqrt(lo_w * hi_w)
-            if np.prod(np.ceil(ext / mid) + 1) > max_cells:
-                lo_w = mid
-            else:
-                hi_w = mid
-        w = hi_w
-        dims = np.ceil(ext / w) + 1
-    return (int(dims[0]), int(dims[1]), int(dims[2])), w
 
 
 def estimate_cell_width(points: wp.array, k: int, n_sample: int = 1024, n_probe: int = 1024
@@ -520,7 +455,7 @@ def estimate_cell_width(points: wp.array, k: int, n_sample: int = 1024, n_probe:
     """
     P = points.shape[0]
     s = min(P, n_sample)
-    lo_d, hi_d = _bbox_device(points)
+    lo_d, hi_d = bbox_device(points)
     n_probe = max(1, min(n_probe, s))
     r8 = wp.empty(n_probe, dtype=float, device=points.device)
     if s > KNN_SAMPLE_NEIGHBOURS:

@@ -8,7 +8,8 @@ passes with N_e emitted paths in total the estimates are::
     L(x) = albedo / pi * E(x)              outgoing radiance of a diffuse point, W/m^2/sr
 
 One pass: a fresh photon map (this pass's photons, with its ``n_emitted`` paths) is sorted into
-the cell grid of ``dpm_core.density.cellgrid``; each shading point gathers the photons within its own R that pass the
+the cell grid of ``dpm_core.density.cellgrid``; each shading point gathers the photons within
+its own R that pass the
 side-of-surface test of ``dpm_core.density.knn`` (photon normal . n_q > 0, optional plane
 tolerance), giving M (count) and Phi_M (their flux sum, float64, *only photons with d < R*);
 then, in the same Warp kernel, the update:
@@ -64,8 +65,8 @@ import warp as wp
 
 from dpm_core.density._arrays import device_of, to_wp
 from dpm_core.density.cellgrid import (CellGrid, build_cell_grid, cell_index, cell_min_dist2, cell_range_hi,
-                                       cell_range_lo)
-from dpm_core.density.knn import grid_layout, max_grid_cells, photon_bbox, same_side
+                                       cell_range_lo, grid_layout, max_grid_cells, photon_bbox)
+from dpm_core.density.knn import same_side
 
 PI64 = wp.constant(wp.float64(math.pi))  # wp.pi is float32: 3e-8 off
 LUMINANCE = wp.constant(wp.vec3d(0.2126, 0.7152, 0.0722))
@@ -385,13 +386,13 @@ def _pass(state, shading_position, shading_normal, weight, photon_position, phot
     cells = build_cell_grid(pp, pn, state.grid_box[0], state.grid_box[1], width, dims)
     if mode == "ppm":
         wp.launch(ppm_pass_kernel, dim=Q, device=d,
-                  inputs=[cells.grid, pf, sp, sn, weight, wp.float64(state.alpha),
+                  inputs=[cells, pf, sp, sn, weight, wp.float64(state.alpha),
                           float(min(state.plane_tolerance, 3.0e38))],
                   outputs=[state.radius, state.count, state.tau])
     else:
         warmup, lap_floor, min_frac = appm
         wp.launch(appm_pass_kernel, dim=Q, device=d,
-                  inputs=[cells.grid, pf, sp, sn, wp.float64(state.alpha),
+                  inputs=[cells, pf, sp, sn, wp.float64(state.alpha),
                           float(min(state.plane_tolerance, 3.0e38)), int(state.passes > warmup),
                           wp.float64(state.n_emitted), wp.float64(lap_floor), wp.float64(min_frac),
                           state.radius0],

@@ -9,8 +9,9 @@ import pytest
 import warp as wp
 
 from dpm_core.density import KnnResult, knn, knn_kdtree
-from dpm_core.density.cellgrid import CellGrid, build_cell_grid, cell_coord, cell_index, cell_max_dist2, cell_min_dist2
-from dpm_core.density.knn import _knn_hashgrid, buffer_capacity, grid_layout
+from dpm_core.density.cellgrid import (CellGrid, build_cell_grid, cell_coord, cell_index, cell_max_dist2,
+                                       cell_min_dist2, grid_layout)
+from dpm_core.density.knn import _knn_hashgrid, buffer_capacity
 from density_helpers import plane_photons, up
 
 VARIANTS = ["thread", "tile"]
@@ -248,8 +249,6 @@ def test_k_above_photon_count_exactly_at_buffer_edge(rng, variant):
 
 def test_grid_layout_never_wraps():
     """The layout must cover the box within budget (no photons piled into edge cells)."""
-    from dpm_core.density.knn import grid_layout
-
     for ext, w, budget in (((8.0, 6.0, 8.0), 0.002, 1 << 22), ((1.0, 1.0, 1e-3), 1e-3, 1 << 22),
                            ((100.0, 0.0, 0.0), 1e-4, 1 << 10), ((0.0, 0.0, 0.0), 0.5, 8)):
         lo = np.array([-1.0, 2.0, 3.0])
@@ -309,9 +308,9 @@ def test_cell_grid_bounds_hold_for_photons_outside_the_box(rng):
     cells = build_cell_grid(wp.array(pp, dtype=wp.vec3), wp.array(pn, dtype=wp.vec3), lo, hi, w, dims)
     x = rng.uniform(-1.5, 1.5, (40, 3)).astype(np.float32)
     ok = wp.zeros(40 * 3000, dtype=int)
-    wp.launch(_cell_bounds_probe, dim=(40, 3000), inputs=[cells.grid, wp.array(x, dtype=wp.vec3)], outputs=[ok])
+    wp.launch(_cell_bounds_probe, dim=(40, 3000), inputs=[cells, wp.array(x, dtype=wp.vec3)], outputs=[ok])
     assert ok.numpy().all()
-    assert sorted(cells.grid.ids.numpy()) == list(range(3000))
+    assert sorted(cells.ids.numpy()) == list(range(3000))
 
 
 def test_gather_neighbours_numpy_torch_warp(rng):
