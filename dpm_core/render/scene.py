@@ -235,15 +235,12 @@ def build_device_scene(scene: m.Scene, device: str = "cpu", *, analytic: bool = 
         d.mesh_indices = mesh.indices  # the BVH's own copy: no second upload
         d.mesh_normals = arr(N, wp.vec3)
         d.face_prim = arr(np.concatenate(face_prim), wp.int32)
-        pad = 4.0 * float(eps)
-        d.mesh_lo, d.mesh_hi = wp.vec3(*(V.min(0) - pad)), wp.vec3(*(V.max(0) + pad))
         n_tri = len(F) // 3
     else:
         d.mesh, d.has_mesh = wp.uint64(0), 0
         d.mesh_indices = arr(np.zeros(3, np.int32), wp.int32)
         d.mesh_normals = arr(np.zeros((1, 3), np.float32), wp.vec3)
         d.face_prim = arr(np.zeros(1, np.int32), wp.int32)
-        d.mesh_lo, d.mesh_hi = wp.vec3(1.0, 1.0, 1.0), wp.vec3(-1.0, -1.0, -1.0)
     total_rgb = np.sum([l.power for l in scene.lights], axis=0).astype(np.float64)
     try:
         h = scene_hash(scene)

@@ -96,8 +96,6 @@ class SceneData:
     mesh_normals: wp.array(dtype=wp.vec3)  # smooth per-vertex normals, world
     mesh_indices: wp.array(dtype=wp.int32)  # 3 per face
     face_prim: wp.array(dtype=wp.int32)     # face -> index into prims
-    mesh_lo: wp.vec3                        # bounding box of all triangles (padded by eps)
-    mesh_hi: wp.vec3
     lights: wp.array(dtype=Light)
     light_cdf: wp.array(dtype=float)        # inclusive CDF of light selection
     n_lights: int
@@ -557,26 +555,6 @@ def bump_normal(prim: Prim, p: wp.vec3, ns: wp.vec3):
 
 # ------------------------------------------------------------ the whole scene
 @wp.func
-def ray_box_overlap(o: wp.vec3, d: wp.vec3, lo: wp.vec3, hi: wp.vec3, t_max: float):
-    """Whether the ray segment ``o + t d``, 0 <= t < t_max, meets the box lo..hi (slab test; an
-    axis with d = 0 only checks that o lies within the slab). Skips the BVH query of rays that
-    pass beside the meshes, e.g. light paths between the walls of a room."""
-    t0 = float(0.0)
-    t1 = t_max
-    for a in range(3):
-        if wp.abs(d[a]) < 1.0e-30:
-            if o[a] < lo[a] or o[a] > hi[a]:
-                t1 = -1.0
-        else:
-            inv = 1.0 / d[a]
-            ta = (lo[a] - o[a]) * inv
-            tb = (hi[a] - o[a]) * inv
-            t0 = wp.max(t0, wp.min(ta, tb))
-            t1 = wp.min(t1, wp.max(ta, tb))
-    return t0 <= t1
-
-
-@wp.func
 def intersect_surface(scene: SceneData, o: wp.vec3, d: wp.vec3):
     """Closest hit of the ray ``o + t d`` (world, unit ``d``, t > 0) over the analytic
     primitives and the triangle BVH; ``ns`` without the bump map (see ``shading_normal``)."""
@@ -592,7 +570,7 @@ def intersect_surface(scene: SceneData, o: wp.vec3, d: wp.vec3):
     face = int(-1)
     bu = float(0.0)
     bv = float(0.0)
-    if scene.has_mesh == 1 and ray_box_overlap(o, d, scene.mesh_lo, scene.mesh_hi, hit.t):
+    if scene.has_mesh == 1:
         q = wp.mesh_query_ray(scene.mesh, o, d, hit.t)
         if q.result and q.t > 0.0:
             hit.t = q.t

@@ -10,7 +10,7 @@ import pytest
 import warp as wp
 from dpm_core.render import build_device_scene, cast_rays
 from dpm_core.render.geometry import euler_xyz_matrix, tessellate_sphere
-from dpm_core.render.shapes import gradient_noise, gradient_noise_grad, ray_box_overlap
+from dpm_core.render.shapes import gradient_noise, gradient_noise_grad
 from dpm_core.scene import model as m
 
 CAM = m.Camera(eye=(0, 0, 10), look_at=(0, 0, 0))
@@ -254,36 +254,3 @@ def test_bump_noise_gradient_is_the_derivative_of_the_noise(rng):
     assert np.abs(v).max() < 1.5 and v.std() > 0.05
     assert not np.allclose(_noise(12, pts)[0], v)      # the seed matters
 
-
-@wp.kernel
-def _box_probe(o: wp.array(dtype=wp.vec3), d: wp.array(dtype=wp.vec3), lo: wp.vec3, hi: wp.vec3,
-               t_max: float, out: wp.array(dtype=int)):
-    i = wp.tid()
-    out[i] = int(ray_box_overlap(o[i], d[i], lo, hi, t_max))
-
-
-def test_ray_box_overlap_matches_a_dense_march(rng):
-    """The slab test that skips the mesh BVH: exact against sampling the segment densely, for
-    random rays, axis-aligned rays (d components exactly 0) and rays starting inside."""
-    lo, hi = np.array([-0.5, -0.2, 0.1]), np.array([0.4, 0.3, 0.6])
-    o = rng.uniform(-1.5, 1.5, (4000, 3))
-    d = unit(rng.normal(size=(4000, 3)))
-    d[:1000, 1:] = 0.0          # along x only
-    d[:1000, 0] = np.sign(d[:1000, 0]) + (d[:1000, 0] == 0)
-    d[1000:1500, 2] = 0.0       # in an xy plane
-    d[1000:1500] = unit(d[1000:1500])
-    o[1500:1700] = rng.uniform(lo, hi, (200, 3))  # inside
-    t_max = 1.2
-    out = wp.empty(len(o), dtype=int)
-    wp.launch(_box_probe, dim=len(o), inputs=[wp.array(o.astype(np.float32), dtype=wp.vec3),
-                                              wp.array(d.astype(np.float32), dtype=wp.vec3),
-                                              wp.vec3(*lo), wp.vec3(*hi), t_max], outputs=[out])
-    t = np.linspace(0.0, t_max, 4001)
-    p = o[:, None, :] + t[None, :, None] * d[:, None, :]
-    inside = ((p >= lo) & (p <= hi)).all(-1)
-    marched = inside.any(1)
-    got = out.numpy().astype(bool)
-    assert (got | ~marched).all()          # never skips a ray that meets the box
-    # the march misses only slivers shorter than its step: few disagreements, all near-grazing
-    assert (got & ~marched).mean() < 0.01
-    assert marched[:1000].any() and (~marched[:1000]).any() and marched[1500:1700].all()
