@@ -9,10 +9,12 @@ points are a regular grid over the square. Times are wall-clock per call after a
 (compile) call, with the device synchronised, inputs already on the device; the cKDTree
 baseline (scipy, host, all cores) runs in the same process on the same data.
 
-kNN rows: ``hashgrid`` is the default (cell grid, pilot radius + candidate buffer, then the
-device's default finishing sort: ``tile`` on CUDA, ``thread`` on CPU); the other sort and any
-tuning rows asked for are timed on the same data, with the fraction of indices identical to the
-default's (differences are float32 distance ties). Baselines of earlier code: run this script
+kNN rows: ``hashgrid`` is the default (cell grid, pilot radius + growing rings, in the device's
+default variant: ``warp`` on CUDA, one warp per query with its buffer in shared memory;
+``thread`` on CPU, each thread with its row of a candidate buffer); the ``thread`` variant
+(``tile`` on CPU) and any tuning rows asked for are timed on the same data, with the fraction of
+indices identical to the default's (differences are float32 distance ties). ``--sorts`` rows are
+also timed on the sparse room. Baselines of earlier code: run this script
 from a checkout of that commit in the same session (docs/benchmarks.md does).
 """
 
@@ -33,7 +35,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 import warp as wp  # noqa: E402
 
 from dpm_core.density import gather_neighbours, kernel_estimate, knn, ppm_pass, progressive_init  # noqa: E402
-from dpm_core.density.knn import _knn_hashgrid, knn_kdtree  # noqa: E402
+from dpm_core.density.knn import _knn_hashgrid, default_sort, knn_kdtree  # noqa: E402
 from dpm_core.device import resolve_device  # noqa: E402
 
 
@@ -95,15 +97,15 @@ def main(argv=None):
                     help="CUDA only: per-kernel and per-copy times of one default kNN call per K "
                          "(wp.timing_begin), to see which phase dominates")
     ap.add_argument("--no-variants", action="store_true",
-                    help="skip the row of the non-default finishing sort")
+                    help="skip the row of the other variant (thread, or tile on CPU)")
     ap.add_argument("--cell-scales", type=float, nargs="*", default=[],
                     help="extra kNN rows: grid cell width = this times the estimated K-th radius (default 1)")
     ap.add_argument("--margins", type=float, nargs="*", default=[],
                     help="extra kNN rows: pilot radius margin (default 1.3)")
     ap.add_argument("--sorts", nargs="*", default=[],
-                    help="extra kNN rows: finishing sort select | tile | thread")
+                    help="extra kNN rows: variant warp (CUDA) | tile | thread")
     ap.add_argument("--sort-blocks", type=int, nargs="*", default=[],
-                    help="extra kNN rows (CUDA): threads per block of the tile sort")
+                    help="extra kNN rows (CUDA): the tile variant with this many threads per sort block")
     args = ap.parse_args(argv)
 
     wp.config.quiet = True
@@ -122,16 +124,15 @@ def main(argv=None):
         tuning = [(f"cell_scale={c:g}", dict(cell_scale=c)) for c in args.cell_scales]
         tuning += [(f"margin={c:g}", dict(margin=c)) for c in args.margins]
         tuning += [(f"sort={c}", dict(sort=c)) for c in args.sorts]
-        tuning += [(f"sort block={b}", dict(sort_block_dim=b)) for b in args.sort_blocks]
+        tuning += [(f"sort=tile block={b}", dict(sort="tile", sort_block_dim=b)) for b in args.sort_blocks]
         for name, kw in tuning:
             tv, rv = timed(lambda: _knn_hashgrid(wqp, wqn, wpp, wpn, k, **kw), device, args.repeat)
             same = float((rv[0].numpy() == idx.numpy()).mean())
             rows.append((f"kNN hashgrid K={k} {name}", tv, f"same indices as default {same:.4%}"))
             del rv
         if not args.no_variants:
-            default_sort = "tile" if wp.get_device(device).is_cuda and k <= 1024 else "thread"
-            for name, kw in ((f"sort={'thread' if default_sort == 'tile' else 'tile'}",
-                              dict(sort="thread" if default_sort == "tile" else "tile")),):
+            other = "thread" if default_sort(device, k) != "thread" else "tile"
+            for name, kw in ((f"sort={other}", dict(sort=other)),):
                 tv, rv = timed(lambda: _knn_hashgrid(wqp, wqn, wpp, wpn, k, **kw), device, args.repeat)
                 same = float((rv[0].numpy() == idx.numpy()).mean())
                 rows.append((f"kNN hashgrid K={k} {name}", tv, f"same indices as default {same:.4%}"))
@@ -152,6 +153,9 @@ def main(argv=None):
     for k in args.k:
         t, _ = timed(lambda: knn(*sq, k, method="hashgrid"), device, args.repeat)
         rows.append((f"kNN hashgrid K={k}, sparse room (4096 queries, 5000 clustered photons)", t, ""))
+        for c in args.sorts:
+            t, _ = timed(lambda: _knn_hashgrid(*sq, k, sort=c), device, args.repeat)
+            rows.append((f"kNN hashgrid K={k}, sparse room sort={c}", t, ""))
 
     # PPM: radius ~ the K-th neighbour radius of the first K, one fresh photon map per pass
     state = progressive_init(wqp, wqn, r_ppm, device=device)

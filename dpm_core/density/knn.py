@@ -15,7 +15,7 @@ Two implementations give the same neighbours (up to float32 rounding of near-tie
   (``cellgrid``); the GPU path.
 * ``method="kdtree"`` -- ``scipy.spatial.cKDTree`` on the host, exact, the reference.
 
-``method="auto"`` picks ``hashgrid`` on every device. Measured with ``benchmarks/density.py``
+``method="auto"`` picks ``hashgrid`` on every device (``default_sort`` picks its variant). Measured with ``benchmarks/density.py``
 on the 2-core CPU dev box (docs/density.md has the table): even with Warp running the launch on a
 single CPU thread, the hash grid beat cKDTree (2 workers, including its tree build and the
 re-query that the side-of-surface rejection forces) by 2.5-4x for K = 50 and 500, 4k-16k queries,
@@ -41,10 +41,14 @@ Mechanism of the hash-grid search (docs/density.md has the memory-traffic reason
   found, at ``max_radius``, or once the ring covers the photons' bounding box. When the row is
   full a quickselect keeps the K smallest, and only closer candidates are appended afterwards.
   Exact: every photon inside r was examined and every dropped one is farther than K kept ones.
-* **Sort.** On CUDA one block per query sorts its row in shared memory (``wp.tile_sort``) and stores
-  the first K; on CPU (or cap > TILE_SORT_MAX) the thread quickselects and heapsorts its own row.
+* **Sort.** On the CPU the thread quickselects and heapsorts its own row. ``sort="tile"``: one
+  block per row sorts it in shared memory (``wp.tile_sort``) and stores the first K.
+* **CUDA: one warp per query** (``knn_warp``, the default there): the same walk, but the 32 lanes
+  of a warp read a cell's photons together and append to a buffer in shared memory, select the
+  K best by a binary search on the distance bits and sort them with a bitonic network: K=500 for
+  512x512 queries among 4M photons in 11 ms on an H100 against 31 ms for thread + tile sort.
   A max-heap per thread in global memory (the first kernel, removed; docs/density.md) scattered
-  every sift step across the warp's rows; the buffer is written sequentially and read back whole.
+  every sift step across the warp's rows.
 """
 
 from __future__ import annotations
@@ -374,8 +378,9 @@ def knn_hashgrid(query_position: wp.array, query_normal: wp.array, photon_positi
 
     Host round trip: one small read-back (the photon bounding box and the 8th-neighbour
     distances of a 1024-photon subsample) to size the grid.
-    Scratch: the cell grid (sorted copies of the photons, 2 x 4 bytes per cell) and a [Q, cap]
-    candidate buffer (float32 + int32), cap = next power of two >= 2K.
+    Scratch: the cell grid (sorted copies of the photons, 2 x 4 bytes per cell); the thread and
+    tile variants (CPU) also a [Q, cap] candidate buffer (float32 + int32), cap = next power of
+    two >= 2K; the CUDA warp variant keeps its candidates in shared memory.
     """
     return _knn_hashgrid(query_position, query_normal, photon_position, photon_normal, k,
                          max_radius=max_radius, plane_tolerance=plane_tolerance,
@@ -390,6 +395,19 @@ PILOT_MARGIN = 1.3  # r0 = margin * estimated K-th radius: ~1.7K candidates expe
 CELL_SCALE = 1.5
 
 
+def default_sort(device, k: int) -> str:
+    """The search variant ``knn`` uses: ``warp`` on CUDA (one warp per query, ``knn_warp``) up to
+    its K limit, ``thread`` on the CPU and beyond. ``tile`` (thread per query, then one block per
+    row sorts it) is kept as an option: on an H100 it was 5-40% faster than ``warp`` for K <= 50
+    over 4M evenly spread photons, but 2-9x slower where photons are few and clustered and rings
+    grow far (docs/benchmarks.md, eighth measurement)."""
+    from dpm_core.density import knn_warp
+
+    if wp.get_device(device).is_cuda and k <= knn_warp.max_warp_k():
+        return "warp"
+    return "thread"
+
+
 def buffer_capacity(k: int) -> int:
     """Candidate-buffer row length: a power of two (tile sort) >= 2K, so that a quickselect
     on overflow frees at least K slots."""
@@ -401,8 +419,9 @@ def _knn_hashgrid(query_position, query_normal, photon_position, photon_normal, 
                   sort: str | None = None, margin: float = PILOT_MARGIN,
                   cell_scale: float = CELL_SCALE, sort_block_dim: int | None = None):
     """Pilot radius + candidate buffer + sort over a cell grid (module doc).
-    ``sort``: ``tile`` (block per row, shared memory; default on CUDA) | ``thread`` (each thread
-    sorts its row; default on CPU and for K > TILE_SORT_MAX / 2). Tuning knobs for the
+    ``sort`` (default ``default_sort``): ``warp`` (one CUDA warp per query, ``knn_warp``) |
+    ``thread`` (each thread collects and sorts its row) | ``tile`` (each thread collects, one block
+    per row sorts; K <= TILE_SORT_MAX / 2). Tuning knobs for the
     benchmark: ``margin`` (pilot radius factor), ``cell_scale`` (grid cell width relative to the
     estimated K-th-neighbour radius), ``sort_block_dim`` (threads per tile-sort block)."""
     device = query_position.device
@@ -427,12 +446,25 @@ def _knn_hashgrid(query_position, query_normal, photon_position, photon_normal, 
     dims, cell_width = grid_layout(lo, hi, cell_width, min(max_grid_cells(device), max(2 * P, 4096)))
     max_r = float(min(max_radius, 3.0e38))
     plane = float(min(plane_tolerance, 3.0e38))
+    from dpm_core.density import knn_warp  # imports this module's ring helpers
+
     cap = buffer_capacity(k)
     if sort is None:
-        sort = "tile" if (wp.get_device(device).is_cuda and cap <= TILE_SORT_MAX) else "thread"
-    if sort not in ("tile", "thread"):
-        raise ValueError(f"knn_hashgrid: sort must be tile or thread, got {sort!r}")
+        sort = default_sort(device, k)
+    if sort not in ("tile", "thread", "warp"):
+        raise ValueError(f"knn_hashgrid: sort must be tile, thread or warp, got {sort!r}")
+    if sort == "warp" and not (wp.get_device(device).is_cuda and k <= knn_warp.max_warp_k()):
+        raise ValueError(f"knn_hashgrid: sort=warp needs a CUDA device and k <= "
+                         f"{knn_warp.max_warp_k()}, got {device} and k={k}")
     cells = build_cell_grid(photon_position, photon_normal, lo, hi, cell_width, dims)
+    if sort == "warp":
+        wcap = knn_warp.warp_capacity(k)
+        wp.launch(knn_warp.knn_warp_kernel, dim=32 * Q, device=device,
+                  block_dim=32 * knn_warp.warps_per_block(wcap),
+                  inputs=[cells, query_position, query_normal, int(k), wcap, max_r, plane,
+                          wp.vec3(*lo), wp.vec3(*hi), float(margin)],
+                  outputs=[index, dist2, count])
+        return index, dist2, count
     buf_d = wp.empty((Q, cap), dtype=wp.float32, device=device)
     buf_i = wp.empty((Q, cap), dtype=wp.int32, device=device)
     wp.launch(knn_select_kernel, dim=Q, device=device,

@@ -1,8 +1,9 @@
 """Warp hash-grid kNN against the exact cKDTree reference, and the side-of-surface rules.
 
-Both finishing sorts of the pilot-radius + candidate-buffer search are checked (``thread``: each
-thread sorts its row, the CPU default; ``tile``: one block per row sorts in shared memory with
-wp.tile_sort, the CUDA default)."""
+Every variant of the pilot-radius + candidate-buffer search is checked: ``thread`` (each thread
+sorts its row, the CPU default), ``tile`` (one block per row sorts in shared memory with
+wp.tile_sort) and, where a GPU is present, ``warp`` (one CUDA warp per query, buffer in shared
+memory; ``knn_warp``), each against cKDTree."""
 
 import numpy as np
 import pytest
@@ -14,7 +15,8 @@ from dpm_core.density.cellgrid import (CellGrid, build_cell_grid, cell_coord, ce
 from dpm_core.density.knn import _knn_hashgrid, buffer_capacity
 from density_helpers import plane_photons, up
 
-VARIANTS = ["thread", "tile"]
+needs_cuda = pytest.mark.skipif(not wp.is_cuda_available(), reason="the warp variant runs on CUDA only")
+VARIANTS = ["thread", "tile", pytest.param("warp", marks=needs_cuda)]
 
 
 def assert_same_neighbours(a, b, qp=None, pp=None):
@@ -38,8 +40,9 @@ def assert_same_neighbours(a, b, qp=None, pp=None):
 
 
 def hashgrid(qp, qn, pp, pn, k, variant="thread", margin=None, **kw):
-    """One hash-grid variant on CPU, numpy out."""
-    arr = lambda a: wp.array(np.asarray(a, np.float32).reshape(-1, 3), dtype=wp.vec3, device="cpu")  # noqa: E731
+    """One hash-grid variant (on CPU; ``warp`` on the first GPU), numpy out."""
+    device = "cuda:0" if variant == "warp" else "cpu"
+    arr = lambda a: wp.array(np.asarray(a, np.float32).reshape(-1, 3), dtype=wp.vec3, device=device)  # noqa: E731
     opts = dict(sort=variant)
     if margin is not None:
         opts["margin"] = margin
@@ -155,6 +158,13 @@ def test_warp_arrays_in_warp_arrays_out(rng):
     np.testing.assert_array_equal(g.index.numpy(), ref[0])
 
 
+def test_warp_variant_needs_cuda(rng):
+    pp, pn = plane_photons(rng, 50)
+    arr = lambda a: wp.array(a, dtype=wp.vec3, device="cpu")  # noqa: E731
+    with pytest.raises(ValueError, match="sort=warp needs a CUDA device"):
+        _knn_hashgrid(arr(pp), arr(pn), arr(pp), arr(pn), 5, sort="warp")
+
+
 def test_bad_k():
     with pytest.raises(ValueError, match="k must be"):
         knn(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), 0)
@@ -198,7 +208,7 @@ def test_strongly_varying_density(rng, k, variant):
     assert (g.count == k).all()
 
 
-@pytest.mark.parametrize("variant", ["thread", "tile"])
+@pytest.mark.parametrize("variant", VARIANTS)
 @pytest.mark.parametrize("margin", [0.05, 6.0])
 def test_pilot_radius_far_off(rng, margin, variant):
     # margin 0.05: the first ring holds almost nothing, the search must grow ring by ring;
@@ -235,7 +245,7 @@ def test_no_photons_no_queries(variant):
     assert g.index.shape == (0, 8) and g.count.shape == (0,)
 
 
-@pytest.mark.parametrize("variant", ["thread", "tile"])
+@pytest.mark.parametrize("variant", VARIANTS)
 def test_k_above_photon_count_exactly_at_buffer_edge(rng, variant):
     # K = 33 (cap 128): photons just below K, at K, and above cap in the same scene
     for n in (30, 33, 200):
@@ -261,7 +271,7 @@ def test_grid_layout_never_wraps():
             assert cw == w                                    # not widened when it fits
 
 
-@pytest.mark.parametrize("variant", ["tile", "thread"])
+@pytest.mark.parametrize("variant", VARIANTS)
 def test_ties_at_the_kth_distance(rng, variant):
     """K = 50 (row of 128): 30 photons at one point and 60 coincident ones a little farther but
     earlier in cell order (the row arrives unsorted and the last 20 neighbours are all tied);
