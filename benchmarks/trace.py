@@ -9,6 +9,8 @@ Rows (all in one run, same device, same paths):
                         leaf, for each ``--bvh c:l`` (default: SAH, 1 per leaf on CUDA; Warp's
                         own CUDA default is LBVH with 4 per leaf)
 * ``primitives-host``   ``trace_photons`` (device trace + copy of the photons to host numpy)
+* ``<row>+wf``          with ``--wavefront``: the row with the wavefront schedule (intersection
+                        and shading kernels in turn over path slots in device memory)
 
 Timings include the prefix-sum compaction of the photons in device memory and
 exclude compilation (one warm-up launch per row). Example:
@@ -59,16 +61,17 @@ def mesh_scene(base: m.Scene, root: Path) -> m.Scene:
     return sc
 
 
-def time_device(ds, n_paths: int, seed: int, repeat: int, threads: int | None = None):
+def time_device(ds, n_paths: int, seed: int, repeat: int, threads: int | None = None,
+                schedule: str = "megakernel"):
     buffers = PhotonBuffers(ds.device)
-    trace_photons_device(ds, min(n_paths, 1024), seed, buffers=buffers)  # compile + allocate
-    trace_photons_device(ds, n_paths, seed, buffers=buffers, threads=threads)
+    trace_photons_device(ds, min(n_paths, 1024), seed, buffers=buffers, schedule=schedule)  # compile
+    trace_photons_device(ds, n_paths, seed, buffers=buffers, threads=threads, schedule=schedule)
     wp.synchronize_device(ds.device)
     best, n_stored = math.inf, 0
     for r in range(repeat):
         t0 = time.perf_counter()
         dp = trace_photons_device(ds, n_paths, seed, path_offset=(r + 1) * n_paths, buffers=buffers,
-                                  threads=threads)
+                                  threads=threads, schedule=schedule)
         wp.synchronize_device(ds.device)
         dt = time.perf_counter() - t0
         if dt < best:
@@ -100,6 +103,8 @@ def main() -> None:
                     help="extra mesh-150k rows, BVH constructor:leaf size each (lbvh, sah, median, cubql)")
     ap.add_argument("--threads", type=int, nargs="*", default=[],
                     help="also time every row at these launch sizes (row name@T<n>)")
+    ap.add_argument("--wavefront", action="store_true",
+                    help="also time every row with the wavefront schedule (row name+wf)")
     ap.add_argument("--profile", action="store_true",
                     help="CUDA: per-kernel device times of one launch of each row (wp.timing_begin)")
     ap.add_argument("--rows", nargs="*", default=None,
@@ -129,9 +134,11 @@ def main() -> None:
             except Exception as e:  # noqa: BLE001 -- not every Warp build offers every constructor
                 print(f"{name} skipped: {e}")
                 continue
-            for threads in [None, *args.threads]:
-                dt, n = time_device(ds, n_paths, 1, args.repeat, threads)
-                rows.append((name + (f"@T{threads}" if threads else ""), ds, dt, n))
+            for schedule in ("megakernel", "wavefront") if args.wavefront else ("megakernel",):
+                for threads in [None, *args.threads]:
+                    dt, n = time_device(ds, n_paths, 1, args.repeat, threads, schedule)
+                    rows.append((name + ("+wf" if schedule == "wavefront" else "")
+                                 + (f"@T{threads}" if threads else ""), ds, dt, n))
             if args.profile and wp.get_device(device).is_cuda:
                 buffers = PhotonBuffers(ds.device)
                 trace_photons_device(ds, n_paths, 1, buffers=buffers)

@@ -36,7 +36,7 @@ from ..photons import PhotonSet
 from .materials import dielectric_event, mirror_direction
 from .sampling import rand_uniform, sample_cosine_hemisphere, seed_key
 from .scene import DeviceScene
-from .shapes import MAT_DIFFUSE, MAT_MIRROR, SceneData, intersect_surface, shading_normal, spawn_origin
+from .shapes import MAT_DIFFUSE, MAT_MIRROR, Hit, SceneData, intersect_surface, shading_normal, spawn_origin
 
 MAX_PATH_INDEX = 2 ** 32  # path indices are uint32
 
@@ -59,6 +59,113 @@ def emit(scene: SceneData, key: wp.uint32, path: wp.uint32):
     return p + scene.eps * light.normal, d, light.Phi
 
 
+@wp.struct
+class PathState:
+    """One light path in flight: ray ``o + t d``, flux ``Phi`` at emission, throughput ``beta``
+    relative to it, and ``k``, the path's index in the launch (``>= n_paths``: the slot is done)."""
+
+    o: wp.vec3
+    d: wp.vec3
+    Phi: wp.vec3
+    beta: wp.vec3
+    k: int
+    depth: int
+    specular: int
+    n_stored: int
+
+
+@wp.func
+def start_path(scene: SceneData, key: wp.uint32, path_base: wp.uint32, k: int, n_paths: int):
+    st = PathState()
+    st.k = k
+    st.beta = wp.vec3(1.0, 1.0, 1.0)
+    st.depth = 0
+    st.specular = 0
+    st.n_stored = 0
+    if k < n_paths:
+        o, d, Phi = emit(scene, key, path_base + wp.uint32(k))
+        st.o = o
+        st.d = d
+        st.Phi = Phi
+    return st
+
+
+@wp.func
+def advance(scene: SceneData, key: wp.uint32, path_base: wp.uint32, n_paths: int, stride: int,
+            max_depth: int, max_stored: int, rr_depth: int, st: PathState, hit: Hit,
+            slot_position: wp.array(dtype=wp.vec3), slot_wi: wp.array(dtype=wp.vec3),
+            slot_flux: wp.array(dtype=wp.vec3), slot_normal: wp.array(dtype=wp.vec3),
+            count: wp.array(dtype=wp.int32)):
+    """One bounce of path ``st`` at ``hit`` (``intersect_surface`` of its ray): store a photon
+    at a diffuse hit after a specular bounce, sample the next direction, roulette. When the path
+    ends, its photon count goes to ``count[k]`` and the slot starts path ``k + stride``."""
+    end = False
+    k = st.k
+    path = path_base + wp.uint32(k)
+    d = st.d
+    wi = d
+    beta = st.beta
+    if hit.prim < 0:
+        end = True
+    else:
+        prim = scene.prims[hit.prim]
+        mat = scene.materials[prim.material]
+        dim = _DIMS_EMIT + _DIMS_BOUNCE * st.depth
+        ns = hit.ns
+        if mat.kind != MAT_DIFFUSE:
+            ns = shading_normal(prim, hit)  # one call site: bump noise only at specular hits
+        if mat.kind == MAT_DIFFUSE:
+            if st.specular == 0:
+                end = True
+            else:
+                ng = hit.ng
+                if wp.dot(ng, d) > 0.0:
+                    ng = -ng
+                slot = k * max_stored + st.n_stored
+                slot_position[slot] = hit.p
+                slot_wi[slot] = -d
+                slot_flux[slot] = wp.cw_mul(st.Phi, beta)
+                slot_normal[slot] = ng
+                st.n_stored = st.n_stored + 1
+                if st.n_stored >= max_stored:
+                    end = True
+                wi = sample_cosine_hemisphere(ng, rand_uniform(key, path, dim), rand_uniform(key, path, dim + 1))
+                beta = wp.cw_mul(beta, mat.color)
+        elif mat.kind == MAT_MIRROR:
+            wi = mirror_direction(d, hit.ng, ns)
+            beta = wp.cw_mul(beta, mat.color)
+            st.specular = 1
+        else:  # MAT_DIELECTRIC
+            F, wr, wt = dielectric_event(d, hit.ng, ns, mat.ior, prim.thin)
+            if rand_uniform(key, path, dim + 2) < F:
+                wi = wr
+            else:
+                wi = wt
+                beta = wp.cw_mul(beta, mat.color)
+            st.specular = 1
+        if not end:
+            b_max = wp.max(beta[0], wp.max(beta[1], beta[2]))
+            if b_max <= 0.0:
+                end = True  # e.g. a black diffuse surface: nothing left to carry
+            elif st.depth + 1 >= rr_depth:
+                q = wp.min(1.0, b_max)
+                if rand_uniform(key, path, dim + 3) >= q:
+                    end = True
+                else:
+                    beta = beta / q
+            if st.depth + 1 >= max_depth:
+                end = True
+            if not end:
+                st.o = spawn_origin(scene, hit.p, hit.ng, wi)
+                st.d = wi
+                st.beta = beta
+                st.depth = st.depth + 1
+    if end:
+        count[k] = st.n_stored
+        st = start_path(scene, key, path_base, k + stride, n_paths)
+    return st
+
+
 @wp.kernel
 def trace_photons_kernel(scene: SceneData, seed: wp.uint32, path_base: wp.uint32, n_paths: int, stride: int,
                          max_depth: int,
@@ -71,83 +178,55 @@ def trace_photons_kernel(scene: SceneData, seed: wp.uint32, path_base: wp.uint32
     # Most paths end at their first hit (a diffuse first hit stores nothing), so a
     # one-path-per-thread kernel would leave most lanes of a warp idle while a few follow
     # long specular chains. Results depend only on (seed, path index): identical for any T.
-    tid = wp.tid()
     key = seed_key(seed)
-    k = tid
-    path = path_base + wp.uint32(k)
-    o, d, Phi = emit(scene, key, path)
-    beta = wp.vec3(1.0, 1.0, 1.0)  # throughput relative to Phi
-    specular = int(0)
-    n_stored = int(0)
-    depth = int(0)
-    while k < n_paths:
-        end = False
-        hit = intersect_surface(scene, o, d)  # bump normal only where used, below
-        wi = d
-        if hit.prim < 0:
-            end = True
-        else:
-            prim = scene.prims[hit.prim]
-            mat = scene.materials[prim.material]
-            dim = _DIMS_EMIT + _DIMS_BOUNCE * depth
-            ns = hit.ns
-            if mat.kind != MAT_DIFFUSE:
-                ns = shading_normal(prim, hit)  # one call site: bump noise only at specular hits
-            if mat.kind == MAT_DIFFUSE:
-                if specular == 0:
-                    end = True
-                else:
-                    ng = hit.ng
-                    if wp.dot(ng, d) > 0.0:
-                        ng = -ng
-                    slot = k * max_stored + n_stored
-                    slot_position[slot] = hit.p
-                    slot_wi[slot] = -d
-                    slot_flux[slot] = wp.cw_mul(Phi, beta)
-                    slot_normal[slot] = ng
-                    n_stored += 1
-                    if n_stored >= max_stored:
-                        end = True
-                    wi = sample_cosine_hemisphere(ng, rand_uniform(key, path, dim), rand_uniform(key, path, dim + 1))
-                    beta = wp.cw_mul(beta, mat.color)
-            elif mat.kind == MAT_MIRROR:
-                wi = mirror_direction(d, hit.ng, ns)
-                beta = wp.cw_mul(beta, mat.color)
-                specular = 1
-            else:  # MAT_DIELECTRIC
-                F, wr, wt = dielectric_event(d, hit.ng, ns, mat.ior, prim.thin)
-                if rand_uniform(key, path, dim + 2) < F:
-                    wi = wr
-                else:
-                    wi = wt
-                    beta = wp.cw_mul(beta, mat.color)
-                specular = 1
-            if not end:
-                b_max = wp.max(beta[0], wp.max(beta[1], beta[2]))
-                if b_max <= 0.0:
-                    end = True  # e.g. a black diffuse surface: nothing left to carry
-                elif depth + 1 >= rr_depth:
-                    q = wp.min(1.0, b_max)
-                    if rand_uniform(key, path, dim + 3) >= q:
-                        end = True
-                    else:
-                        beta = beta / q
-                if depth + 1 >= max_depth:
-                    end = True
-                if not end:
-                    o = spawn_origin(scene, hit.p, hit.ng, wi)
-                    d = wi
-                    depth += 1
-        if end:
-            count[k] = n_stored
-            k += stride
-            if k < n_paths:
-                path = path_base + wp.uint32(k)
-                o, d, Phi = emit(scene, key, path)
-                beta = wp.vec3(1.0, 1.0, 1.0)
-                specular = 0
-                n_stored = 0
-                depth = 0
+    st = start_path(scene, key, path_base, wp.tid(), n_paths)
+    while st.k < n_paths:
+        hit = intersect_surface(scene, st.o, st.d)  # bump normal only where used, in advance
+        st = advance(scene, key, path_base, n_paths, stride, max_depth, max_stored, rr_depth, st, hit,
+                     slot_position, slot_wi, slot_flux, slot_normal, count)
+
+
+# Wavefront schedule: the same paths and bounces, but intersection and shading are separate
+# kernels over T path slots (state in device memory), launched in turn until every slot is done.
+@wp.kernel
+def wavefront_start_kernel(scene: SceneData, seed: wp.uint32, path_base: wp.uint32, n_paths: int,
+                           states: wp.array(dtype=PathState)):
+    t = wp.tid()
+    states[t] = start_path(scene, seed_key(seed), path_base, t, n_paths)
+
+
+@wp.kernel
+def wavefront_intersect_kernel(scene: SceneData, n_paths: int, states: wp.array(dtype=PathState),
+                               hits: wp.array(dtype=Hit), alive: wp.array(dtype=wp.int32)):
+    t = wp.tid()
+    st = states[t]
+    if st.k < n_paths:
+        hits[t] = intersect_surface(scene, st.o, st.d)
+        alive[t // 256] = 1  # a warp's stores go to one address: no contention to speak of
+
+
+@wp.kernel
+def wavefront_shade_kernel(scene: SceneData, seed: wp.uint32, path_base: wp.uint32, n_paths: int, stride: int,
+                           max_depth: int, max_stored: int, rr_depth: int, states: wp.array(dtype=PathState),
+                           hits: wp.array(dtype=Hit),
+                           slot_position: wp.array(dtype=wp.vec3), slot_wi: wp.array(dtype=wp.vec3),
+                           slot_flux: wp.array(dtype=wp.vec3), slot_normal: wp.array(dtype=wp.vec3),
+                           count: wp.array(dtype=wp.int32)):
+    t = wp.tid()
+    st = states[t]
+    if st.k < n_paths:
+        states[t] = advance(scene, seed_key(seed), path_base, n_paths, stride, max_depth, max_stored,
+                            rr_depth, st, hits[t], slot_position, slot_wi, slot_flux, slot_normal, count)
+
+
+@wp.kernel
+def any_nonzero_kernel(flags: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.int32)):
+    if flags[wp.tid()] != 0:
+        out[0] = 1
+
+
+WAVEFRONT_SLOTS = 1 << 20  # path slots of the wavefront schedule (state + hit: ~110 MB)
+WAVEFRONT_CHECK_EVERY = 8  # bounces launched between two checks (one read-back) for live slots
 
 
 @wp.kernel
@@ -183,7 +262,8 @@ class PhotonBuffers:
         self.count = self.offset = None
         self.total = wp.empty(1, dtype=wp.int32, device=device)
         self.out: list = []
-        self._paths = self._slots = self._out = 0
+        self._paths = self._slots = self._out = self._wf_slots = 0
+        self._wf: tuple = ()
 
     def slots(self, n_paths: int, max_stored: int) -> list:
         """Slot arrays (position, wi, flux, normal) for ``n_paths * max_stored`` photons."""
@@ -196,6 +276,17 @@ class PhotonBuffers:
             self.count = wp.empty(n_paths, dtype=wp.int32, device=dev)
             self.offset = wp.empty(n_paths, dtype=wp.int32, device=dev)
         return self.slot
+
+    def wavefront(self, n_slots: int):
+        """Path states and hits of ``n_slots`` slots, per-256-slot alive flags and their OR."""
+        if self._wf_slots < n_slots:
+            self._wf_slots = n_slots
+            self._wf = (wp.empty(n_slots, dtype=PathState, device=self.device),
+                        wp.empty(n_slots, dtype=Hit, device=self.device),
+                        wp.zeros((n_slots + 255) // 256, dtype=wp.int32, device=self.device),
+                        wp.zeros(1, dtype=wp.int32, device=self.device))
+        states, hits, alive, any_alive = self._wf
+        return states[:n_slots], hits[:n_slots], alive[: (n_slots + 255) // 256], any_alive
 
     def output(self, n: int) -> list:
         """Compact output arrays, views of length ``n``."""
@@ -250,14 +341,19 @@ def _check(n_paths: int, path_offset: int, max_depth: int, max_stored: int, rr_d
 
 def trace_photons_device(dscene: DeviceScene, n_paths: int, seed: int, *, path_offset: int = 0,
                          max_depth: int = 16, max_stored: int = 5, rr_depth: int = 3,
-                         buffers: PhotonBuffers | None = None, threads: int | None = None) -> DevicePhotons:
+                         buffers: PhotonBuffers | None = None, threads: int | None = None,
+                         schedule: str = "megakernel") -> DevicePhotons:
     """Trace paths ``path_offset .. path_offset + n_paths - 1`` of the run ``seed`` in one
     launch and leave the compact photons on the device (only the photon count, 4 bytes,
     comes back to the host). ``max_depth`` bounds the surfaces a path visits; roulette
     starts at bounce ``rr_depth``. A long run (e.g. ground truth: many passes of M paths)
     calls this with ``path_offset = pass * M`` and one :class:`PhotonBuffers`.
     ``threads``: launch size (default: enough to fill the device); any value gives the
-    same photons, since each path's result depends only on (seed, path index)."""
+    same photons, since each path's result depends only on (seed, path index).
+    ``schedule``: ``megakernel`` (one kernel, each thread traces its paths to the end) or
+    ``wavefront`` (``threads`` path slots whose state lives in device memory; an intersection
+    kernel and a shading kernel are launched in turn until every slot is done). Both run the same
+    bounce code (``advance``) and give identical photons."""
     _check(n_paths, path_offset, max_depth, max_stored, rr_depth)
     dev = dscene.device
     buffers = buffers if buffers is not None else PhotonBuffers(dev)
@@ -266,10 +362,31 @@ def trace_photons_device(dscene: DeviceScene, n_paths: int, seed: int, *, path_o
         return DevicePhotons(*out, n_photons=0, n_emitted=0, seed=seed, path_offset=path_offset)
     slot = buffers.slots(n_paths, max_stored)
     count, offset = buffers.count[:n_paths], buffers.offset[:n_paths]
-    T = max(1, min(n_paths, threads or _threads(dev)))
-    wp.launch(trace_photons_kernel, dim=T, device=dev,
-              inputs=[dscene.data, wp.uint32(int(seed) & 0xFFFFFFFF), wp.uint32(path_offset), int(n_paths), T,
-                      int(max_depth), int(max_stored), int(rr_depth), *slot, count])
+    if schedule not in ("megakernel", "wavefront"):
+        raise ValueError(f"schedule: must be megakernel or wavefront, got {schedule!r}")
+    key = wp.uint32(int(seed) & 0xFFFFFFFF)
+    params = [int(max_depth), int(max_stored), int(rr_depth)]
+    if schedule == "megakernel":
+        T = max(1, min(n_paths, threads or _threads(dev)))
+        wp.launch(trace_photons_kernel, dim=T, device=dev,
+                  inputs=[dscene.data, key, wp.uint32(path_offset), int(n_paths), T, *params, *slot, count])
+    else:
+        T = max(1, min(n_paths, threads or WAVEFRONT_SLOTS))
+        states, hits, alive, any_alive = buffers.wavefront(T)
+        wp.launch(wavefront_start_kernel, dim=T, device=dev,
+                  inputs=[dscene.data, key, wp.uint32(path_offset), int(n_paths), states])
+        while True:
+            alive.zero_()
+            for _ in range(WAVEFRONT_CHECK_EVERY):
+                wp.launch(wavefront_intersect_kernel, dim=T, device=dev,
+                          inputs=[dscene.data, int(n_paths), states, hits, alive])
+                wp.launch(wavefront_shade_kernel, dim=T, device=dev,
+                          inputs=[dscene.data, key, wp.uint32(path_offset), int(n_paths), T, *params, states, hits,
+                                  *slot, count])
+            any_alive.zero_()
+            wp.launch(any_nonzero_kernel, dim=alive.shape[0], device=dev, inputs=[alive, any_alive])
+            if int(any_alive.numpy()[0]) == 0:
+                break
     wp.utils.array_scan(count, offset, inclusive=False)
     wp.launch(scan_total_kernel, dim=1, device=dev, inputs=[count, offset, n_paths, buffers.total])
     n = int(buffers.total.numpy()[0])

@@ -269,3 +269,20 @@ def test_launch_size_does_not_change_photons(mirror_box):
         for name in ("position", "wi", "flux", "normal"):
             assert getattr(got, name).tobytes() == getattr(ref, name).tobytes(), (threads, name)
     assert len(ref) > 0
+
+
+@pytest.mark.parametrize("scene_index", [0, 10])
+def test_wavefront_schedule_gives_the_megakernels_photons(scene_index):
+    """The two schedules run the same bounce code: identical bytes for procedural scenes with
+    mirrors, glass, bumps and tori, with any number of wavefront slots."""
+    from dpm_core.scene import random_scene
+
+    ds = build_device_scene(random_scene(3, scene_index), "cpu")
+    ref = trace_photons_device(ds, 4_000, 11, path_offset=5).to_host()
+    for threads in (1, 333, None):
+        got = trace_photons_device(ds, 4_000, 11, path_offset=5, threads=threads, schedule="wavefront").to_host()
+        for name in ("position", "wi", "flux", "normal"):
+            assert getattr(got, name).tobytes() == getattr(ref, name).tobytes(), (threads, name)
+    assert len(ref) > 0
+    with pytest.raises(ValueError, match="schedule"):
+        trace_photons_device(ds, 10, 1, schedule="sideways")
