@@ -36,7 +36,8 @@ from ..photons import PhotonSet
 from .materials import dielectric_event, mirror_direction
 from .sampling import rand_uniform, sample_cosine_hemisphere, seed_key
 from .scene import DeviceScene
-from .shapes import MAT_DIFFUSE, MAT_MIRROR, Hit, SceneData, intersect_surface, shading_normal, spawn_origin
+from .shapes import (MAT_DIFFUSE, MAT_MIRROR, Hit, SceneData, closest_analytic, closest_mesh, finish_analytic,
+                     intersect_surface, shading_normal, spawn_origin)
 
 MAX_PATH_INDEX = 2 ** 32  # path indices are uint32
 
@@ -186,8 +187,9 @@ def trace_photons_kernel(scene: SceneData, seed: wp.uint32, path_base: wp.uint32
                      slot_position, slot_wi, slot_flux, slot_normal, count)
 
 
-# Wavefront schedule: the same paths and bounces, but intersection and shading are separate
-# kernels over T path slots (state in device memory), launched in turn until every slot is done.
+# Wavefront schedule: the same paths and bounces, but each bounce is three kernels over T path
+# slots (state in device memory): nearest analytic primitive, triangle BVH (a kernel of its own,
+# small, so that many warps hide the node loads; skipped without a mesh), then shading.
 @wp.kernel
 def wavefront_start_kernel(scene: SceneData, seed: wp.uint32, path_base: wp.uint32, n_paths: int,
                            states: wp.array(dtype=PathState)):
@@ -196,13 +198,20 @@ def wavefront_start_kernel(scene: SceneData, seed: wp.uint32, path_base: wp.uint
 
 
 @wp.kernel
-def wavefront_intersect_kernel(scene: SceneData, n_paths: int, states: wp.array(dtype=PathState),
-                               hits: wp.array(dtype=Hit), alive: wp.array(dtype=wp.int32)):
+def wavefront_analytic_kernel(scene: SceneData, n_paths: int, states: wp.array(dtype=PathState),
+                              hits: wp.array(dtype=Hit), alive: wp.array(dtype=wp.int32)):
     t = wp.tid()
-    st = states[t]
-    if st.k < n_paths:
-        hits[t] = intersect_surface(scene, st.o, st.d)
+    if states[t].k < n_paths:
+        hits[t] = closest_analytic(scene, states[t].o, states[t].d)
         alive[t // 256] = 1  # a warp's stores go to one address: no contention to speak of
+
+
+@wp.kernel
+def wavefront_mesh_kernel(scene: SceneData, n_paths: int, states: wp.array(dtype=PathState),
+                          hits: wp.array(dtype=Hit)):
+    t = wp.tid()
+    if states[t].k < n_paths:
+        hits[t] = closest_mesh(scene, states[t].o, states[t].d, hits[t])
 
 
 @wp.kernel
@@ -215,8 +224,9 @@ def wavefront_shade_kernel(scene: SceneData, seed: wp.uint32, path_base: wp.uint
     t = wp.tid()
     st = states[t]
     if st.k < n_paths:
+        hit = finish_analytic(scene, st.o, st.d, hits[t])
         states[t] = advance(scene, seed_key(seed), path_base, n_paths, stride, max_depth, max_stored,
-                            rr_depth, st, hits[t], slot_position, slot_wi, slot_flux, slot_normal, count)
+                            rr_depth, st, hit, slot_position, slot_wi, slot_flux, slot_normal, count)
 
 
 @wp.kernel
@@ -351,8 +361,8 @@ def trace_photons_device(dscene: DeviceScene, n_paths: int, seed: int, *, path_o
     ``threads``: launch size (default: enough to fill the device); any value gives the
     same photons, since each path's result depends only on (seed, path index).
     ``schedule``: ``megakernel`` (one kernel, each thread traces its paths to the end) or
-    ``wavefront`` (``threads`` path slots whose state lives in device memory; an intersection
-    kernel and a shading kernel are launched in turn until every slot is done). Both run the same
+    ``wavefront`` (``threads`` path slots whose state lives in device memory; per bounce an
+    analytic-primitive kernel, a BVH kernel and a shading kernel, until every slot is done). Both run the same
     bounce code (``advance``) and give identical photons."""
     _check(n_paths, path_offset, max_depth, max_stored, rr_depth)
     dev = dscene.device
@@ -378,8 +388,11 @@ def trace_photons_device(dscene: DeviceScene, n_paths: int, seed: int, *, path_o
         while True:
             alive.zero_()
             for _ in range(WAVEFRONT_CHECK_EVERY):
-                wp.launch(wavefront_intersect_kernel, dim=T, device=dev,
+                wp.launch(wavefront_analytic_kernel, dim=T, device=dev,
                           inputs=[dscene.data, int(n_paths), states, hits, alive])
+                if dscene.n_triangles > 0:
+                    wp.launch(wavefront_mesh_kernel, dim=T, device=dev,
+                              inputs=[dscene.data, int(n_paths), states, hits])
                 wp.launch(wavefront_shade_kernel, dim=T, device=dev,
                           inputs=[dscene.data, key, wp.uint32(path_offset), int(n_paths), T, *params, states, hits,
                                   *slot, count])

@@ -104,13 +104,14 @@ class SceneData:
 
 @wp.struct
 class Hit:
-    """Closest intersection. ``prim`` < 0 means the ray escaped."""
+    """Closest intersection. ``prim`` < 0 means the ray escaped; ``face`` >= 0: a mesh triangle."""
 
     prim: int
     t: float
     p: wp.vec3
     ng: wp.vec3
     ns: wp.vec3
+    face: int
 
 
 # ------------------------------------------------------------ primitives
@@ -555,11 +556,11 @@ def bump_normal(prim: Prim, p: wp.vec3, ns: wp.vec3):
 
 # ------------------------------------------------------------ the whole scene
 @wp.func
-def intersect_surface(scene: SceneData, o: wp.vec3, d: wp.vec3):
-    """Closest hit of the ray ``o + t d`` (world, unit ``d``, t > 0) over the analytic
-    primitives and the triangle BVH; ``ns`` without the bump map (see ``shading_normal``)."""
+def closest_analytic(scene: SceneData, o: wp.vec3, d: wp.vec3):
+    """Nearest analytic primitive of the ray ``o + t d``: only ``prim`` and ``t`` are set."""
     hit = Hit()
     hit.prim = -1
+    hit.face = -1
     hit.t = T_MAX
     t_min = TORUS_T_MIN_EPS * scene.eps
     for i in range(scene.n_analytic):
@@ -567,36 +568,43 @@ def intersect_surface(scene: SceneData, o: wp.vec3, d: wp.vec3):
         if t > 0.0 and t < hit.t:
             hit.t = t
             hit.prim = i
-    face = int(-1)
-    bu = float(0.0)
-    bv = float(0.0)
+    return hit
+
+
+@wp.func
+def closest_mesh(scene: SceneData, o: wp.vec3, d: wp.vec3, hit: Hit):
+    """The triangle BVH's hit if closer than ``hit.t``, complete (``p``, ``ng``, interpolated
+    ``ns`` facing ``ng``); otherwise ``hit`` unchanged."""
     if scene.has_mesh == 1:
         q = wp.mesh_query_ray(scene.mesh, o, d, hit.t)
         if q.result and q.t > 0.0:
-            hit.t = q.t
             face = q.face
-            bu = q.u
-            bv = q.v
+            hit.t = q.t
+            hit.face = face
             hit.ng = q.normal
             hit.prim = scene.face_prim[face]
-    if hit.prim < 0:
-        return hit
-    prim = scene.prims[hit.prim]
-    hit.p = o + hit.t * d
-    if face >= 0:
-        i0 = scene.mesh_indices[3 * face]
-        i1 = scene.mesh_indices[3 * face + 1]
-        i2 = scene.mesh_indices[3 * face + 2]
-        # warp barycentrics: p = u * v0 + v * v1 + (1 - u - v) * v2
-        n = (bu * scene.mesh_normals[i0] + bv * scene.mesh_normals[i1]
-             + (1.0 - bu - bv) * scene.mesh_normals[i2])
-        if wp.length_sq(n) > 0.0:
-            hit.ns = wp.normalize(n)
-        else:
-            hit.ns = hit.ng
-        if wp.dot(hit.ns, hit.ng) < 0.0:
-            hit.ns = -hit.ns
-    else:
+            hit.p = o + hit.t * d
+            i0 = scene.mesh_indices[3 * face]
+            i1 = scene.mesh_indices[3 * face + 1]
+            i2 = scene.mesh_indices[3 * face + 2]
+            # warp barycentrics: p = u * v0 + v * v1 + (1 - u - v) * v2
+            n = (q.u * scene.mesh_normals[i0] + q.v * scene.mesh_normals[i1]
+                 + (1.0 - q.u - q.v) * scene.mesh_normals[i2])
+            if wp.length_sq(n) > 0.0:
+                hit.ns = wp.normalize(n)
+            else:
+                hit.ns = hit.ng
+            if wp.dot(hit.ns, hit.ng) < 0.0:
+                hit.ns = -hit.ns
+    return hit
+
+
+@wp.func
+def finish_analytic(scene: SceneData, o: wp.vec3, d: wp.vec3, hit: Hit):
+    """Point and normals of an analytic hit (a mesh hit or a miss is returned unchanged)."""
+    if hit.prim >= 0 and hit.face < 0:
+        prim = scene.prims[hit.prim]
+        hit.p = o + hit.t * d
         if prim.kind == PRIM_SPHERE:
             # re-project onto the surface: removes the float error of o + t d
             hit.p = prim.center + prim.size[0] * wp.normalize(hit.p - prim.center)
@@ -608,6 +616,15 @@ def intersect_surface(scene: SceneData, o: wp.vec3, d: wp.vec3):
         hit.ng = prim_normal(prim, hit.p)
         hit.ns = hit.ng
     return hit
+
+
+@wp.func
+def intersect_surface(scene: SceneData, o: wp.vec3, d: wp.vec3):
+    """Closest hit of the ray ``o + t d`` (world, unit ``d``, t > 0) over the analytic
+    primitives and the triangle BVH; ``ns`` without the bump map (see ``shading_normal``).
+    Three steps, which the wavefront photon schedule runs as separate kernels."""
+    hit = closest_mesh(scene, o, d, closest_analytic(scene, o, d))
+    return finish_analytic(scene, o, d, hit)
 
 
 @wp.func

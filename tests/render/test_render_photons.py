@@ -271,13 +271,14 @@ def test_launch_size_does_not_change_photons(mirror_box):
     assert len(ref) > 0
 
 
-@pytest.mark.parametrize("scene_index", [0, 10])
-def test_wavefront_schedule_gives_the_megakernels_photons(scene_index):
+@pytest.mark.parametrize("scene_index, analytic", [(0, True), (10, True), (10, False)])
+def test_wavefront_schedule_gives_the_megakernels_photons(scene_index, analytic):
     """The two schedules run the same bounce code: identical bytes for procedural scenes with
-    mirrors, glass, bumps and tori, with any number of wavefront slots."""
+    mirrors, glass, bumps and tori, analytic or tessellated into the BVH (the wavefront's mesh
+    kernel), with any number of wavefront slots."""
     from dpm_core.scene import random_scene
 
-    ds = build_device_scene(random_scene(3, scene_index), "cpu")
+    ds = build_device_scene(random_scene(3, scene_index), "cpu", analytic=analytic)
     ref = trace_photons_device(ds, 4_000, 11, path_offset=5).to_host()
     for threads in (1, 333, None):
         got = trace_photons_device(ds, 4_000, 11, path_offset=5, threads=threads, schedule="wavefront").to_host()
