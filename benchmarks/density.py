@@ -11,8 +11,8 @@ baseline (scipy, host, all cores) runs in the same process on the same data.
 
 kNN rows: ``hashgrid`` is the default (cell grid, pilot radius + growing rings, in the device's
 default variant: ``warp`` on CUDA, one warp per query with its buffer in shared memory;
-``thread`` on CPU, each thread with its row of a candidate buffer); the ``thread`` variant
-(``tile`` on CPU) and any tuning rows asked for are timed on the same data, with the fraction of
+``thread`` on CPU, each thread with its row of a candidate buffer); the ``tile`` variant (the
+previous CUDA default) and any tuning rows asked for are timed on the same data, with the fraction of
 indices identical to the default's (differences are float32 distance ties). ``--sorts`` rows are
 also timed on the sparse room. Baselines of earlier code: run this script
 from a checkout of that commit in the same session (docs/benchmarks.md does).
@@ -35,7 +35,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 import warp as wp  # noqa: E402
 
 from dpm_core.density import gather_neighbours, kernel_estimate, knn, ppm_pass, progressive_init  # noqa: E402
-from dpm_core.density.knn import _knn_hashgrid, default_sort, knn_kdtree  # noqa: E402
+from dpm_core.density.knn import (TILE_SORT_MAX, _knn_hashgrid, buffer_capacity, default_sort,  # noqa: E402
+                                  knn_kdtree)
 from dpm_core.device import resolve_device  # noqa: E402
 
 
@@ -97,7 +98,7 @@ def main(argv=None):
                     help="CUDA only: per-kernel and per-copy times of one default kNN call per K "
                          "(wp.timing_begin), to see which phase dominates")
     ap.add_argument("--no-variants", action="store_true",
-                    help="skip the row of the other variant (thread, or tile on CPU)")
+                    help="skip the row of the tile variant")
     ap.add_argument("--cell-scales", type=float, nargs="*", default=[],
                     help="extra kNN rows: grid cell width = this times the estimated K-th radius (default 1)")
     ap.add_argument("--margins", type=float, nargs="*", default=[],
@@ -130,13 +131,13 @@ def main(argv=None):
             same = float((rv[0].numpy() == idx.numpy()).mean())
             rows.append((f"kNN hashgrid K={k} {name}", tv, f"same indices as default {same:.4%}"))
             del rv
-        if not args.no_variants:
-            other = "thread" if default_sort(device, k) != "thread" else "tile"
-            for name, kw in ((f"sort={other}", dict(sort=other)),):
-                tv, rv = timed(lambda: _knn_hashgrid(wqp, wqn, wpp, wpn, k, **kw), device, args.repeat)
-                same = float((rv[0].numpy() == idx.numpy()).mean())
-                rows.append((f"kNN hashgrid K={k} {name}", tv, f"same indices as default {same:.4%}"))
-                del rv
+        # the previous CUDA default (thread per query + tile sort); on CPU, tile beside thread
+        other = "tile" if buffer_capacity(k) <= TILE_SORT_MAX else "thread"
+        if not args.no_variants and other != default_sort(device, k):
+            tv, rv = timed(lambda: _knn_hashgrid(wqp, wqn, wpp, wpn, k, sort=other), device, args.repeat)
+            same = float((rv[0].numpy() == idx.numpy()).mean())
+            rows.append((f"kNN hashgrid K={k} sort={other}", tv, f"same indices as default {same:.4%}"))
+            del rv
         if not args.no_kdtree:
             tk, ref = timed(lambda: knn_kdtree(qp, qn, pp, pn, k), "cpu", 1)
             same = float((ref[0] == idx.numpy()).mean())

@@ -15,8 +15,8 @@ Two implementations give the same neighbours (up to float32 rounding of near-tie
   (``cellgrid``); the GPU path.
 * ``method="kdtree"`` -- ``scipy.spatial.cKDTree`` on the host, exact, the reference.
 
-``method="auto"`` picks ``hashgrid`` on every device (``default_sort`` picks its variant). Measured with ``benchmarks/density.py``
-on the 2-core CPU dev box (docs/density.md has the table): even with Warp running the launch on a
+``method="auto"`` picks ``hashgrid`` on every device (``default_sort`` picks its variant).
+Measured with ``benchmarks/density.py`` on the 2-core CPU dev box (docs/density.md has the table): even with Warp running the launch on a
 single CPU thread, the hash grid beat cKDTree (2 workers, including its tree build and the
 re-query that the side-of-surface rejection forces) by 2.5-4x for K = 50 and 500, 4k-16k queries,
 0.1M-1M plane-ish photons; on a GPU it is the only option that keeps the data on the device.
@@ -398,7 +398,7 @@ CELL_SCALE = 1.5
 def default_sort(device, k: int) -> str:
     """The search variant ``knn`` uses: ``warp`` on CUDA (one warp per query, ``knn_warp``) up to
     its K limit, ``thread`` on the CPU and beyond. ``tile`` (thread per query, then one block per
-    row sorts it) is kept as an option: on an H100 it was 5-40% faster than ``warp`` for K <= 50
+    row sorts it) is kept as an option: on an H100 it was 5-43% faster than ``warp`` for K <= 50
     over 4M evenly spread photons, but 2-9x slower where photons are few and clustered and rings
     grow far (docs/benchmarks.md, eighth measurement)."""
     from dpm_core.density import knn_warp
@@ -424,7 +424,16 @@ def _knn_hashgrid(query_position, query_normal, photon_position, photon_normal, 
     per row sorts; K <= TILE_SORT_MAX / 2). Tuning knobs for the
     benchmark: ``margin`` (pilot radius factor), ``cell_scale`` (grid cell width relative to the
     estimated K-th-neighbour radius), ``sort_block_dim`` (threads per tile-sort block)."""
+    from dpm_core.density import knn_warp  # imports this module's ring helpers
+
     device = query_position.device
+    if sort is None:
+        sort = default_sort(device, k)
+    if sort not in ("tile", "thread", "warp"):
+        raise ValueError(f"knn_hashgrid: sort must be tile, thread or warp, got {sort!r}")
+    if sort == "warp" and not (wp.get_device(device).is_cuda and k <= knn_warp.max_warp_k()):
+        raise ValueError(f"knn_hashgrid: sort=warp needs a CUDA device and k <= "
+                         f"{knn_warp.max_warp_k()}, got {device} and k={k}")
     Q, P = query_position.shape[0], photon_position.shape[0]
     index = wp.empty((Q, k), dtype=wp.int32, device=device)
     dist2 = wp.empty((Q, k), dtype=wp.float32, device=device)
@@ -446,16 +455,7 @@ def _knn_hashgrid(query_position, query_normal, photon_position, photon_normal, 
     dims, cell_width = grid_layout(lo, hi, cell_width, min(max_grid_cells(device), max(2 * P, 4096)))
     max_r = float(min(max_radius, 3.0e38))
     plane = float(min(plane_tolerance, 3.0e38))
-    from dpm_core.density import knn_warp  # imports this module's ring helpers
-
     cap = buffer_capacity(k)
-    if sort is None:
-        sort = default_sort(device, k)
-    if sort not in ("tile", "thread", "warp"):
-        raise ValueError(f"knn_hashgrid: sort must be tile, thread or warp, got {sort!r}")
-    if sort == "warp" and not (wp.get_device(device).is_cuda and k <= knn_warp.max_warp_k()):
-        raise ValueError(f"knn_hashgrid: sort=warp needs a CUDA device and k <= "
-                         f"{knn_warp.max_warp_k()}, got {device} and k={k}")
     cells = build_cell_grid(photon_position, photon_normal, lo, hi, cell_width, dims)
     if sort == "warp":
         wcap = knn_warp.warp_capacity(k)
