@@ -146,6 +146,14 @@ def search_limit(x: wp.vec3, box_lo: wp.vec3, box_hi: wp.vec3, max_radius: float
 
 
 @wp.func
+def ring_skips_cell(g: CellGrid, x: wp.vec3, a: int, b: int, c: int, lo2: float, hi2: float):
+    """Cell (a, b, c) holds no photon with lo2 <= d^2 < hi2 from x: wholly beyond the ring (or
+    the K-th distance, passed as hi2 once known) or wholly inside the previous ring. The factors
+    keep a cell whose bound ties the radius within float rounding."""
+    return cell_min_dist2(g, x, a, b, c) > hi2 * 1.00001 or cell_max_dist2(g, x, a, b, c) < lo2 * 0.99999
+
+
+@wp.func
 def next_ring(r: float, k: int, found: int, r_stop: float):
     """Outer radius of the next ring: grow by ~sqrt(k / found) (surface densities), 1.25-4x."""
     g = float(2.0)
@@ -253,9 +261,7 @@ def knn_select_kernel(
             for a in range(c0[0], c1[0] + 1):
                 for b in range(c0[1], c1[1] + 1):
                     for c in range(c0[2], c1[2] + 1):
-                        if cell_min_dist2(g, x, a, b, c) > wp.min(hi2, top) * 1.00001:
-                            continue
-                        if cell_max_dist2(g, x, a, b, c) < lo2 * 0.99999:
+                        if ring_skips_cell(g, x, a, b, c, lo2, wp.min(hi2, top)):
                             continue
                         cell = cell_index(g, a, b, c)
                         for j in range(g.cell_start[cell], g.cell_end[cell]):

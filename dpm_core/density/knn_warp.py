@@ -31,9 +31,8 @@ per cap.
 # No `from __future__ import annotations`: wp.func_native reads the stubs' return annotations as types.
 import warp as wp
 
-from dpm_core.density.cellgrid import (CellGrid, cell_index, cell_max_dist2, cell_min_dist2,
-                                       cell_range_hi, cell_range_lo)
-from dpm_core.density.knn import next_ring, pilot_radius, search_limit
+from dpm_core.density.cellgrid import CellGrid, cell_index, cell_range_hi, cell_range_lo
+from dpm_core.density.knn import next_ring, pilot_radius, ring_skips_cell, search_limit
 
 # Static shared memory of one block, holding its warps' buffers: 5 buffers of cap 1024 (K <= 496)
 # exactly; 5 such blocks fit in an H100 SM's 228 KB.
@@ -284,9 +283,7 @@ def knn_warp_kernel(g: CellGrid, query_position: wp.array(dtype=wp.vec3),
                 for b in range(c0[1], c1[1] + 1):
                     top = warp_top(buf, cap)
                     for c in range(c0[2], c1[2] + 1):
-                        if cell_min_dist2(g, x, a, b, c) > wp.min(hi2, top) * 1.00001:
-                            continue
-                        if cell_max_dist2(g, x, a, b, c) < lo2 * 0.99999:
+                        if ring_skips_cell(g, x, a, b, c, lo2, wp.min(hi2, top)):
                             continue
                         cell = cell_index(g, a, b, c)
                         s = g.cell_start[cell]
