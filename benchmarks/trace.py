@@ -9,8 +9,8 @@ Rows (all in one run, same device, same paths):
                         leaf, for each ``--bvh c:l`` (default: SAH, 1 per leaf on CUDA; Warp's
                         own CUDA default is LBVH with 4 per leaf)
 * ``primitives-host``   ``trace_photons`` (device trace + copy of the photons to host numpy)
-* ``<row>+wf``          with ``--wavefront``: the row with the wavefront schedule (intersection
-                        and shading kernels in turn over path slots in device memory)
+* ``<row>+wf``          with ``--wavefront``: the row with the wavefront schedule (analytic,
+                        BVH and shading kernels in turn over path slots in device memory)
 
 Timings include the prefix-sum compaction of the photons in device memory and
 exclude compilation (one warm-up launch per row). Example:

@@ -349,6 +349,30 @@ def _check(n_paths: int, path_offset: int, max_depth: int, max_stored: int, rr_d
                          "trace in chunks (iter_photon_chunks)")
 
 
+def _trace_wavefront(dscene: DeviceScene, key, path_offset: int, n_paths: int, T: int, params: list,
+                     slot: list, count: wp.array, buffers: PhotonBuffers) -> None:
+    """The wavefront schedule: T path slots, per bounce the analytic, BVH (scenes with
+    triangles) and shading kernels, until a check of the alive flags finds every slot done."""
+    dev = dscene.device
+    states, hits, alive, any_alive = buffers.wavefront(T)
+    wp.launch(wavefront_start_kernel, dim=T, device=dev,
+              inputs=[dscene.data, key, wp.uint32(path_offset), int(n_paths), states])
+    while True:
+        alive.zero_()
+        for _ in range(WAVEFRONT_CHECK_EVERY):
+            wp.launch(wavefront_analytic_kernel, dim=T, device=dev,
+                      inputs=[dscene.data, int(n_paths), states, hits, alive])
+            if dscene.n_triangles > 0:
+                wp.launch(wavefront_mesh_kernel, dim=T, device=dev, inputs=[dscene.data, int(n_paths), states, hits])
+            wp.launch(wavefront_shade_kernel, dim=T, device=dev,
+                      inputs=[dscene.data, key, wp.uint32(path_offset), int(n_paths), T, *params, states, hits,
+                              *slot, count])
+        any_alive.zero_()
+        wp.launch(any_nonzero_kernel, dim=alive.shape[0], device=dev, inputs=[alive, any_alive])
+        if int(any_alive.numpy()[0]) == 0:
+            return
+
+
 def trace_photons_device(dscene: DeviceScene, n_paths: int, seed: int, *, path_offset: int = 0,
                          max_depth: int = 16, max_stored: int = 5, rr_depth: int = 3,
                          buffers: PhotonBuffers | None = None, threads: int | None = None,
@@ -362,9 +386,11 @@ def trace_photons_device(dscene: DeviceScene, n_paths: int, seed: int, *, path_o
     same photons, since each path's result depends only on (seed, path index).
     ``schedule``: ``megakernel`` (one kernel, each thread traces its paths to the end) or
     ``wavefront`` (``threads`` path slots whose state lives in device memory; per bounce an
-    analytic-primitive kernel, a BVH kernel and a shading kernel, until every slot is done). Both run the same
-    bounce code (``advance``) and give identical photons."""
+    analytic-primitive kernel, a BVH kernel and a shading kernel, until every slot is done).
+    Both run the same bounce code (``advance``) and give identical photons."""
     _check(n_paths, path_offset, max_depth, max_stored, rr_depth)
+    if schedule not in ("megakernel", "wavefront"):
+        raise ValueError(f"schedule: must be megakernel or wavefront, got {schedule!r}")
     dev = dscene.device
     buffers = buffers if buffers is not None else PhotonBuffers(dev)
     if n_paths == 0:
@@ -372,8 +398,6 @@ def trace_photons_device(dscene: DeviceScene, n_paths: int, seed: int, *, path_o
         return DevicePhotons(*out, n_photons=0, n_emitted=0, seed=seed, path_offset=path_offset)
     slot = buffers.slots(n_paths, max_stored)
     count, offset = buffers.count[:n_paths], buffers.offset[:n_paths]
-    if schedule not in ("megakernel", "wavefront"):
-        raise ValueError(f"schedule: must be megakernel or wavefront, got {schedule!r}")
     key = wp.uint32(int(seed) & 0xFFFFFFFF)
     params = [int(max_depth), int(max_stored), int(rr_depth)]
     if schedule == "megakernel":
@@ -382,24 +406,7 @@ def trace_photons_device(dscene: DeviceScene, n_paths: int, seed: int, *, path_o
                   inputs=[dscene.data, key, wp.uint32(path_offset), int(n_paths), T, *params, *slot, count])
     else:
         T = max(1, min(n_paths, threads or WAVEFRONT_SLOTS))
-        states, hits, alive, any_alive = buffers.wavefront(T)
-        wp.launch(wavefront_start_kernel, dim=T, device=dev,
-                  inputs=[dscene.data, key, wp.uint32(path_offset), int(n_paths), states])
-        while True:
-            alive.zero_()
-            for _ in range(WAVEFRONT_CHECK_EVERY):
-                wp.launch(wavefront_analytic_kernel, dim=T, device=dev,
-                          inputs=[dscene.data, int(n_paths), states, hits, alive])
-                if dscene.n_triangles > 0:
-                    wp.launch(wavefront_mesh_kernel, dim=T, device=dev,
-                              inputs=[dscene.data, int(n_paths), states, hits])
-                wp.launch(wavefront_shade_kernel, dim=T, device=dev,
-                          inputs=[dscene.data, key, wp.uint32(path_offset), int(n_paths), T, *params, states, hits,
-                                  *slot, count])
-            any_alive.zero_()
-            wp.launch(any_nonzero_kernel, dim=alive.shape[0], device=dev, inputs=[alive, any_alive])
-            if int(any_alive.numpy()[0]) == 0:
-                break
+        _trace_wavefront(dscene, key, path_offset, n_paths, T, params, slot, count, buffers)
     wp.utils.array_scan(count, offset, inclusive=False)
     wp.launch(scan_total_kernel, dim=1, device=dev, inputs=[count, offset, n_paths, buffers.total])
     n = int(buffers.total.numpy()[0])
