@@ -106,7 +106,7 @@ def main() -> None:
     ap.add_argument("--wavefront", action="store_true",
                     help="also time every row with the wavefront schedule (row name+wf)")
     ap.add_argument("--profile", action="store_true",
-                    help="CUDA: per-kernel device times of one launch of each row (wp.timing_begin)")
+                    help="CUDA: device time per kernel of one launch of each row and schedule (wp.timing_begin)")
     ap.add_argument("--rows", nargs="*", default=None,
                     help="only rows whose name starts with one of these (the first row is the ratio's base)")
     args = ap.parse_args()
@@ -140,12 +140,13 @@ def main() -> None:
                     rows.append((name + ("+wf" if schedule == "wavefront" else "")
                                  + (f"@T{threads}" if threads else ""), ds, dt, n))
             if args.profile and wp.get_device(device).is_cuda:
-                buffers = PhotonBuffers(ds.device)
-                trace_photons_device(ds, n_paths, 1, buffers=buffers)
-                wp.synchronize_device(device)
-                wp.timing_begin(cuda_filter=wp.TIMING_ALL)
-                trace_photons_device(ds, n_paths, 1, path_offset=n_paths, buffers=buffers)
-                profiles.append((name, wp.timing_end()))
+                for schedule in ("megakernel", "wavefront") if args.wavefront else ("megakernel",):
+                    buffers = PhotonBuffers(ds.device)
+                    trace_photons_device(ds, n_paths, 1, buffers=buffers, schedule=schedule)
+                    wp.synchronize_device(device)
+                    wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+                    trace_photons_device(ds, n_paths, 1, path_offset=n_paths, buffers=buffers, schedule=schedule)
+                    profiles.append((name + ("+wf" if schedule == "wavefront" else ""), wp.timing_end()))
         if wanted("primitives-host"):
             ds = build_device_scene(base, device)
             dt, n = time_host(ds, n_paths, 1, args.repeat, args.chunk)
@@ -159,9 +160,14 @@ def main() -> None:
         print(f"{name:<28} {ds.n_analytic:>8} {ds.n_triangles:>9} {n:>9} {dt:>8.3f} {n_paths / dt:>10.3g} "
               f"{n / dt:>10.3g} {ref / dt:>8.2f}x")
     for name, results in profiles:
-        print(f"\nprofile of one launch, {name} (device activities):")
+        print(f"\nprofile of one launch, {name} (device activities, summed per name):")
+        total: dict[str, list] = {}
         for r in results:
-            print(f"  {r.name[:70]:<70} {r.elapsed:9.3f} ms")
+            total.setdefault(r.name[:64], [0.0, 0])
+            total[r.name[:64]][0] += r.elapsed
+            total[r.name[:64]][1] += 1
+        for activity, (ms, calls) in sorted(total.items(), key=lambda kv: -kv[1][0]):
+            print(f"  {activity:<64} {calls:>5}x {ms:9.3f} ms")
 
 
 if __name__ == "__main__":
