@@ -21,6 +21,8 @@ import math
 import numpy as np
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})  # nothing is differentiated: half the generated code
+
 INF32 = float(np.float32(np.inf))
 
 

@@ -49,6 +49,8 @@ import warp as wp
 
 from dpm_core.density._arrays import device_of, is_torch, kind_of, to_kind, to_wp
 
+wp.set_module_options({"enable_backward": False})  # nothing is differentiated: half the generated code
+
 KERNELS = {"uniform": 0, "cone": 1, "epanechnikov": 2}
 LEARNED = 3
 

@@ -64,6 +64,8 @@ from dpm_core.density.cellgrid import (INF32, CellGrid, bbox_device, build_cell_
                                        cell_max_dist2, cell_min_dist2, cell_range_hi, cell_range_lo,
                                        cell_width_floor, grid_layout, max_grid_cells, photon_bbox)
 
+wp.set_module_options({"enable_backward": False})  # nothing is differentiated: half the generated code
+
 
 
 class KnnResult(NamedTuple):

@@ -34,6 +34,8 @@ import warp as wp
 from dpm_core.density.cellgrid import CellGrid, cell_index, cell_range_hi, cell_range_lo
 from dpm_core.density.knn import next_ring, pilot_radius, ring_skips_cell, search_limit
 
+wp.set_module_options({"enable_backward": False})  # nothing is differentiated: half the generated code
+
 # Static shared memory of one block, holding its warps' buffers: 5 buffers of cap 1024 (K <= 496)
 # exactly; 5 such blocks fit in an H100 SM's 228 KB.
 SHARED_BYTES = 5 * (8 * 1024 + 16)

@@ -68,6 +68,8 @@ from dpm_core.density.cellgrid import (CellGrid, build_cell_grid, cell_index, ce
                                        cell_range_lo, grid_layout, max_grid_cells, photon_bbox)
 from dpm_core.density.knn import same_side
 
+wp.set_module_options({"enable_backward": False})  # nothing is differentiated: half the generated code
+
 PI64 = wp.constant(wp.float64(math.pi))  # wp.pi is float32: 3e-8 off
 LUMINANCE = wp.constant(wp.vec3d(0.2126, 0.7152, 0.0722))
 

@@ -26,6 +26,8 @@ from .materials import dielectric_event, mirror_direction
 from .scene import DeviceScene
 from .shapes import MAT_DIELECTRIC, MAT_DIFFUSE, MAT_MIRROR, SceneData, intersect_scene, spawn_origin
 
+wp.set_module_options({"enable_backward": False})  # nothing is differentiated: half the generated code
+
 
 @wp.struct
 class PinholeCamera:

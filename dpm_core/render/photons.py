@@ -39,6 +39,8 @@ from .scene import DeviceScene
 from .shapes import (MAT_DIFFUSE, MAT_MIRROR, Hit, SceneData, closest_analytic, closest_mesh, finish_analytic,
                      intersect_surface, shading_normal, spawn_origin)
 
+wp.set_module_options({"enable_backward": False})  # nothing is differentiated: half the generated code
+
 MAX_PATH_INDEX = 2 ** 32  # path indices are uint32
 
 # random-number dimensions: 5 for emission, then 4 per bounce

@@ -11,6 +11,8 @@ import warp as wp
 from .scene import DeviceScene
 from .shapes import SceneData, intersect_scene
 
+wp.set_module_options({"enable_backward": False})  # nothing is differentiated: half the generated code
+
 
 @dataclass
 class RayHits:
