@@ -5,9 +5,8 @@ Rows (all in one run, same device, same paths):
 * ``primitives``        a procedural room (analytic sphere/box/cylinder/quad/torus, no BVH)
 * ``primitives-tess``   baseline: the same room with every shape tessellated into the BVH
 * ``mesh-150k``         a procedural room plus a ~150k-triangle glass blob loaded from OBJ
-* ``mesh-150k-<c>-<l>`` the same with the BVH built by constructor ``c`` with ``l`` triangles per
-                        leaf, for each ``--bvh c:l`` (default: SAH, 1 per leaf on CUDA; Warp's
-                        own CUDA default is LBVH with 4 per leaf)
+* ``mesh-150k-leaf<l>``  the same with at most ``l`` triangles per BVH leaf, for each ``--leaf l``
+                        (the default row: 4)
 * ``primitives-host``   ``trace_photons`` (device trace + copy of the photons to host numpy)
 * ``<row>+wf``          with ``--wavefront``: the row with the wavefront schedule (analytic,
                         BVH and shading kernels in turn over path slots in device memory)
@@ -17,7 +16,7 @@ exclude compilation (one warm-up launch per row). Example:
 
     .venv/bin/python benchmarks/trace.py --device cpu --paths 200000
     .venv/bin/python benchmarks/trace.py --device cuda --paths 16777216
-    .venv/bin/python benchmarks/trace.py --device cuda --rows mesh --bvh lbvh:1 sah:1 sah:4
+    .venv/bin/python benchmarks/trace.py --device cuda --rows mesh --leaf 1 2 8
 """
 
 from __future__ import annotations
@@ -99,8 +98,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0, help="procedural scene seed")
     ap.add_argument("--index", type=int, default=10, help="procedural scene index (10: 9 shapes, no torus)")
     ap.add_argument("--chunk", type=int, default=2 ** 20, help="chunk size of the host row")
-    ap.add_argument("--bvh", nargs="*", default=["lbvh:4"],
-                    help="extra mesh-150k rows, BVH constructor:leaf size each (lbvh, sah, median, cubql)")
+    ap.add_argument("--leaf", type=int, nargs="*", default=[],
+                    help="extra mesh-150k rows, one per BVH leaf size (most triangles per leaf)")
     ap.add_argument("--threads", type=int, nargs="*", default=[],
                     help="also time every row at these launch sizes (row name@T<n>)")
     ap.add_argument("--wavefront", action="store_true",
@@ -120,20 +119,14 @@ def main() -> None:
         builders = [("primitives", lambda: build_device_scene(base, device)),
                     ("primitives-tess", lambda: build_device_scene(base, device, analytic=False)),
                     ("mesh-150k", lambda: build_device_scene(mesh, device))]
-        for spec in args.bvh:
-            c, _, leaf = spec.partition(":")
-            builders.append((f"mesh-150k-{c}-{leaf or 'default'}",
-                             lambda c=c, leaf=leaf: build_device_scene(
-                                 mesh, device, bvh_constructor=c, bvh_leaf_size=int(leaf) if leaf else None)))
+        for leaf in args.leaf:
+            builders.append((f"mesh-150k-leaf{leaf}",
+                             lambda leaf=leaf: build_device_scene(mesh, device, bvh_leaf_size=leaf)))
         wanted = lambda name: args.rows is None or any(name.startswith(r) for r in args.rows)  # noqa: E731
         for name, build in builders:
             if not wanted(name):
                 continue
-            try:
-                ds = build()
-            except Exception as e:  # noqa: BLE001 -- not every Warp build offers every constructor
-                print(f"{name} skipped: {e}")
-                continue
+            ds = build()
             for schedule in ("megakernel", "wavefront") if args.wavefront else ("megakernel",):
                 for threads in [None, *args.threads]:
                     dt, n = time_device(ds, n_paths, 1, args.repeat, threads, schedule)

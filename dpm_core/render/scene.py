@@ -20,6 +20,7 @@ from ..scene import model as m
 from ..scene.io import scene_hash
 from ..scene.meshfile import load_mesh
 from . import geometry as geo
+from .bvh import build_bvh, empty_bvh, upload_bvh
 from .shapes import (MAT_DIELECTRIC, MAT_DIFFUSE, MAT_MIRROR, PRIM_BOX, PRIM_CYLINDER, PRIM_MESH,
                      PRIM_QUAD, PRIM_SPHERE, PRIM_TORUS, Light, Material, Prim, SceneData)
 
@@ -110,8 +111,7 @@ def _mesh_shape_local(shape: m.Shape, root: str | None, n_minor: int):
 
 def build_device_scene(scene: m.Scene, device: str = "cpu", *, analytic: bool = True,
                        torus_segments: int = 48, eps: float | None = None,
-                       bvh_constructor: str = "sah", bvh_leaf_size: int | None = None
-                       ) -> DeviceScene:
+                       bvh_leaf_size: int = 4) -> DeviceScene:
     """Upload ``scene`` to ``device`` (``cpu`` or ``cuda[:N]``).
 
     ``analytic=True``: sphere/quad/box/cylinder/torus are intersected analytically,
@@ -119,10 +119,8 @@ def build_device_scene(scene: m.Scene, device: str = "cpu", *, analytic: bool = 
     into the BVH (comparison and benchmark baseline); only then does
     ``torus_segments`` apply (segments around the tube, proportionally more around
     the ring). ``eps``: ray-origin offset in metres (default 1e-5 of the scene's
-    bounding-box diagonal, at least 1e-6). ``bvh_constructor`` and ``bvh_leaf_size``: passed
-    to ``wp.Mesh``. Default: SAH (built on the host, also for CUDA) with 1 triangle per leaf on
-    CUDA and Warp's 4 on the CPU; on an H100 that traced the 150k-triangle benchmark mesh 1.43x
-    faster than Warp's CUDA default (LBVH, 4 per leaf); ``benchmarks/trace.py --bvh`` compares.
+    bounding-box diagonal, at least 1e-6). ``bvh_leaf_size``: most triangles per BVH leaf
+    (:func:`.bvh.build_bvh`; ``benchmarks/trace.py --leaf`` compares).
     """
     wp.init()
     materials: list[Material] = []
@@ -226,18 +224,15 @@ def build_device_scene(scene: m.Scene, device: str = "cpu", *, analytic: bool = 
         F = np.concatenate(faces).astype(np.int32).ravel()
         N = np.concatenate(normals)
         N = (N / np.linalg.norm(N, axis=1, keepdims=True)).astype(np.float32)
-        if bvh_leaf_size is None:
-            bvh_leaf_size = 1 if wp.get_device(dev).is_cuda else 4
-        mesh = wp.Mesh(points=arr(V, wp.vec3), indices=arr(F, wp.int32), bvh_constructor=bvh_constructor,
-                       bvh_leaf_size=bvh_leaf_size)
-        keep.append(mesh)
-        d.mesh, d.has_mesh = mesh.id, 1
-        d.mesh_indices = mesh.indices  # the BVH's own copy: no second upload
+        d.bvh, d.has_mesh = upload_bvh(build_bvh(V, F.reshape(-1, 3), bvh_leaf_size), dev), 1
+        keep.append(d.bvh)
+        d.mesh_indices = arr(F, wp.int32)
         d.mesh_normals = arr(N, wp.vec3)
         d.face_prim = arr(np.concatenate(face_prim), wp.int32)
         n_tri = len(F) // 3
     else:
-        d.mesh, d.has_mesh = wp.uint64(0), 0
+        d.bvh, d.has_mesh = empty_bvh(dev), 0
+        keep.append(d.bvh)
         d.mesh_indices = arr(np.zeros(3, np.int32), wp.int32)
         d.mesh_normals = arr(np.zeros((1, 3), np.float32), wp.vec3)
         d.face_prim = arr(np.zeros(1, np.int32), wp.int32)

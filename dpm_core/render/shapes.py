@@ -6,8 +6,9 @@ One intersection mechanism (see docs/render.md for the measurement behind it):
   capped cylinder, torus (float64 quartic, roots isolated through its
   derivatives) -- in one flat array of :class:`Prim` records that every ray
   loops over (scenes have at most a few dozen of them);
-* one ``wp.Mesh`` BVH, in world space, holding every triangle mesh (OBJ/PLY),
-  queried with ``wp.mesh_query_ray``. Procedural scenes need no BVH.
+* one triangle BVH (:mod:`.bvh`: binned SAH, watertight closest-hit traversal),
+  in world space, holding every triangle mesh (OBJ/PLY). Procedural scenes need
+  no BVH.
 
 All positions and directions are world frame, metres; ray directions are unit
 vectors so ``t`` is a distance in metres. The geometric normal ``ng`` is
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import warp as wp
 
+from .bvh import Bvh, bvh_closest
 from .sampling import pcg
 
 PRIM_SPHERE = wp.constant(0)
@@ -91,7 +93,7 @@ class SceneData:
     prims: wp.array(dtype=Prim)
     n_analytic: int                       # prims[0:n_analytic] are intersected analytically
     materials: wp.array(dtype=Material)
-    mesh: wp.uint64                       # wp.Mesh id (valid only when has_mesh == 1)
+    bvh: Bvh                              # every triangle (valid only when has_mesh == 1)
     has_mesh: int
     mesh_normals: wp.array(dtype=wp.vec3)  # smooth per-vertex normals, world
     mesh_indices: wp.array(dtype=wp.int32)  # 3 per face
@@ -576,20 +578,20 @@ def closest_mesh(scene: SceneData, o: wp.vec3, d: wp.vec3, hit: Hit):
     """The triangle BVH's hit if closer than ``hit.t``, complete (``p``, ``ng``, interpolated
     ``ns`` facing ``ng``); otherwise ``hit`` unchanged."""
     if scene.has_mesh == 1:
-        q = wp.mesh_query_ray(scene.mesh, o, d, hit.t)
-        if q.result and q.t > 0.0:
-            face = q.face
-            hit.t = q.t
+        b = bvh_closest(scene.bvh, o, d, hit.t)
+        face = b.face
+        if face >= 0:
+            hit.t = b.t
             hit.face = face
-            hit.ng = q.normal
+            hit.ng = b.ng
             hit.prim = scene.face_prim[face]
             hit.p = o + hit.t * d
             i0 = scene.mesh_indices[3 * face]
             i1 = scene.mesh_indices[3 * face + 1]
             i2 = scene.mesh_indices[3 * face + 2]
-            # warp barycentrics: p = u * v0 + v * v1 + (1 - u - v) * v2
-            n = (q.u * scene.mesh_normals[i0] + q.v * scene.mesh_normals[i1]
-                 + (1.0 - q.u - q.v) * scene.mesh_normals[i2])
+            # barycentrics: p = u * v0 + v * v1 + (1 - u - v) * v2
+            n = (b.u * scene.mesh_normals[i0] + b.v * scene.mesh_normals[i1]
+                 + (1.0 - b.u - b.v) * scene.mesh_normals[i2])
             if wp.length_sq(n) > 0.0:
                 hit.ns = wp.normalize(n)
             else:
