@@ -25,8 +25,8 @@ import warp as wp
 
 LEAF_BITS = 3                # up to 8 triangles per leaf
 MAX_LEAF = 1 << LEAF_BITS
-STACK_SIZE = 64              # traversal stack; the builder keeps the depth below it
-MAX_DEPTH = STACK_SIZE - 1
+STACK_SIZE = 32              # traversal stack (zero-initialised per query: keep it short)
+MAX_DEPTH = STACK_SIZE - 1   # deepest leaf; a traversal holds at most MAX_DEPTH pending nodes
 N_BINS = 16
 
 
@@ -51,8 +51,9 @@ def build_bvh(vertices: np.ndarray, faces: np.ndarray, leaf_size: int = 4) -> Bv
     """Binned SAH (16 bins per axis, traversal cost 1, triangle cost 1), built level by level:
     every node of a level is split in one vectorised pass. A node becomes a leaf when it has at
     most ``leaf_size`` triangles and splitting does not lower the SAH cost; a node whose
-    centroids coincide, or any node below depth ``MAX_DEPTH - log2(F)``, is split at the median
-    of its centroids along its widest axis, so the depth stays below ``STACK_SIZE``."""
+    centroids coincide, or whose depth plus log2 of its triangle count reaches ``MAX_DEPTH``, is
+    split at the median of its centroids along its widest axis (halving from there on keeps every
+    leaf at depth <= ``MAX_DEPTH``, so the traversal stack cannot overflow)."""
     if not 1 <= leaf_size <= MAX_LEAF:
         raise ValueError(f"bvh leaf_size: must be in 1..{MAX_LEAF}, got {leaf_size}")
     V = np.asarray(vertices, np.float32)
@@ -65,7 +66,6 @@ def build_bvh(vertices: np.ndarray, faces: np.ndarray, leaf_size: int = 4) -> Bv
     lo_t, hi_t = tri.min(1), tri.max(1)
     cen = 0.5 * (lo_t + hi_t)
     n = len(tri)
-    median_depth = max(1, MAX_DEPTH - int(np.ceil(np.log2(max(n, 2)))) - 1)
 
     order = np.arange(n)
     # the nodes of a level are (first, count) ranges of `order`; slot = 2 * parent + side
@@ -119,7 +119,8 @@ def build_bvh(vertices: np.ndarray, faces: np.ndarray, leaf_size: int = 4) -> Bv
         with np.errstate(invalid="ignore", divide="ignore"):
             split_cost = 1.0 + best_cost / np.where(area > 0, area, 1)
         leaf = (seg_count <= leaf_size) & ~(split_cost < seg_count)
-        median = ~leaf & (~np.isfinite(best_cost) | (depth >= median_depth))
+        deep = depth + np.ceil(np.log2(seg_count)) >= MAX_DEPTH
+        median = ~leaf & (~np.isfinite(best_cost) | deep)
         # sides: 0 left, 1 right
         side = (b[np.arange(len(prim)), best_ax[seg_id]] > best_bin[seg_id]).astype(np.int64)
         if median.any():

@@ -142,3 +142,17 @@ def test_coincident_centroids_single_triangle_and_bad_input():
         build_bvh(V, F, MAX_LEAF + 1)
     with pytest.raises(ValueError, match="no triangles"):
         build_bvh(V, np.zeros((0, 3), np.int64))
+
+
+def test_depth_stays_within_the_stack_on_a_degenerate_distribution():
+    """Triangles at x = 1.6^k: binned SAH splits one triangle off per level (depth ~ 120
+    without the guard); the median split takes over so that no leaf is deeper than MAX_DEPTH."""
+    x = (1.6 ** np.arange(120)).astype(np.float32)
+    z = np.zeros_like(x)
+    V = np.stack([np.stack([x, z, z], 1), np.stack([x, z + 1, z], 1), np.stack([x, z, z + 1], 1)], 1).reshape(-1, 3)
+    F = np.arange(len(V)).reshape(-1, 3)
+    b = build_bvh(V, F, 1)
+    assert MAX_DEPTH - 8 <= b.depth <= MAX_DEPTH   # the guard was needed, and it held
+    check_tree(b, len(F), 1)
+    t, face, _ = query(b, np.array([[-1.0, 0.2, 0.2]], np.float32), np.array([[1.0, 0.0, 0.0]], np.float32))
+    assert face[0] == 0 and abs(t[0] - 2.0) < 1e-6
