@@ -33,6 +33,7 @@ run: setup
 # The CPU-sized runs recorded in docs/benchmarks.md (GPU commands are listed there too).
 bench: setup
 	$(PY) benchmarks/trace.py --device cpu --paths 200000
+	$(PY) benchmarks/bvh.py --device cpu --rays 65536
 	$(PY) benchmarks/density.py --device cpu --queries 4096 --photons 100000
 	$(PY) benchmarks/gt.py --device cpu --paths 1e6 --per-pass 50000 --width 64 --height 64
 	$(PY) benchmarks/estimators.py --device cpu --size 48 --reference 4e6 --scene data/scenes/glass_ball.yaml data/scenes/rings.yaml data/scenes/water_pool.yaml
