@@ -154,7 +154,7 @@ def build_bvh(vertices: np.ndarray, faces: np.ndarray, leaf_size: int = 4) -> Bv
         _, lo, hi = slot_boxes[0]
         nodes = np.stack([lo[0], hi[0], lo[0], hi[0]])[None].astype(np.float32)
         childs = np.full((1, 2), _leaf_code(np.array([0]), np.array([n]))[0], np.int32)
-        return BvhArrays(nodes, childs, tri[order].copy(), order.astype(np.int32), 1)
+        return BvhArrays(nodes, childs, tri[order], order.astype(np.int32), 1)
     nodes = np.empty((n_inner, 4, 3), np.float32)
     childs = np.empty((n_inner, 2), np.int64)
     for (slots, lo, hi), (_, code) in zip(slot_boxes[1:], codes[1:]):
@@ -163,7 +163,7 @@ def build_bvh(vertices: np.ndarray, faces: np.ndarray, leaf_size: int = 4) -> Bv
         nodes[parent, 2 * s + 1] = hi
         childs[parent, s] = code
     assert depth - 1 <= MAX_DEPTH, depth
-    return BvhArrays(nodes, childs.astype(np.int32), tri[order].copy(), order.astype(np.int32), depth - 1)
+    return BvhArrays(nodes, childs.astype(np.int32), tri[order], order.astype(np.int32), depth - 1)
 
 
 def _ranges(first: np.ndarray, count: np.ndarray) -> np.ndarray:
