@@ -16,6 +16,7 @@ wp.set_module_options({"enable_backward": False})
 
 EMPTY = -(1 << 30)
 
+
 def collapse(b: BvhArrays):
     """(boxes (N, 8, 3), child codes (N, 4)) of the 4-wide tree; EMPTY marks unused slots."""
     def area(lo, hi):
@@ -48,12 +49,14 @@ def collapse(b: BvhArrays):
             code[j, s] = index[c] if c >= 0 else c
     return box, code.astype(np.int32)
 
+
 @wp.struct
 class Bvh4:
     nodes: wp.array(dtype=wp.vec3)   # 8 per node
     child: wp.array(dtype=wp.vec4i)
     tri: wp.array(dtype=wp.vec3)
     face: wp.array(dtype=wp.int32)
+
 
 def upload_wide(b: BvhArrays, device) -> "Bvh4":
     box, code = collapse(b)
@@ -64,7 +67,9 @@ def upload_wide(b: BvhArrays, device) -> "Bvh4":
     d.face = wp.array(b.face, dtype=wp.int32, device=device)
     return d
 
+
 stack_t = wp.types.vector(length=96, dtype=wp.int32)  # up to 3 pushes per level
+
 
 @wp.func
 def bvh4_closest_face(bvh: Bvh4, o: wp.vec3, d: wp.vec3, t_max: float):
@@ -132,6 +137,7 @@ def bvh4_closest_face(bvh: Bvh4, o: wp.vec3, d: wp.vec3, t_max: float):
     if best >= 0:
         f = bvh.face[best]
     return f
+
 
 @wp.kernel
 def query_wide(bvh: Bvh4, o: wp.array(dtype=wp.vec3), d: wp.array(dtype=wp.vec3),
