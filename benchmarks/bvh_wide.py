@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from dpm_core.render.bvh import LEAF_BITS, MAX_LEAF, BvhArrays, _box_entry, _tri_dist
+from dpm_core.render.bvh import BvhArrays, _box_entry, leaf_closest, ray_setup
 
 wp.set_module_options({"enable_backward": False})
 
@@ -73,28 +73,11 @@ stack_t = wp.types.vector(length=96, dtype=wp.int32)  # up to 3 pushes per level
 
 @wp.func
 def bvh4_closest_face(bvh: Bvh4, o: wp.vec3, d: wp.vec3, t_max: float):
-    dd = d
-    for i in range(3):
-        if dd[i] == 0.0:
-            dd[i] = 1.0e-20
-    inv = wp.vec3(1.0 / dd[0], 1.0 / dd[1], 1.0 / dd[2])
-    ad = wp.vec3(wp.abs(d[0]), wp.abs(d[1]), wp.abs(d[2]))
-    kz = int(0)
-    if ad[1] > ad[kz]:
-        kz = 1
-    if ad[2] > ad[kz]:
-        kz = 2
-    kx = (kz + 1) % 3
-    ky = (kx + 1) % 3
-    if d[kz] < 0.0:
-        tmp = kx
-        kx = ky
-        ky = tmp
-    sx = d[kx] / d[kz]
-    sy = d[ky] / d[kz]
-    sz = 1.0 / d[kz]
+    inv, kx, ky, kz, sx, sy, sz = ray_setup(d)
     best_t = t_max
     best = int(-1)
+    bu = float(0.0)
+    bv = float(0.0)
     stack = stack_t()
     sp = int(0)
     node = int(0)
@@ -108,14 +91,8 @@ def bvh4_closest_face(bvh: Bvh4, o: wp.vec3, d: wp.vec3, t_max: float):
                 te = _box_entry(bvh.nodes[8 * node + 2 * j], bvh.nodes[8 * node + 2 * j + 1], o, inv, best_t)
                 if te < best_t:
                     if code < 0:
-                        x = -(code + 1)
-                        first = x >> LEAF_BITS
-                        for k in range(first, first + (x & (MAX_LEAF - 1)) + 1):
-                            t, U, V, det = _tri_dist(bvh.tri[3 * k], bvh.tri[3 * k + 1], bvh.tri[3 * k + 2], o,
-                                                     kx, ky, kz, sx, sy, sz)
-                            if t > 0.0 and t < best_t:
-                                best_t = t
-                                best = k
+                        best_t, best, bu, bv = leaf_closest(bvh.tri, code, o, kx, ky, kz, sx, sy, sz,
+                                                            best_t, best, bu, bv)
                     else:
                         if te < near_t:
                             if near >= 0:

@@ -264,8 +264,9 @@ def _tri_dist(a: wp.vec3, b: wp.vec3, c: wp.vec3, o: wp.vec3, kx: int, ky: int, 
 
 
 @wp.func
-def bvh_closest(bvh: Bvh, o: wp.vec3, d: wp.vec3, t_max: float):
-    """Nearest triangle hit with 0 < t < t_max (a :class:`BvhHit`)."""
+def ray_setup(d: wp.vec3):
+    """Per-ray constants of a query: 1/d (zero components replaced by 1e-20, as in ``wp.Mesh``)
+    for the slab test, and the axis permutation and shear of the watertight triangle test."""
     dd = d
     for i in range(3):
         if dd[i] == 0.0:
@@ -283,10 +284,30 @@ def bvh_closest(bvh: Bvh, o: wp.vec3, d: wp.vec3, t_max: float):
         tmp = kx
         kx = ky
         ky = tmp
-    sx = d[kx] / d[kz]
-    sy = d[ky] / d[kz]
-    sz = 1.0 / d[kz]
+    return inv, kx, ky, kz, d[kx] / d[kz], d[ky] / d[kz], 1.0 / d[kz]
 
+
+@wp.func
+def leaf_closest(tri: wp.array(dtype=wp.vec3), code: int, o: wp.vec3, kx: int, ky: int, kz: int,
+                 sx: float, sy: float, sz: float, best_t: float, best: int, bu: float, bv: float):
+    """Test the triangles of leaf ``code`` against the ray; returns the updated nearest hit
+    (t, leaf-order triangle, barycentrics u, v)."""
+    x = -(code + 1)
+    first = x >> LEAF_BITS
+    for k in range(first, first + (x & (MAX_LEAF - 1)) + 1):
+        t, U, V, det = _tri_dist(tri[3 * k], tri[3 * k + 1], tri[3 * k + 2], o, kx, ky, kz, sx, sy, sz)
+        if t > 0.0 and t < best_t:
+            best_t = t
+            best = k
+            bu = U / det
+            bv = V / det
+    return best_t, best, bu, bv
+
+
+@wp.func
+def bvh_closest(bvh: Bvh, o: wp.vec3, d: wp.vec3, t_max: float):
+    """Nearest triangle hit with 0 < t < t_max (a :class:`BvhHit`)."""
+    inv, kx, ky, kz, sx, sy, sz = ray_setup(d)
     best_t = t_max
     best = int(-1)
     bu = float(0.0)
@@ -305,16 +326,7 @@ def bvh_closest(bvh: Bvh, o: wp.vec3, d: wp.vec3, t_max: float):
             if side == 1:
                 te = tb
             if code < 0 and te < best_t:
-                x = -(code + 1)
-                first = x >> LEAF_BITS
-                for k in range(first, first + (x & (MAX_LEAF - 1)) + 1):
-                    t, U, V, det = _tri_dist(bvh.tri[3 * k], bvh.tri[3 * k + 1], bvh.tri[3 * k + 2], o,
-                                             kx, ky, kz, sx, sy, sz)
-                    if t > 0.0 and t < best_t:
-                        best_t = t
-                        best = k
-                        bu = U / det
-                        bv = V / det
+                best_t, best, bu, bv = leaf_closest(bvh.tri, code, o, kx, ky, kz, sx, sy, sz, best_t, best, bu, bv)
         go_a = ch[0] >= 0 and ta < best_t
         go_b = ch[1] >= 0 and tb < best_t
         if go_a and go_b:
