@@ -38,10 +38,11 @@ from dpm_core.render.geometry import tessellate_sphere  # noqa: E402
 
 
 def blob(n_theta: int = 194, n_phi: int = 388):
-    """The vertices and faces of trace.py's blob (a sphere of radius ~1 with a 8% bump)."""
+    """The benchmark blob (also trace.py's mesh row): a sphere of radius ~1 with an 8% bump,
+    ~150k triangles at the defaults; float64 vertices and faces."""
     v, f, n = tessellate_sphere(1.0, n_theta, n_phi)
     th, ph = np.arccos(np.clip(n[:, 1], -1, 1)), np.arctan2(n[:, 2], n[:, 0])
-    return (v * (1.0 + 0.08 * np.sin(5 * th) * np.cos(7 * ph))[:, None]).astype(np.float32), f
+    return v * (1.0 + 0.08 * np.sin(5 * th) * np.cos(7 * ph))[:, None], f
 
 
 @wp.kernel
@@ -101,6 +102,7 @@ def main() -> None:
     device = resolve_device(args.device)
     n = args.rays or (2 ** 24 if device.startswith("cuda") else 2 ** 17)
     V, F = blob(args.resolution, 2 * args.resolution)
+    V = V.astype(np.float32)
     rng = np.random.default_rng(0)
     sets = [(name, wp.array(o, dtype=wp.vec3, device=device), wp.array(d, dtype=wp.vec3, device=device))
             for name, o, d in ray_sets(V, F, n, rng)]

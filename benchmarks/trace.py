@@ -28,21 +28,18 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import warp as wp
+from bvh import blob  # benchmarks/bvh.py (this script's directory is on sys.path)
 
 from dpm_core.device import resolve_device
 from dpm_core.render import PhotonBuffers, build_device_scene, trace_photons, trace_photons_device
-from dpm_core.render.geometry import tessellate_sphere
 from dpm_core.scene import model as m
 from dpm_core.scene import random_scene
 
 
 def blob_obj(path: Path, n_theta: int = 194, n_phi: int = 388) -> int:
-    """A bumpy sphere (~150k triangles at the defaults) written as OBJ; returns the face count."""
-    v, f, n = tessellate_sphere(1.0, n_theta, n_phi)
-    th, ph = np.arccos(np.clip(n[:, 1], -1, 1)), np.arctan2(n[:, 2], n[:, 0])
-    v = v * (1.0 + 0.08 * np.sin(5 * th) * np.cos(7 * ph))[:, None]
+    """bvh.py's blob (~150k triangles at the defaults) written as OBJ; returns the face count."""
+    v, f = blob(n_theta, n_phi)
     with open(path, "w") as fh:
         fh.write("".join(f"v {a:.6f} {b:.6f} {c:.6f}\n" for a, b, c in v))
         fh.write("".join(f"f {i + 1} {j + 1} {k + 1}\n" for i, j, k in f))

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from dpm_core.render.bvh import MAX_DEPTH, MAX_LEAF, Bvh, build_bvh, bvh_closest, upload_bvh
+from dpm_core.render.bvh import LEAF_BITS, MAX_DEPTH, MAX_LEAF, Bvh, build_bvh, bvh_closest, upload_bvh
 from dpm_core.render.geometry import tessellate_box, tessellate_sphere
 
 
@@ -62,7 +62,7 @@ def check_tree(b, n_faces, leaf_size):
     def extent(code):
         if code < 0:
             x = -(int(code) + 1)
-            first, count = x >> 3, (x & (MAX_LEAF - 1)) + 1
+            first, count = x >> LEAF_BITS, (x & (MAX_LEAF - 1)) + 1
             assert count <= leaf_size
             return lo_t[first:first + count].min(0), hi_t[first:first + count].max(0)
         los, his = zip(*(extent(c) for c in b.child[code]))
