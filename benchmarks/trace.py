@@ -17,6 +17,7 @@ exclude compilation (one warm-up launch per row). Example:
     .venv/bin/python benchmarks/trace.py --device cpu --paths 200000
     .venv/bin/python benchmarks/trace.py --device cuda --paths 16777216
     .venv/bin/python benchmarks/trace.py --device cuda --rows mesh --leaf 1 2 8
+    .venv/bin/python benchmarks/trace.py --device cuda --rows mesh --threads 50688 --block-dim 128
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ import warp as wp
 from bvh import blob  # benchmarks/bvh.py (this script's directory is on sys.path)
 
 from dpm_core.device import resolve_device
+from dpm_core.render import photons as photons_module
 from dpm_core.render import PhotonBuffers, build_device_scene, trace_photons, trace_photons_device
 from dpm_core.scene import model as m
 from dpm_core.scene import random_scene
@@ -58,16 +60,17 @@ def mesh_scene(base: m.Scene, root: Path) -> m.Scene:
 
 
 def time_device(ds, n_paths: int, seed: int, repeat: int, threads: int | None = None,
-                schedule: str = "megakernel"):
+                schedule: str = "megakernel", block_dim: int = 256):
     buffers = PhotonBuffers(ds.device)
     trace_photons_device(ds, min(n_paths, 1024), seed, buffers=buffers, schedule=schedule)  # compile
-    trace_photons_device(ds, n_paths, seed, buffers=buffers, threads=threads, schedule=schedule)
+    trace_photons_device(ds, n_paths, seed, buffers=buffers, threads=threads, block_dim=block_dim,
+                         schedule=schedule)
     wp.synchronize_device(ds.device)
     best, n_stored = math.inf, 0
     for r in range(repeat):
         t0 = time.perf_counter()
         dp = trace_photons_device(ds, n_paths, seed, path_offset=(r + 1) * n_paths, buffers=buffers,
-                                  threads=threads, schedule=schedule)
+                                  threads=threads, block_dim=block_dim, schedule=schedule)
         wp.synchronize_device(ds.device)
         dt = time.perf_counter() - t0
         if dt < best:
@@ -99,6 +102,11 @@ def main() -> None:
                     help="extra mesh-150k rows, one per BVH leaf size (most triangles per leaf)")
     ap.add_argument("--threads", type=int, nargs="*", default=[],
                     help="also time every row at these launch sizes (row name@T<n>)")
+    ap.add_argument("--block-dim", type=int, nargs="*", default=[],
+                    help="also time every megakernel row with these CUDA block sizes (row name@B<n>)")
+    ap.add_argument("--max-registers", type=int, default=None,
+                    help="CUDA: cap the tracer module's kernels at this many registers per thread "
+                         "(Warp module option cuda_max_registers; spills to local memory beyond it)")
     ap.add_argument("--wavefront", action="store_true",
                     help="also time every row with the wavefront schedule (row name+wf)")
     ap.add_argument("--profile", action="store_true",
@@ -107,6 +115,8 @@ def main() -> None:
                     help="only rows whose name starts with one of these (the first row is the ratio's base)")
     args = ap.parse_args()
     wp.config.quiet = True
+    if args.max_registers:
+        wp.set_module_options({"cuda_max_registers": args.max_registers}, module=photons_module)
     device = resolve_device(args.device)
     n_paths = args.paths or (2 ** 24 if device.startswith("cuda") else 2 ** 18)
     base = random_scene(args.seed, args.index)
@@ -125,10 +135,12 @@ def main() -> None:
                 continue
             ds = build()
             for schedule in ("megakernel", "wavefront") if args.wavefront else ("megakernel",):
+                blocks = [None, *args.block_dim] if schedule == "megakernel" else [None]
                 for threads in [None, *args.threads]:
-                    dt, n = time_device(ds, n_paths, 1, args.repeat, threads, schedule)
-                    rows.append((name + ("+wf" if schedule == "wavefront" else "")
-                                 + (f"@T{threads}" if threads else ""), ds, dt, n))
+                    for bd in blocks:
+                        dt, n = time_device(ds, n_paths, 1, args.repeat, threads, schedule, bd or 256)
+                        rows.append((name + ("+wf" if schedule == "wavefront" else "")
+                                     + (f"@T{threads}" if threads else "") + (f"@B{bd}" if bd else ""), ds, dt, n))
             if args.profile and wp.get_device(device).is_cuda:
                 for schedule in ("megakernel", "wavefront") if args.wavefront else ("megakernel",):
                     buffers = PhotonBuffers(ds.device)

@@ -378,7 +378,7 @@ def _trace_wavefront(dscene: DeviceScene, key, path_offset: int, n_paths: int, T
 def trace_photons_device(dscene: DeviceScene, n_paths: int, seed: int, *, path_offset: int = 0,
                          max_depth: int = 16, max_stored: int = 5, rr_depth: int = 3,
                          buffers: PhotonBuffers | None = None, threads: int | None = None,
-                         schedule: str = "megakernel") -> DevicePhotons:
+                         block_dim: int = 256, schedule: str = "megakernel") -> DevicePhotons:
     """Trace paths ``path_offset .. path_offset + n_paths - 1`` of the run ``seed`` in one
     launch and leave the compact photons on the device (only the photon count, 4 bytes,
     comes back to the host). ``max_depth`` bounds the surfaces a path visits; roulette
@@ -386,6 +386,7 @@ def trace_photons_device(dscene: DeviceScene, n_paths: int, seed: int, *, path_o
     calls this with ``path_offset = pass * M`` and one :class:`PhotonBuffers`.
     ``threads``: launch size (default: enough to fill the device); any value gives the
     same photons, since each path's result depends only on (seed, path index).
+    ``block_dim``: CUDA threads per block of the megakernel (any value, same photons).
     ``schedule``: ``megakernel`` (one kernel, each thread traces its paths to the end) or
     ``wavefront`` (``threads`` path slots whose state lives in device memory; per bounce an
     analytic-primitive kernel, a BVH kernel and a shading kernel, until every slot is done).
@@ -404,7 +405,7 @@ def trace_photons_device(dscene: DeviceScene, n_paths: int, seed: int, *, path_o
     params = [int(max_depth), int(max_stored), int(rr_depth)]
     if schedule == "megakernel":
         T = max(1, min(n_paths, threads or _threads(dev)))
-        wp.launch(trace_photons_kernel, dim=T, device=dev,
+        wp.launch(trace_photons_kernel, dim=T, device=dev, block_dim=int(block_dim),
                   inputs=[dscene.data, key, wp.uint32(path_offset), int(n_paths), T, *params, *slot, count])
     else:
         T = max(1, min(n_paths, threads or WAVEFRONT_SLOTS))

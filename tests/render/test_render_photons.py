@@ -261,13 +261,14 @@ def test_same_seed_same_bytes_and_chunking_invariance(mirror_box):
 
 
 def test_launch_size_does_not_change_photons(mirror_box):
-    """Path regeneration: any number of threads traces the same paths into the same slots."""
+    """Path regeneration: any number of threads (and block size) traces the same paths into the
+    same slots."""
     ds = mirror_box[0]
     ref = trace_photons_device(ds, 5_000, 9, max_depth=32).to_host()
-    for threads in (1, 7, 1024):
-        got = trace_photons_device(ds, 5_000, 9, max_depth=32, threads=threads).to_host()
+    for threads, block_dim in ((1, 256), (7, 256), (1024, 256), (1024, 64)):
+        got = trace_photons_device(ds, 5_000, 9, max_depth=32, threads=threads, block_dim=block_dim).to_host()
         for name in ("position", "wi", "flux", "normal"):
-            assert getattr(got, name).tobytes() == getattr(ref, name).tobytes(), (threads, name)
+            assert getattr(got, name).tobytes() == getattr(ref, name).tobytes(), (threads, block_dim, name)
     assert len(ref) > 0
 
 
