@@ -24,13 +24,10 @@ import importlib
 import re
 import shutil
 import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
 import warp as wp
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 REGISTER_FILE = 65536
 MAX_WARPS = 64

@@ -33,8 +33,8 @@ import warp as wp
 from bvh import blob  # benchmarks/bvh.py (this script's directory is on sys.path)
 
 from dpm_core.device import resolve_device
-from dpm_core.render import photons as photons_module
 from dpm_core.render import PhotonBuffers, build_device_scene, trace_photons, trace_photons_device
+from dpm_core.render import photons as photons_module  # its Warp module options (--max-registers)
 from dpm_core.scene import model as m
 from dpm_core.scene import random_scene
 
