@@ -15,6 +15,11 @@ Example::
     .venv/bin/python benchmarks/regs.py dpm_core.render.photons
     .venv/bin/python benchmarks/regs.py dpm_core.render.photons --block-dim 128 256
     .venv/bin/python benchmarks/regs.py dpm_core.render.photons --max-registers 128
+    .venv/bin/python benchmarks/regs.py "dpm_core.render.photons:trace_photons_kernel(False)"
+
+A ``module:expression`` target compiles the Warp module of the kernel that the expression
+(evaluated in that module's namespace) returns: kernels made by a factory live in modules of
+their own (``@wp.kernel(module="unique")``).
 """
 
 from __future__ import annotations
@@ -67,7 +72,8 @@ def ptxas_report(ptx: Path, arch: int) -> tuple[str, str]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("module", help="importable module holding Warp kernels, e.g. dpm_core.render.photons")
+    ap.add_argument("module", help="importable module holding Warp kernels, e.g. dpm_core.render.photons, "
+                                   "or module:expression returning a kernel")
     ap.add_argument("--arch", type=int, default=90, help="CUDA architecture (90: H100/H200)")
     ap.add_argument("--block-dim", type=int, nargs="*", default=[256], help="block sizes for the warps/SM column")
     ap.add_argument("--max-registers", type=int, default=None,
@@ -75,20 +81,28 @@ def main() -> None:
     args = ap.parse_args()
     wp.config.quiet = True
     wp.init()
-    mod = importlib.import_module(args.module)
+    name, _, expr = args.module.partition(":")
+    mod = importlib.import_module(name)
+    if expr:
+        kernel = eval(expr, vars(mod))  # noqa: S307 (a developer's own command line)
+        if not isinstance(kernel, wp.Kernel):
+            raise SystemExit(f"benchmarks/regs.py: {args.module} is not a Warp kernel")
+        wmod = kernel.module
+    else:
+        kernels = [v for v in vars(mod).values() if isinstance(v, wp.Kernel)]
+        if not kernels:
+            raise SystemExit(f"benchmarks/regs.py: no Warp kernel in module {args.module}")
+        wmod = kernels[0].module
     if args.max_registers:
-        wp.set_module_options({"cuda_max_registers": args.max_registers}, module=mod)
-    kernels = [v for v in vars(mod).values() if isinstance(v, wp.Kernel)]
-    if not kernels:
-        raise SystemExit(f"benchmarks/regs.py: no Warp kernel in module {args.module}")
+        wp.set_module_options({"cuda_max_registers": args.max_registers}, module=wmod)
     with tempfile.TemporaryDirectory() as tmp:
-        wp.compile_aot_module(kernels[0].module, arch=args.arch, module_dir=tmp, use_ptx=True)
+        wp.compile_aot_module(wmod, arch=args.arch, module_dir=tmp, use_ptx=True)
         ptx = next(Path(tmp).glob("*.ptx"))
         log, note = ptxas_report(ptx, args.arch)
     rows, name, frame = [], None, None
     for line in log.splitlines():
         if m := re.search(r"entry function '(\w+?)_[0-9a-f]{8}_cuda_kernel_forward'", line):
-            name = m.group(1)
+            name = m.group(1).split("__locals__")[-1]  # a factory-made kernel: its own name
         elif m := re.search(r"(\d+) bytes stack frame, (\d+) bytes spill stores, (\d+) bytes spill loads", line):
             frame = tuple(int(x) for x in m.groups())
         elif (m := re.search(r"Used (\d+) registers", line)) and name and frame:

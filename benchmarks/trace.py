@@ -2,12 +2,17 @@
 
 Rows (all in one run, same device, same paths):
 
-* ``primitives``        a procedural room (analytic sphere/box/cylinder/quad/torus, no BVH)
+* ``primitives``        a procedural room of analytic shapes, no BVH (``--index``; the default
+                        has spheres, boxes, cylinders and quads, no torus)
+* ``primitives-torus``  another procedural room (index 0) whose shapes include two tori: the
+                        tracer's kernel variant for scenes with tori
 * ``primitives-tess``   baseline: the same room with every shape tessellated into the BVH
 * ``mesh-150k``         a procedural room plus a ~150k-triangle glass blob loaded from OBJ
 * ``mesh-150k-leaf<l>``  the same with at most ``l`` triangles per BVH leaf, for each ``--leaf l``
                         (the default row: 4)
 * ``primitives-host``   ``trace_photons`` (device trace + copy of the photons to host numpy)
+* ``<row>+tk``          with ``--torus-kernel``: a torus-free row traced with the kernel
+                        compiled for tori (what every scene used before the two variants)
 * ``<row>+wf``          with ``--wavefront``: the row with the wavefront schedule (analytic,
                         BVH and shading kernels in turn over path slots in device memory)
 
@@ -18,6 +23,12 @@ exclude compilation (one warm-up launch per row). Example:
     .venv/bin/python benchmarks/trace.py --device cuda --paths 16777216
     .venv/bin/python benchmarks/trace.py --device cuda --rows mesh --leaf 1 2 8
     .venv/bin/python benchmarks/trace.py --device cuda --rows mesh --threads 50688 --block-dim 128
+    .venv/bin/python benchmarks/trace.py --device cuda --torus-kernel --max-registers 0 --threads 33792
+
+Each row's register cap and launch size come from ``photons.launch_config``; ``--max-registers``
+replaces the cap in every row, ``--threads`` and ``--block-dim`` add rows at those launch sizes.
+In the last example the ``<row>+tk@T33792`` rows are the configuration before the kernel
+variants (torus kernel, no cap, 256 threads per SM): a baseline in the same run.
 """
 
 from __future__ import annotations
@@ -34,7 +45,6 @@ from bvh import blob  # benchmarks/bvh.py (this script's directory is on sys.pat
 
 from dpm_core.device import resolve_device
 from dpm_core.render import PhotonBuffers, build_device_scene, trace_photons, trace_photons_device
-from dpm_core.render import photons as photons_module  # its Warp module options (--max-registers)
 from dpm_core.scene import model as m
 from dpm_core.scene import random_scene
 
@@ -60,17 +70,16 @@ def mesh_scene(base: m.Scene, root: Path) -> m.Scene:
 
 
 def time_device(ds, n_paths: int, seed: int, repeat: int, threads: int | None = None,
-                schedule: str = "megakernel", block_dim: int = 256):
+                schedule: str = "megakernel", block_dim: int = 256, max_registers: int | None = None):
     buffers = PhotonBuffers(ds.device)
-    trace_photons_device(ds, min(n_paths, 1024), seed, buffers=buffers, schedule=schedule)  # compile
-    trace_photons_device(ds, n_paths, seed, buffers=buffers, threads=threads, block_dim=block_dim,
-                         schedule=schedule)
+    kw = dict(threads=threads, block_dim=block_dim, max_registers=max_registers, schedule=schedule)
+    trace_photons_device(ds, min(n_paths, 1024), seed, buffers=buffers, **kw)  # compile
+    trace_photons_device(ds, n_paths, seed, buffers=buffers, **kw)
     wp.synchronize_device(ds.device)
     best, n_stored = math.inf, 0
     for r in range(repeat):
         t0 = time.perf_counter()
-        dp = trace_photons_device(ds, n_paths, seed, path_offset=(r + 1) * n_paths, buffers=buffers,
-                                  threads=threads, block_dim=block_dim, schedule=schedule)
+        dp = trace_photons_device(ds, n_paths, seed, path_offset=(r + 1) * n_paths, buffers=buffers, **kw)
         wp.synchronize_device(ds.device)
         dt = time.perf_counter() - t0
         if dt < best:
@@ -105,8 +114,10 @@ def main() -> None:
     ap.add_argument("--block-dim", type=int, nargs="*", default=[],
                     help="also time every megakernel row with these CUDA block sizes (row name@B<n>)")
     ap.add_argument("--max-registers", type=int, default=None,
-                    help="CUDA: cap the tracer module's kernels at this many registers per thread "
-                         "(Warp module option cuda_max_registers; spills to local memory beyond it)")
+                    help="CUDA: the megakernel's register cap for every row (0: none; default: "
+                         "launch_config's per scene; spills to local memory beyond it)")
+    ap.add_argument("--torus-kernel", action="store_true",
+                    help="also time every torus-free row with the tracer compiled for tori (row name+tk)")
     ap.add_argument("--wavefront", action="store_true",
                     help="also time every row with the wavefront schedule (row name+wf)")
     ap.add_argument("--profile", action="store_true",
@@ -115,8 +126,6 @@ def main() -> None:
                     help="only rows whose name starts with one of these (the first row is the ratio's base)")
     args = ap.parse_args()
     wp.config.quiet = True
-    if args.max_registers:
-        wp.set_module_options({"cuda_max_registers": args.max_registers}, module=photons_module)
     device = resolve_device(args.device)
     n_paths = args.paths or (2 ** 24 if device.startswith("cuda") else 2 ** 18)
     base = random_scene(args.seed, args.index)
@@ -124,6 +133,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         mesh = mesh_scene(base, Path(tmp))
         builders = [("primitives", lambda: build_device_scene(base, device)),
+                    ("primitives-torus", lambda: build_device_scene(random_scene(args.seed, 0), device)),
                     ("primitives-tess", lambda: build_device_scene(base, device, analytic=False)),
                     ("mesh-150k", lambda: build_device_scene(mesh, device))]
         for leaf in args.leaf:
@@ -134,13 +144,19 @@ def main() -> None:
             if not wanted(name):
                 continue
             ds = build()
+            variants = [("", ds)]
+            if args.torus_kernel and not ds.has_torus:
+                variants.append(("+tk", dataclasses.replace(ds, has_torus=True)))
             for schedule in ("megakernel", "wavefront") if args.wavefront else ("megakernel",):
                 blocks = [None, *args.block_dim] if schedule == "megakernel" else [None]
-                for threads in [None, *args.threads]:
-                    for bd in blocks:
-                        dt, n = time_device(ds, n_paths, 1, args.repeat, threads, schedule, bd or 256)
-                        rows.append((name + ("+wf" if schedule == "wavefront" else "")
-                                     + (f"@T{threads}" if threads else "") + (f"@B{bd}" if bd else ""), ds, dt, n))
+                for tag, dsv in variants if schedule == "megakernel" else variants[:1]:
+                    for threads in [None, *args.threads]:
+                        for bd in blocks:
+                            dt, n = time_device(dsv, n_paths, 1, args.repeat, threads, schedule, bd or 256,
+                                                args.max_registers)
+                            rows.append((name + tag + ("+wf" if schedule == "wavefront" else "")
+                                         + (f"@T{threads}" if threads else "") + (f"@B{bd}" if bd else ""),
+                                         dsv, dt, n))
             if args.profile and wp.get_device(device).is_cuda:
                 for schedule in ("megakernel", "wavefront") if args.wavefront else ("megakernel",):
                     buffers = PhotonBuffers(ds.device)

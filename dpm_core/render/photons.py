@@ -26,6 +26,7 @@ for the same seed and device, however the paths are split into launches.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Iterator
 
@@ -37,7 +38,7 @@ from .materials import dielectric_event, mirror_direction
 from .sampling import rand_uniform, sample_cosine_hemisphere, seed_key
 from .scene import DeviceScene
 from .shapes import (MAT_DIFFUSE, MAT_MIRROR, Hit, SceneData, closest_analytic, closest_mesh, finish_analytic,
-                     intersect_surface, shading_normal, spawn_origin)
+                     shading_normal, spawn_origin, surface_functions)
 
 wp.set_module_options({"enable_backward": False})  # nothing is differentiated: half the generated code
 
@@ -169,24 +170,36 @@ def advance(scene: SceneData, key: wp.uint32, path_base: wp.uint32, n_paths: int
     return st
 
 
-@wp.kernel
-def trace_photons_kernel(scene: SceneData, seed: wp.uint32, path_base: wp.uint32, n_paths: int, stride: int,
-                         max_depth: int,
-                         max_stored: int, rr_depth: int,
-                         slot_position: wp.array(dtype=wp.vec3), slot_wi: wp.array(dtype=wp.vec3),
-                         slot_flux: wp.array(dtype=wp.vec3), slot_normal: wp.array(dtype=wp.vec3),
-                         count: wp.array(dtype=wp.int32)):
-    # Path regeneration: thread t traces paths t, t + T, t + 2T, ... (T = launch size), one
-    # bounce per loop iteration, and starts its next path as soon as the current one ends.
-    # Most paths end at their first hit (a diffuse first hit stores nothing), so a
-    # one-path-per-thread kernel would leave most lanes of a warp idle while a few follow
-    # long specular chains. Results depend only on (seed, path index): identical for any T.
-    key = seed_key(seed)
-    st = start_path(scene, key, path_base, wp.tid(), n_paths)
-    while st.k < n_paths:
-        hit = intersect_surface(scene, st.o, st.d)  # bump normal only where used, in advance
-        st = advance(scene, key, path_base, n_paths, stride, max_depth, max_stored, rr_depth, st, hit,
-                     slot_position, slot_wi, slot_flux, slot_normal, count)
+@functools.cache
+def trace_photons_kernel(torus: bool, max_registers: int = 0) -> wp.Kernel:
+    """The megakernel for scenes with (``torus=True``) or without tori, with at most
+    ``max_registers`` registers per thread on CUDA (0: as many as the compiler wants). The
+    torus's float64 solver takes registers from every thread of the kernel it is compiled into
+    (:func:`.shapes.surface_functions`); a cap trades spills to local memory for resident warps
+    (:func:`launch_config`). Each variant is a Warp module of its own, compiled once."""
+    intersect_surface = surface_functions(torus).intersect_surface
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def trace_photons_kernel(scene: SceneData, seed: wp.uint32, path_base: wp.uint32, n_paths: int,
+                             stride: int, max_depth: int, max_stored: int, rr_depth: int,
+                             slot_position: wp.array(dtype=wp.vec3), slot_wi: wp.array(dtype=wp.vec3),
+                             slot_flux: wp.array(dtype=wp.vec3), slot_normal: wp.array(dtype=wp.vec3),
+                             count: wp.array(dtype=wp.int32)):
+        # Path regeneration: thread t traces paths t, t + T, t + 2T, ... (T = launch size), one
+        # bounce per loop iteration, and starts its next path as soon as the current one ends.
+        # Most paths end at their first hit (a diffuse first hit stores nothing), so a
+        # one-path-per-thread kernel would leave most lanes of a warp idle while a few follow
+        # long specular chains. Results depend only on (seed, path index): identical for any T.
+        key = seed_key(seed)
+        st = start_path(scene, key, path_base, wp.tid(), n_paths)
+        while st.k < n_paths:
+            hit = intersect_surface(scene, st.o, st.d)  # bump normal only where used, in advance
+            st = advance(scene, key, path_base, n_paths, stride, max_depth, max_stored, rr_depth, st, hit,
+                         slot_position, slot_wi, slot_flux, slot_normal, count)
+
+    if max_registers:
+        wp.set_module_options({"cuda_max_registers": int(max_registers)}, module=trace_photons_kernel.module)
+    return trace_photons_kernel
 
 
 # Wavefront schedule: the same paths and bounces, but each bounce is three kernels over T path
@@ -328,17 +341,32 @@ class DevicePhotons:
         return PhotonSet(*a, n_emitted=self.n_emitted, seed=self.seed, scene_hash=scene_hash, meta=dict(meta or {}))
 
 
-def _threads(device: str) -> int:
-    """Launch size: 256 threads per SM. With path regeneration each thread traces many paths in
-    turn; fewer, longer-lived threads beat filling every SM slot (2048 per SM) by 18% on an
-    H100 (benchmarks/trace.py --threads, docs/benchmarks.md). On the CPU Warp runs a launch
-    serially, so one thread per path is as good as any."""
-    if not str(device).startswith("cuda"):
+def launch_config(dscene: DeviceScene) -> tuple[int, int]:
+    """The megakernel's CUDA register cap (0: none) and resident threads per SM for a scene.
+    Measured on an H100 (benchmarks/trace.py --max-registers/--threads, docs/benchmarks.md,
+    2026-12-15): the triangle BVH's traversal and the torus's root finder wait on memory and
+    long float64 chains and want many warps, so scenes with a mesh or a torus get 80 registers
+    (spilling) and 768 threads (24 warps) per SM: the 150k-triangle scene 1.72e8 -> 3.04e8
+    paths/s, a scene with tori 1.31e9 -> 1.72e9. Analytic scenes without tori keep their 128
+    registers and 512 threads (16 warps) per SM: 2.06e9 -> 2.85e9 (80 registers: 2.36e9).
+    With path regeneration each thread traces many paths in turn, so a launch is sized to what
+    can be resident at once, not to one thread per path. On the CPU Warp runs a launch
+    serially: no cap, and one thread per path is as good as any."""
+    if not str(dscene.device).startswith("cuda"):
+        return 0, 0
+    if dscene.has_torus or dscene.n_triangles > 0:
+        return 80, 768
+    return 0, 512
+
+
+def _threads(dscene: DeviceScene, per_sm: int) -> int:
+    if not str(dscene.device).startswith("cuda"):
         return 1 << 30
-    return int(wp.get_device(device).sm_count) * 256
+    return int(wp.get_device(dscene.device).sm_count) * per_sm
 
 
-def _check(n_paths: int, path_offset: int, max_depth: int, max_stored: int, rr_depth: int) -> None:
+def _check(n_paths: int, path_offset: int, max_depth: int, max_stored: int, rr_depth: int,
+           max_registers: int | None = None) -> None:
     if n_paths < 0:
         raise ValueError(f"n_paths: must be >= 0, got {n_paths}")
     if path_offset < 0 or path_offset + n_paths > MAX_PATH_INDEX:
@@ -346,6 +374,8 @@ def _check(n_paths: int, path_offset: int, max_depth: int, max_stored: int, rr_d
                          f"{path_offset} + {n_paths}")
     if max_depth < 1 or max_stored < 1 or rr_depth < 1:
         raise ValueError(f"max_depth, max_stored, rr_depth: must be >= 1, got {max_depth}, {max_stored}, {rr_depth}")
+    if max_registers is not None and max_registers != 0 and not 16 <= max_registers <= 255:
+        raise ValueError(f"max_registers: must be 0 (no cap) or 16..255, got {max_registers}")
     if n_paths * max_stored >= 2 ** 31:
         raise ValueError(f"n_paths * max_stored: must be < 2^31 per launch, got {n_paths} * {max_stored}; "
                          "trace in chunks (iter_photon_chunks)")
@@ -378,7 +408,8 @@ def _trace_wavefront(dscene: DeviceScene, key, path_offset: int, n_paths: int, T
 def trace_photons_device(dscene: DeviceScene, n_paths: int, seed: int, *, path_offset: int = 0,
                          max_depth: int = 16, max_stored: int = 5, rr_depth: int = 3,
                          buffers: PhotonBuffers | None = None, threads: int | None = None,
-                         block_dim: int = 256, schedule: str = "megakernel") -> DevicePhotons:
+                         block_dim: int = 256, max_registers: int | None = None,
+                         schedule: str = "megakernel") -> DevicePhotons:
     """Trace paths ``path_offset .. path_offset + n_paths - 1`` of the run ``seed`` in one
     launch and leave the compact photons on the device (only the photon count, 4 bytes,
     comes back to the host). ``max_depth`` bounds the surfaces a path visits; roulette
@@ -387,11 +418,13 @@ def trace_photons_device(dscene: DeviceScene, n_paths: int, seed: int, *, path_o
     ``threads``: launch size (default: enough to fill the device); any value gives the
     same photons, since each path's result depends only on (seed, path index).
     ``block_dim``: CUDA threads per block of the megakernel (any value, same photons).
+    ``max_registers``: the megakernel's CUDA register cap (0: none; default and the default
+    launch size: :func:`launch_config`; any value, same photons).
     ``schedule``: ``megakernel`` (one kernel, each thread traces its paths to the end) or
     ``wavefront`` (``threads`` path slots whose state lives in device memory; per bounce an
     analytic-primitive kernel, a BVH kernel and a shading kernel, until every slot is done).
     Both run the same bounce code (``advance``) and give identical photons."""
-    _check(n_paths, path_offset, max_depth, max_stored, rr_depth)
+    _check(n_paths, path_offset, max_depth, max_stored, rr_depth, max_registers)
     if schedule not in ("megakernel", "wavefront"):
         raise ValueError(f"schedule: must be megakernel or wavefront, got {schedule!r}")
     dev = dscene.device
@@ -404,8 +437,11 @@ def trace_photons_device(dscene: DeviceScene, n_paths: int, seed: int, *, path_o
     key = wp.uint32(int(seed) & 0xFFFFFFFF)
     params = [int(max_depth), int(max_stored), int(rr_depth)]
     if schedule == "megakernel":
-        T = max(1, min(n_paths, threads or _threads(dev)))
-        wp.launch(trace_photons_kernel, dim=T, device=dev, block_dim=int(block_dim),
+        cap, per_sm = launch_config(dscene)
+        if max_registers is not None and dev.startswith("cuda"):
+            cap = int(max_registers)
+        T = max(1, min(n_paths, threads or _threads(dscene, per_sm)))
+        wp.launch(trace_photons_kernel(dscene.has_torus, cap), dim=T, device=dev, block_dim=int(block_dim),
                   inputs=[dscene.data, key, wp.uint32(path_offset), int(n_paths), T, *params, *slot, count])
     else:
         T = max(1, min(n_paths, threads or WAVEFRONT_SLOTS))

@@ -37,6 +37,7 @@ class DeviceScene:
     n_triangles: int
     total_power: np.ndarray          # RGB W, sum over lights
     eps: float                       # ray-origin offset, metres
+    has_torus: bool = False          # selects the photon tracer's kernel variant
     scene_hash: str = ""
     _keep: list = field(default_factory=list, repr=False)
 
@@ -242,4 +243,5 @@ def build_device_scene(scene: m.Scene, device: str = "cpu", *, analytic: bool = 
     except OSError:
         h = ""
     return DeviceScene(scene=scene, device=str(dev), data=d, n_analytic=len(analytic_prims), n_triangles=n_tri,
-                       total_power=total_rgb, eps=float(eps), scene_hash=h, _keep=keep)
+                       total_power=total_rgb, eps=float(eps), scene_hash=h, _keep=keep,
+                       has_torus=any(p.kind == PRIM_TORUS for p in analytic_prims))

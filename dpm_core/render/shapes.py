@@ -21,6 +21,9 @@ lies in the same hemisphere as ``ng``.
 
 from __future__ import annotations
 
+import functools
+from dataclasses import dataclass
+
 import warp as wp
 
 from .bvh import Bvh, bvh_closest
@@ -413,31 +416,6 @@ def torus_tube_center(R_major: float, pl: wp.vec3):
 
 
 @wp.func
-def intersect_prim(prim: Prim, o: wp.vec3, d: wp.vec3, t_min: float):
-    """Dispatch on the primitive kind; world-space ray, returns t > 0 or -1. ``t_min``
-    (metres) applies to the torus, whose float64 root finder would otherwise find the
-    surface a ray starts on when that ray is not offset; the other shapes take t > 0."""
-    if prim.kind == PRIM_SPHERE:
-        return intersect_sphere(prim.center, prim.size[0], o, d)
-    if prim.kind == PRIM_QUAD:
-        return intersect_quad(prim, o, d)
-    if prim.kind == PRIM_TORUS:
-        # world -> local in float64: the local ray is the float32 world ray to ~1e-16
-        RTd = wp.transpose(wp.mat33d(prim.R))
-        o64 = RTd @ (wp.vec3d(o) - wp.vec3d(prim.center))
-        d64 = RTd @ wp.vec3d(d)
-        return intersect_torus(prim.size[0], prim.size[1], o64, d64, t_min)
-    RT = wp.transpose(prim.R)
-    ol = RT @ (o - prim.center)
-    dl = RT @ d
-    if prim.kind == PRIM_BOX:
-        return intersect_box(prim.size, ol, dl)
-    if prim.kind == PRIM_CYLINDER:
-        return intersect_cylinder(prim.size[0], prim.size[1], ol, dl)
-    return -1.0
-
-
-@wp.func
 def prim_normal(prim: Prim, p: wp.vec3):
     """Outward unit geometric normal of an analytic primitive at a surface point ``p`` (world)."""
     if prim.kind == PRIM_SPHERE:
@@ -558,22 +536,6 @@ def bump_normal(prim: Prim, p: wp.vec3, ns: wp.vec3):
 
 # ------------------------------------------------------------ the whole scene
 @wp.func
-def closest_analytic(scene: SceneData, o: wp.vec3, d: wp.vec3):
-    """Nearest analytic primitive of the ray ``o + t d``: only ``prim`` and ``t`` are set."""
-    hit = Hit()
-    hit.prim = -1
-    hit.face = -1
-    hit.t = T_MAX
-    t_min = TORUS_T_MIN_EPS * scene.eps
-    for i in range(scene.n_analytic):
-        t = intersect_prim(scene.prims[i], o, d, t_min)
-        if t > 0.0 and t < hit.t:
-            hit.t = t
-            hit.prim = i
-    return hit
-
-
-@wp.func
 def closest_mesh(scene: SceneData, o: wp.vec3, d: wp.vec3, hit: Hit):
     """The triangle BVH's hit if closer than ``hit.t``, complete (``p``, ``ng``, interpolated
     ``ns`` facing ``ng``); otherwise ``hit`` unchanged."""
@@ -621,15 +583,6 @@ def finish_analytic(scene: SceneData, o: wp.vec3, d: wp.vec3, hit: Hit):
 
 
 @wp.func
-def intersect_surface(scene: SceneData, o: wp.vec3, d: wp.vec3):
-    """Closest hit of the ray ``o + t d`` (world, unit ``d``, t > 0) over the analytic
-    primitives and the triangle BVH; ``ns`` without the bump map (see ``shading_normal``).
-    Three steps, which the wavefront photon schedule runs as separate kernels."""
-    hit = closest_mesh(scene, o, d, closest_analytic(scene, o, d))
-    return finish_analytic(scene, o, d, hit)
-
-
-@wp.func
 def shading_normal(prim: Prim, hit: Hit):
     """The hit's shading normal with the primitive's bump map applied. The photon tracer calls it
     only at specular hits, the only ones whose directions use it (central-difference bump
@@ -639,13 +592,89 @@ def shading_normal(prim: Prim, hit: Hit):
     return hit.ns
 
 
-@wp.func
-def intersect_scene(scene: SceneData, o: wp.vec3, d: wp.vec3):
-    """``intersect_surface`` with the bump-mapped shading normal in ``ns``."""
-    hit = intersect_surface(scene, o, d)
-    if hit.prim >= 0:
-        hit.ns = shading_normal(scene.prims[hit.prim], hit)
-    return hit
+@dataclass(frozen=True)
+class SurfaceFunctions:
+    """The scene-intersection functions of one kernel variant (see :func:`surface_functions`)."""
+
+    intersect_prim: wp.Function
+    closest_analytic: wp.Function
+    intersect_surface: wp.Function
+    intersect_scene: wp.Function
+
+
+@functools.cache
+def surface_functions(torus: bool) -> SurfaceFunctions:
+    """The scene-intersection functions, compiled with (``torus=True``: any scene) or without
+    the torus's float64 root finder. Registers are allocated per kernel for its worst path, and
+    that solver alone needs 82 of them: the photon tracer takes 167 registers per thread with it
+    and 128 without (ptxas, sm_90; ``benchmarks/regs.py``), i.e. 8 or 16 resident warps per SM.
+    A kernel for a scene without tori calls the ``torus=False`` set (the photon tracer does);
+    the module-level names below are the ``torus=True`` set."""
+
+    @wp.func
+    def intersect_prim(prim: Prim, o: wp.vec3, d: wp.vec3, t_min: float):
+        """Dispatch on the primitive kind; world-space ray, returns t > 0 or -1. ``t_min``
+        (metres) applies to the torus, whose float64 root finder would otherwise find the
+        surface a ray starts on when that ray is not offset; the other shapes take t > 0."""
+        if prim.kind == PRIM_SPHERE:
+            return intersect_sphere(prim.center, prim.size[0], o, d)
+        if prim.kind == PRIM_QUAD:
+            return intersect_quad(prim, o, d)
+        if wp.static(torus):
+            if prim.kind == PRIM_TORUS:
+                # world -> local in float64: the local ray is the float32 world ray to ~1e-16
+                RTd = wp.transpose(wp.mat33d(prim.R))
+                o64 = RTd @ (wp.vec3d(o) - wp.vec3d(prim.center))
+                d64 = RTd @ wp.vec3d(d)
+                return intersect_torus(prim.size[0], prim.size[1], o64, d64, t_min)
+        RT = wp.transpose(prim.R)
+        ol = RT @ (o - prim.center)
+        dl = RT @ d
+        if prim.kind == PRIM_BOX:
+            return intersect_box(prim.size, ol, dl)
+        if prim.kind == PRIM_CYLINDER:
+            return intersect_cylinder(prim.size[0], prim.size[1], ol, dl)
+        return -1.0
+
+    @wp.func
+    def closest_analytic(scene: SceneData, o: wp.vec3, d: wp.vec3):
+        """Nearest analytic primitive of the ray ``o + t d``: only ``prim`` and ``t`` are set."""
+        hit = Hit()
+        hit.prim = -1
+        hit.face = -1
+        hit.t = T_MAX
+        t_min = TORUS_T_MIN_EPS * scene.eps
+        for i in range(scene.n_analytic):
+            t = intersect_prim(scene.prims[i], o, d, t_min)
+            if t > 0.0 and t < hit.t:
+                hit.t = t
+                hit.prim = i
+        return hit
+
+    @wp.func
+    def intersect_surface(scene: SceneData, o: wp.vec3, d: wp.vec3):
+        """Closest hit of the ray ``o + t d`` (world, unit ``d``, t > 0) over the analytic
+        primitives and the triangle BVH; ``ns`` without the bump map (see ``shading_normal``).
+        Three steps, which the wavefront photon schedule runs as separate kernels."""
+        hit = closest_mesh(scene, o, d, closest_analytic(scene, o, d))
+        return finish_analytic(scene, o, d, hit)
+
+    @wp.func
+    def intersect_scene(scene: SceneData, o: wp.vec3, d: wp.vec3):
+        """``intersect_surface`` with the bump-mapped shading normal in ``ns``."""
+        hit = intersect_surface(scene, o, d)
+        if hit.prim >= 0:
+            hit.ns = shading_normal(scene.prims[hit.prim], hit)
+        return hit
+
+    return SurfaceFunctions(intersect_prim, closest_analytic, intersect_surface, intersect_scene)
+
+
+_any_scene = surface_functions(True)
+intersect_prim = _any_scene.intersect_prim
+closest_analytic = _any_scene.closest_analytic
+intersect_surface = _any_scene.intersect_surface
+intersect_scene = _any_scene.intersect_scene
 
 
 @wp.func

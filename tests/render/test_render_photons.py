@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+import warp as wp
 
 from dpm_core.render import build_device_scene, iter_photon_chunks, trace_photons, trace_photons_device
 from dpm_core.scene import model as m
@@ -260,16 +261,41 @@ def test_same_seed_same_bytes_and_chunking_invariance(mirror_box):
     assert dev.position.tobytes() == np.concatenate([x.position for x in chunks[1:]]).tobytes()
 
 
-def test_launch_size_does_not_change_photons(mirror_box):
-    """Path regeneration: any number of threads (and block size) traces the same paths into the
-    same slots."""
-    ds = mirror_box[0]
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not wp.is_cuda_available(), reason="needs a CUDA device"))])
+def test_launch_configuration_does_not_change_photons(mirror_box, device):
+    """Path regeneration: any number of threads, block size and (CUDA) register cap traces the
+    same paths into the same slots."""
+    ds = mirror_box[0] if device == "cpu" else build_device_scene(mirror_box[0].scene, device)
     ref = trace_photons_device(ds, 5_000, 9, max_depth=32).to_host()
-    for threads, block_dim in ((1, 256), (7, 256), (1024, 256), (1024, 64)):
-        got = trace_photons_device(ds, 5_000, 9, max_depth=32, threads=threads, block_dim=block_dim).to_host()
+    for threads, block_dim, cap in ((1, 256, None), (7, 256, None), (1024, 256, None), (1024, 64, None),
+                                    (None, 256, 0), (None, 256, 64), (333, 128, 128)):
+        got = trace_photons_device(ds, 5_000, 9, max_depth=32, threads=threads, block_dim=block_dim,
+                                   max_registers=cap).to_host()
         for name in ("position", "wi", "flux", "normal"):
-            assert getattr(got, name).tobytes() == getattr(ref, name).tobytes(), (threads, block_dim, name)
+            assert getattr(got, name).tobytes() == getattr(ref, name).tobytes(), (threads, block_dim, cap, name)
     assert len(ref) > 0
+
+
+def test_torus_free_kernel_variant_gives_the_same_photons():
+    """A scene without tori is traced by the megakernel compiled without the torus solver
+    (fewer registers); the variant compiled for tori gives it the same bytes. The flag that
+    picks the variant comes from the scene's shapes."""
+    import dataclasses
+
+    from dpm_core.scene import random_scene
+
+    ds = build_device_scene(random_scene(3, 10), "cpu")
+    assert not ds.has_torus and not any(isinstance(s, m.Torus) for s in ds.scene.shapes)
+    assert build_device_scene(random_scene(3, 0), "cpu").has_torus  # index 0 holds tori
+    ref = trace_photons_device(ds, 4_000, 11).to_host()
+    got = trace_photons_device(dataclasses.replace(ds, has_torus=True), 4_000, 11).to_host()
+    for name in ("position", "wi", "flux", "normal"):
+        assert getattr(got, name).tobytes() == getattr(ref, name).tobytes(), name
+    assert len(ref) > 0
+    for bad in (-1, 8, 256):
+        with pytest.raises(ValueError, match="max_registers"):
+            trace_photons_device(ds, 10, 1, max_registers=bad)
 
 
 @pytest.mark.parametrize("scene_index, analytic", [(0, True), (10, True), (10, False)])
