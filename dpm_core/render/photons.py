@@ -342,27 +342,20 @@ class DevicePhotons:
 
 
 def launch_config(dscene: DeviceScene) -> tuple[int, int]:
-    """The megakernel's CUDA register cap (0: none) and resident threads per SM for a scene.
+    """The megakernel's CUDA register cap (0: none) and launch size for a scene.
     Measured on an H100 (benchmarks/trace.py --max-registers/--threads, docs/benchmarks.md,
     2026-12-15): the triangle BVH's traversal and the torus's root finder wait on memory and
     long float64 chains and want many warps, so scenes with a mesh or a torus get 80 registers
     (spilling) and 768 threads (24 warps) per SM: the 150k-triangle scene 1.72e8 -> 3.04e8
-    paths/s, a scene with tori 1.31e9 -> 1.72e9. Analytic scenes without tori keep their 128
-    registers and 512 threads (16 warps) per SM: 2.06e9 -> 2.85e9 (80 registers: 2.36e9).
+    paths/s, a scene with tori 1.32e9 -> 1.74e9. Analytic scenes without tori keep their 128
+    registers and 512 threads (16 warps) per SM: 2.07e9 -> 2.85e9 (80 registers: 2.36e9).
     With path regeneration each thread traces many paths in turn, so a launch is sized to what
     can be resident at once, not to one thread per path. On the CPU Warp runs a launch
     serially: no cap, and one thread per path is as good as any."""
     if not str(dscene.device).startswith("cuda"):
-        return 0, 0
-    if dscene.has_torus or dscene.n_triangles > 0:
-        return 80, 768
-    return 0, 512
-
-
-def _threads(dscene: DeviceScene, per_sm: int) -> int:
-    if not str(dscene.device).startswith("cuda"):
-        return 1 << 30
-    return int(wp.get_device(dscene.device).sm_count) * per_sm
+        return 0, 1 << 30
+    cap, per_sm = (80, 768) if dscene.has_torus or dscene.n_triangles > 0 else (0, 512)
+    return cap, int(wp.get_device(dscene.device).sm_count) * per_sm
 
 
 def _check(n_paths: int, path_offset: int, max_depth: int, max_stored: int, rr_depth: int,
@@ -437,10 +430,10 @@ def trace_photons_device(dscene: DeviceScene, n_paths: int, seed: int, *, path_o
     key = wp.uint32(int(seed) & 0xFFFFFFFF)
     params = [int(max_depth), int(max_stored), int(rr_depth)]
     if schedule == "megakernel":
-        cap, per_sm = launch_config(dscene)
-        if max_registers is not None and dev.startswith("cuda"):
+        cap, default_threads = launch_config(dscene)
+        if max_registers is not None and dev.startswith("cuda"):  # no cap on the CPU: no recompile
             cap = int(max_registers)
-        T = max(1, min(n_paths, threads or _threads(dscene, per_sm)))
+        T = max(1, min(n_paths, threads or default_threads))
         wp.launch(trace_photons_kernel(dscene.has_torus, cap), dim=T, device=dev, block_dim=int(block_dim),
                   inputs=[dscene.data, key, wp.uint32(path_offset), int(n_paths), T, *params, *slot, count])
     else:

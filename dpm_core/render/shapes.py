@@ -596,7 +596,6 @@ def shading_normal(prim: Prim, hit: Hit):
 class SurfaceFunctions:
     """The scene-intersection functions of one kernel variant (see :func:`surface_functions`)."""
 
-    intersect_prim: wp.Function
     closest_analytic: wp.Function
     intersect_surface: wp.Function
     intersect_scene: wp.Function
@@ -604,11 +603,12 @@ class SurfaceFunctions:
 
 @functools.cache
 def surface_functions(torus: bool) -> SurfaceFunctions:
-    """The scene-intersection functions, compiled with (``torus=True``: any scene) or without
-    the torus's float64 root finder. Registers are allocated per kernel for its worst path, and
-    that solver alone needs 82 of them: the photon tracer takes 167 registers per thread with it
-    and 128 without (ptxas, sm_90; ``benchmarks/regs.py``), i.e. 8 or 16 resident warps per SM.
-    A kernel for a scene without tori calls the ``torus=False`` set (the photon tracer does);
+    """The scene-intersection functions (``intersect_prim`` is internal to them), compiled
+    with (``torus=True``: any scene) or without the torus's float64 root finder. Registers are
+    allocated per kernel for its worst path, and that solver alone needs 82 of them: the photon
+    tracer takes 167 registers per thread with it and 128 without (ptxas, sm_90;
+    ``benchmarks/regs.py``), i.e. 8 or 16 resident warps per SM. A kernel for a scene without
+    tori calls the ``torus=False`` set (the photon tracer does);
     the module-level names below are the ``torus=True`` set."""
 
     @wp.func
@@ -667,11 +667,10 @@ def surface_functions(torus: bool) -> SurfaceFunctions:
             hit.ns = shading_normal(scene.prims[hit.prim], hit)
         return hit
 
-    return SurfaceFunctions(intersect_prim, closest_analytic, intersect_surface, intersect_scene)
+    return SurfaceFunctions(closest_analytic, intersect_surface, intersect_scene)
 
 
 _any_scene = surface_functions(True)
-intersect_prim = _any_scene.intersect_prim
 closest_analytic = _any_scene.closest_analytic
 intersect_surface = _any_scene.intersect_surface
 intersect_scene = _any_scene.intersect_scene
