@@ -7,44 +7,17 @@ under a final name. Manifests are JSON and are written last.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import os
 import subprocess
-import tempfile
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
+
+from dpm_core.io.atomic import atomic_path, write_text_atomic  # noqa: F401  (re-exported for stages)
 
 _PACKAGES = ("warp-lang", "torch", "numpy", "pyarrow", "hydra-core", "omegaconf", "OpenEXR", "PyYAML")
-
-
-@contextlib.contextmanager
-def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; on success rename it onto ``path``.
-
-    The temporary name keeps the final suffix (``.tmp-XXXX.parquet``) so writers
-    that infer the format from the name still work. On error it is removed and
-    whatever was at ``path`` before is untouched.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.tmp-",
-                               suffix=suffix if suffix is not None else path.suffix)
-    os.close(fd)
-    tmp = Path(tmp)
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
-def write_text_atomic(path: str | os.PathLike, text: str) -> None:
-    with atomic_path(path) as tmp:
-        tmp.write_text(text)
 
 
 def write_json_atomic(path: str | os.PathLike, data: Any) -> None:

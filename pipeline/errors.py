@@ -5,11 +5,11 @@ from __future__ import annotations
 import contextlib
 import sys
 
-from dpm_core.scene import SceneError
+from dpm_core.errors import InputError
 
 
-class UserError(ValueError):
-    """Bad input (a file, a field, a config value); the message names it."""
+class UserError(InputError):
+    """Bad input of a stage (a config value, a missing input); the message names it."""
 
 
 @contextlib.contextmanager
@@ -17,6 +17,6 @@ def exit_on_user_error():
     """Turn bad-input exceptions into ``error: <message>`` on stderr and exit 2."""
     try:
         yield
-    except (UserError, SceneError) as e:
+    except InputError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)

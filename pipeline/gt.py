@@ -29,13 +29,13 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from dpm_core.density import ProgressiveState, radiance
+from dpm_core.io import read_exr, write_exr
 from dpm_core.groundtruth import init_state, ppm_ground_truth_pass
 from dpm_core.render import PhotonBuffers, build_device_scene
 from dpm_core.scene import load_scene
 from dpm_core.tonemap import preview_srgb8
 from .artifacts import atomic_path, file_hash, write_text_atomic
 from .errors import UserError
-from .exr import read_exr, write_exr
 from .images import write_png
 from .stage import Stage, derive_seed, entry_point, for_each_scene, log, stage_device
 

@@ -16,12 +16,11 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
+from dpm_core.io import PhotonWriter, write_exr
 from dpm_core.render import build_device_scene, gbuffer_preview, iter_photon_chunks, render_gbuffer
 from dpm_core.scene import load_scene
 from .errors import UserError
-from .exr import write_exr
 from .images import write_png
-from .photon_file import PhotonWriter
 from .stage import Stage, derive_seed, entry_point, for_each_scene, log, stage_device
 
 NAME = "trace"

@@ -3,8 +3,8 @@
 import json
 
 from pipeline_helpers import run_cli
-from pipeline.exr import read_exr
-from pipeline.photon_file import read_photons
+from dpm_core.io.exr import read_exr
+from dpm_core.io.photons import read_photons
 
 
 def test_smoke_experiment_end_to_end(tmp_path):

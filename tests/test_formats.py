@@ -7,9 +7,9 @@ import pytest
 
 from dpm_core.photons import PhotonSet
 from pipeline.artifacts import atomic_path, config_hash, write_text_atomic
-from pipeline.errors import UserError
-from pipeline.exr import read_exr, write_exr
-from pipeline.photon_file import PhotonWriter, iter_photons, read_photons, write_photons
+from dpm_core.errors import ArtifactError
+from dpm_core.io.exr import read_exr, write_exr
+from dpm_core.io.photons import PhotonWriter, iter_photons, read_photons, write_photons
 
 
 def _photons(n, n_emitted=1000, seed=1):
@@ -44,22 +44,22 @@ def test_corrupt_photon_file_is_one_clear_error(tmp_path):
     write_photons(p, _photons(100))
     data = p.read_bytes()
     p.write_bytes(data[: len(data) // 2])
-    with pytest.raises(UserError, match=f"{p}: not a readable Parquet photon file"):
+    with pytest.raises(ArtifactError, match=f"{p}: not a readable Parquet photon file"):
         read_photons(p)
     p.write_bytes(b"garbage")
-    with pytest.raises(UserError, match="not a readable Parquet photon file"):
+    with pytest.raises(ArtifactError, match="not a readable Parquet photon file"):
         read_photons(p)
 
 
 def test_foreign_parquet_and_nan_rejected(tmp_path):
     p = tmp_path / "other.parquet"
     pq.write_table(pa.table({"x": [1.0, 2.0]}), p)
-    with pytest.raises(UserError, match="metadata.format: expected 'dpm-photons/1'"):
+    with pytest.raises(ArtifactError, match="metadata.format: expected 'dpm-photons/1'"):
         read_photons(p)
     bad = _photons(10)
     bad.flux[3, 1] = np.nan
     write_photons(tmp_path / "nan.parquet", bad)
-    with pytest.raises(UserError, match="column flux: non-finite"):
+    with pytest.raises(ArtifactError, match="column flux: non-finite"):
         read_photons(tmp_path / "nan.parquet")
 
 
@@ -82,12 +82,12 @@ def test_exr_errors_name_file_and_channel(tmp_path):
     img = np.ones((4, 4, 3), np.float32)
     img[1, 2, 0] = np.nan
     write_exr(tmp_path / "n.exr", {"RGB": img})
-    with pytest.raises(UserError, match=r"n.exr: channel R: 1 non-finite values"):
+    with pytest.raises(ArtifactError, match=r"n.exr: channel R: 1 non-finite values"):
         read_exr(tmp_path / "n.exr", ["RGB"])
-    with pytest.raises(UserError, match=r"n.exr: channel albedo.R: missing"):
+    with pytest.raises(ArtifactError, match=r"n.exr: channel albedo.R: missing"):
         read_exr(tmp_path / "n.exr", ["albedo.RGB"])
     (tmp_path / "x.exr").write_bytes(b"not an exr")
-    with pytest.raises(UserError, match=r"x.exr: cannot read EXR"):
+    with pytest.raises(ArtifactError, match=r"x.exr: cannot read EXR"):
         read_exr(tmp_path / "x.exr", ["RGB"])
 
 

@@ -11,7 +11,7 @@ import pytest
 import yaml
 
 from pipeline_helpers import ROOT, run_cli
-from pipeline.exr import read_exr
+from dpm_core.io.exr import read_exr
 
 # A light facing up under a large horizontal mirror: every photon reaching the floor took
 # the path light -> mirror -> floor, so the floor sees the mirror image of the light (a

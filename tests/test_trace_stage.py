@@ -5,8 +5,8 @@ import json
 import numpy as np
 
 from pipeline_helpers import run_cli
-from pipeline.exr import read_exr
-from pipeline.photon_file import read_photons
+from dpm_core.io.exr import read_exr
+from dpm_core.io.photons import read_photons
 from test_gt_stage import MIRROR_SCENE, POWER, RHO, _scene_file
 
 ARGS = ("stages=[trace]", "device=cpu", "trace.sets.train.paths=3000", "trace.sets.train.seeds=2",

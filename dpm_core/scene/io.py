@@ -19,10 +19,11 @@ from typing import Any
 
 import yaml
 
+from ..errors import InputError
 from . import model as m
 
 
-class SceneError(ValueError):
+class SceneError(InputError):
     """Invalid scene input; the message is one line naming file and key path."""
 
 

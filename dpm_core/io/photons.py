@@ -18,9 +18,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from dpm_core.photons import PhotonSet
-from .artifacts import atomic_path
-from .errors import UserError
+from ..photons import PhotonSet
+from .atomic import atomic_path
+from ..errors import ArtifactError
 
 FORMAT = "dpm-photons/1"
 COLUMNS = ("position", "wi", "flux", "normal")
@@ -90,18 +90,18 @@ def _open(path: Path) -> tuple[pq.ParquetFile, dict]:
     try:
         f = pq.ParquetFile(path)
     except (OSError, pa.ArrowException) as e:
-        raise UserError(f"{path}: not a readable Parquet photon file ({e})") from None
+        raise ArtifactError(f"{path}: not a readable Parquet photon file ({e})") from None
     meta = {k.decode(): v.decode() for k, v in (f.schema_arrow.metadata or {}).items()}
     if meta.get("format") != FORMAT:
-        raise UserError(f"{path}: metadata.format: expected {FORMAT!r}, got {meta.get('format')!r}")
+        raise ArtifactError(f"{path}: metadata.format: expected {FORMAT!r}, got {meta.get('format')!r}")
     for c in COLUMNS:
         if f.schema_arrow.get_field_index(c) < 0 or f.schema_arrow.field(c).type != _VEC3:
-            raise UserError(f"{path}: column {c}: missing or not a list of 3 float32")
+            raise ArtifactError(f"{path}: column {c}: missing or not a list of 3 float32")
     try:
         meta["n_emitted"] = int(meta["n_emitted"])
         meta["seed"] = int(meta["seed"])
     except (KeyError, ValueError):
-        raise UserError(f"{path}: metadata.n_emitted/seed: missing or not an integer") from None
+        raise ArtifactError(f"{path}: metadata.n_emitted/seed: missing or not an integer") from None
     return f, meta
 
 
@@ -110,7 +110,7 @@ def _to_set(table: pa.Table, meta: dict, path: Path) -> PhotonSet:
     for c in COLUMNS:
         a = table.column(c).combine_chunks().flatten().to_numpy(zero_copy_only=False).reshape(-1, 3)
         if not np.isfinite(a).all():
-            raise UserError(f"{path}: column {c}: non-finite values (NaN or inf)")
+            raise ArtifactError(f"{path}: column {c}: non-finite values (NaN or inf)")
         arrays[c] = a.astype(np.float32, copy=False)
     return PhotonSet(n_emitted=meta["n_emitted"], seed=meta["seed"], scene_hash=meta.get("scene_hash", ""),
                      **arrays)
@@ -123,7 +123,7 @@ def read_photons(path: str | os.PathLike) -> PhotonSet:
     try:
         table = f.read()
     except (OSError, pa.ArrowException) as e:
-        raise UserError(f"{path}: corrupt photon data ({e})") from None
+        raise ArtifactError(f"{path}: corrupt photon data ({e})") from None
     return _to_set(table, meta, path)
 
 
@@ -135,4 +135,4 @@ def iter_photons(path: str | os.PathLike, batch_rows: int = 1 << 20) -> Iterator
         for batch in f.iter_batches(batch_size=batch_rows):
             yield _to_set(pa.Table.from_batches([batch]), meta, path)
     except (OSError, pa.ArrowException) as e:
-        raise UserError(f"{path}: corrupt photon data ({e})") from None
+        raise ArtifactError(f"{path}: corrupt photon data ({e})") from None

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import OpenEXR
 
-from .artifacts import atomic_path
-from .errors import UserError
+from .atomic import atomic_path
+from ..errors import ArtifactError
 
 
 def _channels(key: str) -> list[str]:
@@ -52,7 +52,7 @@ def read_exr(path: str | os.PathLike, keys: list[str], allow_nan: bool = False) 
     """Read the given layer keys; returns ``(layers, header)``.
 
     A missing file, a missing channel or a non-finite value is a
-    :class:`UserError` naming the file and the channel.
+    :class:`ArtifactError` naming the file and the channel.
     """
     path = Path(path)
     try:
@@ -60,17 +60,17 @@ def read_exr(path: str | os.PathLike, keys: list[str], allow_nan: bool = False) 
             chans = {k: np.array(v.pixels, np.float32) for k, v in f.channels().items()}
             header = dict(f.header())
     except Exception as e:  # OpenEXR raises plain RuntimeError/OSError for every failure
-        raise UserError(f"{path}: cannot read EXR ({e})") from None
+        raise ArtifactError(f"{path}: cannot read EXR ({e})") from None
     out = {}
     for key in keys:
         planes = []
         for n in _channels(key):
             if n not in chans:
-                raise UserError(f"{path}: channel {n}: missing (file has {sorted(chans)})")
+                raise ArtifactError(f"{path}: channel {n}: missing (file has {sorted(chans)})")
             c = chans[n]
             if not allow_nan and not np.isfinite(c).all():
                 bad = int((~np.isfinite(c)).sum())
-                raise UserError(f"{path}: channel {n}: {bad} non-finite values (NaN or inf)")
+                raise ArtifactError(f"{path}: channel {n}: {bad} non-finite values (NaN or inf)")
             planes.append(c)
         out[key] = planes[0] if len(planes) == 1 else np.stack(planes, -1)
     return out, header

@@ -1,0 +1,39 @@
+"""Atomic file writes: a temporary name beside the target, renamed into place on success."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from pathlib import Path
+from typing import Iterator
+
+TMP_MARK = ".tmp-"  # hidden temporaries are named ``.<name>.tmp-XXXX<suffix>``
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; on success rename it onto ``path``.
+
+    The temporary name keeps the final suffix (``.tmp-XXXX.parquet``) so writers
+    that infer the format from the name still work. On error it is removed and
+    whatever was at ``path`` before is untouched; a killed process leaves only the
+    hidden temporary (``clean_temporaries`` removes those).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}{TMP_MARK}",
+                               suffix=suffix if suffix is not None else path.suffix)
+    os.close(fd)
+    tmp = Path(tmp)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
