@@ -1,5 +1,5 @@
 # Two commands on a fresh machine: `make demo` and `make test` (both set up .venv first).
-# Per-stage targets take Hydra overrides: make scenes ARGS="scenes.count=20"
+# Per-stage targets take Hydra overrides: make scenes ARGS="procedural.count=20"
 PY := .venv/bin/python
 STAMP := .venv/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 ARGS ?=

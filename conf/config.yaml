@@ -1,9 +1,13 @@
 # Root config shared by every stage entry point (python -m pipeline.<stage>).
-# Override from the command line, e.g. `python -m pipeline.scenes scenes.count=20`,
-# or pick an experiment: `python -m pipeline.run experiment=smoke`.
+# The groups' defaults are the dataclasses in pipeline/config.py (registered with Hydra's
+# ConfigStore); `python -m pipeline.gt --cfg job` prints the composed config. Override from the
+# command line, e.g. `python -m pipeline.scenes procedural.count=20`, or pick an experiment:
+# `python -m pipeline.run experiment=smoke`. Everything is validated once at start-up.
 defaults:
   - paths: default
   - scenes: default
+  - procedural: default
+  - photons: default
   - trace: default
   - gt: default
   - _self_
@@ -20,7 +24,9 @@ hydra:
   job:
     chdir: false
   run:
-    dir: ${paths.out}/logs/${hydra.job.name}
+    # one folder per run (time and process id): a failed run never overwrites the record
+    # of the last good one
+    dir: ${paths.out}/logs/${hydra.job.name}/${now:%Y%m%d-%H%M%S}-${dpm_pid:}
   sweep:
-    dir: ${paths.out}/logs/multirun/${hydra.job.name}
+    dir: ${paths.out}/logs/multirun/${hydra.job.name}/${now:%Y%m%d-%H%M%S}-${dpm_pid:}
     subdir: ${hydra.job.num}

@@ -10,12 +10,14 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import socket
 import subprocess
+import time
 from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from dpm_core.io.atomic import atomic_path, write_text_atomic  # noqa: F401  (re-exported for stages)
+from dpm_core.io.atomic import TMP_MARK, atomic_path, temporary_owner, write_text_atomic  # noqa: F401
 
 _PACKAGES = ("warp-lang", "torch", "numpy", "pyarrow", "hydra-core", "omegaconf", "OpenEXR", "PyYAML")
 
@@ -40,6 +42,44 @@ def file_hash(path: str | os.PathLike, chunk: int = 1 << 22) -> str:
         while block := f.read(chunk):
             h.update(block)
     return h.hexdigest()[:16]
+
+
+def file_digest(path: str | os.PathLike) -> dict | None:
+    """``{"bytes": size, "sha256": hash}`` of a file, None if it is missing (sha256 runs at
+    ~0.9 GB/s on the 2-core dev box: a paper-scale scene's outputs cost well under a second)."""
+    try:
+        return {"bytes": os.path.getsize(path), "sha256": file_hash(path)}
+    except OSError:
+        return None
+
+
+def clean_temporaries(root: Path) -> list[Path]:
+    """Remove the hidden temporaries (``.<name>.tmp-<host>-<pid>-...``) that killed runs left
+    under ``root``: those of this host whose process is gone, and other hosts' (a cluster
+    sharing the folder) older than a day. A live concurrent run's temporaries are kept."""
+    removed = []
+    if not root.is_dir():
+        return removed
+    host, now = socket.gethostname().replace("-", "_"), time.time()
+    for p in root.rglob(f".*{TMP_MARK}*"):
+        owner = temporary_owner(p)
+        if owner is None:
+            continue
+        h, pid = owner
+        if (h == host and not _alive(pid)) or (h != host and now - p.stat().st_mtime > 86400):
+            p.unlink(missing_ok=True)
+            removed.append(p)
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def config_hash(data: Any) -> str:

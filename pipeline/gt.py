@@ -35,6 +35,7 @@ from dpm_core.render import PhotonBuffers, build_device_scene
 from dpm_core.scene import load_scene
 from dpm_core.tonemap import preview_srgb8
 from .artifacts import atomic_path, file_hash, write_text_atomic
+from .config import path_settings
 from .errors import UserError
 from .images import write_png
 from .stage import Stage, derive_seed, entry_point, for_each_scene, log, stage_device
@@ -45,19 +46,11 @@ LOG_COLUMNS = ("pass", "emitted_paths", "photons", "mean_radius", "rel_change", 
 
 
 def _check(cfg: DictConfig) -> None:
-    g = cfg.gt
-    if int(g.paths) < 1 or int(g.paths_per_pass) < 1:
-        raise UserError(f"gt.paths, gt.paths_per_pass: must be >= 1, got {g.paths}, {g.paths_per_pass}")
-    slots = min(int(g.paths_per_pass), int(g.paths)) * int(cfg.trace.max_stored)
+    g, max_stored = cfg.gt, int(cfg.photons.max_stored)
+    slots = min(int(g.paths_per_pass), int(g.paths)) * max_stored
     if slots >= 2**31:
-        raise UserError(f"gt.paths_per_pass: at most {(2**31 - 1) // int(cfg.trace.max_stored)} paths per pass "
-                        f"(x trace.max_stored={cfg.trace.max_stored} photon slots < 2^31), got {g.paths_per_pass}")
-    if not 0.0 < float(g.alpha) <= 1.0:
-        raise UserError(f"gt.alpha: must be in (0, 1], got {g.alpha}")
-    if not float(g.initial_radius_px) > 0:
-        raise UserError(f"gt.initial_radius_px: must be > 0, got {g.initial_radius_px}")
-    if g.time_budget_s is not None and not float(g.time_budget_s) > 0:
-        raise UserError(f"gt.time_budget_s: must be > 0 or null, got {g.time_budget_s}")
+        raise UserError(f"gt.paths_per_pass: at most {(2**31 - 1) // max_stored} paths per pass "
+                        f"(x photons.max_stored={max_stored} photon slots < 2^31), got {g.paths_per_pass}")
 
 
 def _save_checkpoint(path: Path, state: ProgressiveState, rows: list, key: str) -> None:
@@ -73,7 +66,7 @@ def _load_checkpoint(path: Path, key: str, device: str) -> tuple[ProgressiveStat
             if str(z["key"]) != key:
                 return None
             d = {k: z[k] for k in z.files}
-    except (OSError, ValueError, KeyError):
+    except Exception:  # noqa: BLE001 -- truncated, bit-flipped (BadZipFile, zlib.error, EOFError...)
         return None  # unreadable or from another version: start over
     return ProgressiveState.from_dict(d, device=device), [list(r) for r in d["log"]]
 
@@ -81,11 +74,11 @@ def _load_checkpoint(path: Path, key: str, device: str) -> tuple[ProgressiveStat
 def run(cfg: DictConfig) -> None:
     _check(cfg)
     device = stage_device(cfg)
-    g, t = cfg.gt, cfg.trace
+    g = cfg.gt
     budget_keys = ("time_budget_s", "checkpoint_every_s")
     # The time budget and checkpoint cadence do not change a converged image's definition
     # (paths, seeds, alpha do), so they stay out of the hash.
-    trace_kw = {k: int(t[k]) for k in ("max_depth", "max_stored", "rr_depth")}
+    trace_kw = path_settings(cfg)
     hashed = {"gt": {k: v for k, v in OmegaConf.to_container(g, resolve=True).items() if k not in budget_keys},
               "trace": trace_kw, "seed": int(cfg.seed), "device": device}
     stage = Stage(NAME, cfg, hashed, device=device)

@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
+import os
 import socket
 import sys
 import time
@@ -30,15 +31,19 @@ from typing import Any, Callable
 from omegaconf import DictConfig, OmegaConf
 
 from dpm_core.scene import Mesh, dump_scene, load_scene
-from . import artifacts
+from . import artifacts, config
 from .errors import UserError, exit_on_user_error
 
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
 
 
 def entry_point(run: Callable[[DictConfig], Any]) -> Callable[[], Any]:
-    """Wrap a stage's ``run(cfg)`` as its Hydra command-line entry point."""
+    """Wrap a stage's ``run(cfg)`` as its Hydra command-line entry point: the config is
+    validated once (:func:`.config.validate`) before ``run`` sees it, and bad input of any
+    kind ends in one line on stderr and exit code 2."""
     import hydra
+
+    register_configs()
 
     @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
     @functools.wraps(run)
@@ -47,9 +52,16 @@ def entry_point(run: Callable[[DictConfig], Any]) -> Callable[[], Any]:
 
         wp.config.log_level = wp.LOG_WARNING  # no greeting or per-module compile chatter in stage logs
         with exit_on_user_error():
-            run(cfg)
+            run(config.validate(cfg))
 
     return main
+
+
+def register_configs() -> None:
+    """The groups' defaults (dataclasses) and the ``dpm_pid`` resolver of the log folders."""
+    config.register()
+    if not OmegaConf.has_resolver("dpm_pid"):
+        OmegaConf.register_new_resolver("dpm_pid", lambda: os.getpid())
 
 
 def stage_device(cfg: DictConfig) -> str:
@@ -63,8 +75,19 @@ def stage_device(cfg: DictConfig) -> str:
 
 
 def scene_ids(out: Path) -> list[str]:
+    """Scene folders of the run: every ``scenes/<id>/`` with a ``scene.yaml``. A folder whose
+    manifest records a scene but whose ``scene.yaml`` is gone is an error, not a silent skip."""
     root = out / "scenes"
-    return sorted(p.name for p in root.iterdir() if (p / "scene.yaml").is_file()) if root.is_dir() else []
+    if not root.is_dir():
+        return []
+    ids = []
+    for d in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        if (d / "scene.yaml").is_file():
+            ids.append(d.name)
+        elif "scenes" in (artifacts.read_json(d / "_manifest.json") or {}):
+            raise UserError(f"{d / 'scene.yaml'}: missing, but {d / '_manifest.json'} records the scene "
+                            f"(rerun the scenes stage, or delete the folder)")
+    return ids
 
 
 def derive_seed(*parts: object) -> int:
@@ -106,7 +129,11 @@ def select_scenes(stage: "Stage") -> list[str]:
     so any stage can start from ``scenes.file=...``), or this shard of the
     scenes already in the run folder."""
     if stage.cfg.scenes.file is not None:
-        return [import_user_scene(stage.out, Path(str(stage.cfg.scenes.file)).expanduser().resolve())[0]]
+        src = Path(str(stage.cfg.scenes.file)).expanduser().resolve()
+        scene_id, outputs = import_user_scene(stage.out, src)
+        if stage.name != "scenes":  # the scenes stage records its own run
+            Stage("scenes", stage.cfg, {"file": str(src)}).record_scene(scene_id, {"source": src}, outputs, 0.0)
+        return [scene_id]
     ids = select_shard(scene_ids(stage.out), stage.cfg)
     if not ids:
         raise UserError(f"{stage.out / 'scenes'}: no scenes to work on (run the scenes stage first, "
@@ -126,6 +153,7 @@ def for_each_scene(stage: "Stage", inputs: Callable[[Path], dict[str, Path]],
         for key, p in inp.items():
             if not p.exists():
                 raise UserError(f"{p}: missing input '{key}' of stage {stage.name} (run the earlier stages first)")
+        verify_inputs(stage, sid, inp)
         if stage.scene_done(sid, inp):
             stage.skipped(sid)
             skipped += 1
@@ -137,11 +165,27 @@ def for_each_scene(stage: "Stage", inputs: Callable[[Path], dict[str, Path]],
     return done, skipped
 
 
+def verify_inputs(stage: "Stage", scene_id: str, inputs: dict[str, Path]) -> None:
+    """Every input that an earlier stage wrote must still be what it wrote: a truncated,
+    bit-flipped or replaced file is an error naming it, never silently used."""
+    d = stage.scene_dir(scene_id)
+    records = artifacts.read_json(d / "_manifest.json") or {}
+    for p in inputs.values():
+        try:
+            rel = str(p.resolve().relative_to(d.resolve()))
+        except ValueError:
+            continue  # outside the scene folder (a user's source file)
+        for producer, rec in records.items():
+            outputs = rec.get("outputs") if isinstance(rec, dict) else None
+            if producer != stage.name and isinstance(outputs, dict) and rel in outputs:
+                if artifacts.file_digest(p) != outputs[rel]:
+                    raise UserError(f"{p}: changed since stage {producer} wrote it (damaged or edited); "
+                                    f"rerun {producer} (with force=true to redo it)")
+
+
 def select_shard(items: list, cfg: DictConfig) -> list:
     """The items of this job's shard: ``items[i]`` with ``i % num_shards == shard``."""
     shard, n = cfg.scenes.shard, int(cfg.scenes.num_shards)
-    if n < 1:
-        raise UserError(f"scenes.num_shards: must be >= 1, got {n}")
     if shard is None:
         return list(items)
     if not 0 <= int(shard) < n:
@@ -165,7 +209,12 @@ class Stage:
 
     def __post_init__(self) -> None:
         self.out = Path(str(self.cfg.paths.out)).expanduser().resolve()
+        if self.out.exists() and not self.out.is_dir():
+            raise UserError(f"paths.out: {self.out} exists and is not a folder")
         self.config_hash = artifacts.config_hash(self.hashed)
+        removed = artifacts.clean_temporaries(self.out)
+        if removed:
+            log(self.name, f"removed {len(removed)} temporary file(s) of killed runs")
 
     @property
     def force(self) -> bool:
@@ -180,25 +229,37 @@ class Stage:
 
     # ------------------------------------------------------------- per scene
     def scene_done(self, scene_id: str, inputs: dict[str, Path]) -> bool:
-        """True if this scene's outputs for this stage are current."""
+        """True if this scene's outputs for this stage are current: the record matches the
+        config and the inputs' hashes, and every output has the size and hash recorded when it
+        was written (a truncated, bit-flipped, replaced or deleted output means redo)."""
         if self.force:
             return False
-        rec = (artifacts.read_json(self.scene_dir(scene_id) / "_manifest.json") or {}).get(self.name)
+        d = self.scene_dir(scene_id)
+        rec = (artifacts.read_json(d / "_manifest.json") or {}).get(self.name)
         if not rec or rec.get("config_hash") != self.config_hash or not rec.get("complete", True):
             return False
         if rec.get("inputs") != {k: artifacts.file_hash(p) for k, p in inputs.items()}:
             return False
-        return all((self.scene_dir(scene_id) / o).exists() for o in rec.get("outputs", []))
+        outputs = rec.get("outputs")
+        if not isinstance(outputs, dict):
+            return False  # a record from before outputs were hashed
+        bad = [o for o, digest in outputs.items() if artifacts.file_digest(d / o) != digest]
+        if bad:
+            log(self.name, f"{scene_id}: {', '.join(bad)} changed or missing since it was written; redoing")
+            return False
+        return True
 
     def record_scene(self, scene_id: str, inputs: dict[str, Path], outputs: list[str], wall_s: float,
                      **extra: Any) -> None:
-        """Write this stage's entry in the scene's manifest (after its outputs)."""
-        path = self.scene_dir(scene_id) / "_manifest.json"
+        """Write this stage's entry in the scene's manifest (after its outputs), with the size
+        and hash of every output, so a later run can tell an intact output from a damaged one."""
+        d = self.scene_dir(scene_id)
+        path = d / "_manifest.json"
         data = artifacts.read_json(path) or {}
         data[self.name] = {
             "config_hash": self.config_hash,
             "inputs": {k: artifacts.file_hash(p) for k, p in inputs.items()},
-            "outputs": sorted(outputs), "device": self.device,
+            "outputs": {o: artifacts.file_digest(d / o) for o in sorted(outputs)}, "device": self.device,
             "wall_s": round(wall_s, 4), **extra,
         }
         artifacts.write_json_atomic(path, data)

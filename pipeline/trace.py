@@ -19,6 +19,7 @@ from omegaconf import DictConfig, OmegaConf
 from dpm_core.io import PhotonWriter, write_exr
 from dpm_core.render import build_device_scene, gbuffer_preview, iter_photon_chunks, render_gbuffer
 from dpm_core.scene import load_scene
+from .config import path_settings
 from .errors import UserError
 from .images import write_png
 from .stage import Stage, derive_seed, entry_point, for_each_scene, log, stage_device
@@ -30,25 +31,21 @@ def photon_sets(cfg: DictConfig) -> list[tuple[str, int, int]]:
     """``(role, paths, k)`` for every photon set a scene gets."""
     out = []
     for role, spec in cfg.trace.sets.items():
-        paths, seeds = int(spec.paths), int(spec.seeds)
-        if paths < 1 or seeds < 0:
-            raise UserError(f"trace.sets.{role}: need paths >= 1 and seeds >= 0, got paths={paths}, seeds={seeds}")
-        out += [(str(role), paths, k) for k in range(seeds)]
+        out += [(str(role), int(spec.paths), k) for k in range(int(spec.seeds))]
     return out
 
 
 def run(cfg: DictConfig) -> None:
     device = stage_device(cfg)
     t = cfg.trace
-    for key in ("max_depth", "max_stored", "camera_depth", "chunk_paths"):
-        if int(t[key]) < 1:
-            raise UserError(f"trace.{key}: must be >= 1, got {t[key]}")
-    if int(t.chunk_paths) * int(t.max_stored) >= 2**31:
-        raise UserError(f"trace.chunk_paths: at most {(2**31 - 1) // int(t.max_stored)} paths per chunk "
-                        f"(x trace.max_stored photon slots < 2^31), got {t.chunk_paths}")
+    path_kw = path_settings(cfg)
+    if int(t.chunk_paths) * path_kw["max_stored"] >= 2**31:
+        raise UserError(f"trace.chunk_paths: at most {(2**31 - 1) // path_kw['max_stored']} paths per chunk "
+                        f"(x photons.max_stored photon slots < 2^31), got {t.chunk_paths}")
     sets = photon_sets(cfg)
-    stage = Stage(NAME, cfg, {"trace": OmegaConf.to_container(t, resolve=True), "seed": int(cfg.seed),
-                              "device": device}, device=device)
+    hashed = {"trace": {**OmegaConf.to_container(t, resolve=True), **path_kw}, "seed": int(cfg.seed),
+              "device": device}
+    stage = Stage(NAME, cfg, hashed, device=device)
 
     def work(scene_id: str, d: Path) -> tuple[list[str], dict]:
         dscene = build_device_scene(load_scene(d / "scene.yaml"), device)
@@ -65,9 +62,7 @@ def run(cfg: DictConfig) -> None:
             seed = derive_seed(cfg.seed, scene_id, NAME, role, k)
             name = f"photons/{paths}_{seed}.parquet"
             with PhotonWriter(d / name, n_emitted=paths, seed=seed, scene_hash=h) as w:
-                for chunk in iter_photon_chunks(dscene, paths, seed, chunk_paths=int(t.chunk_paths),
-                                                max_depth=int(t.max_depth), max_stored=int(t.max_stored),
-                                                rr_depth=int(t.rr_depth)):
+                for chunk in iter_photon_chunks(dscene, paths, seed, chunk_paths=int(t.chunk_paths), **path_kw):
                     w.write(chunk)
             files.setdefault(role, []).append(name)
             stored[name] = w.rows

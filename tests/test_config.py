@@ -6,12 +6,13 @@ import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from pipeline.stage import CONF_DIR
+from pipeline.stage import CONF_DIR, register_configs
 
 EXPERIMENTS = sorted(p.stem for p in (Path(CONF_DIR) / "experiment").glob("*.yaml"))
 
 
 def _compose(*overrides):
+    register_configs()
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         return compose("config", overrides=list(overrides))
 
@@ -32,14 +33,14 @@ def test_experiment_composes_and_resolves(experiment):
 def test_smoke_is_small_and_cpu():
     cfg = _compose("experiment=smoke")
     assert cfg.device == "cpu"
-    assert cfg.scenes.count <= 4
-    assert cfg.scenes.procedural.width * cfg.scenes.procedural.height <= 64 * 64
+    assert cfg.procedural.count <= 4
+    assert cfg.procedural.width * cfg.procedural.height <= 64 * 64
 
 
 def test_paper_is_paper_scale():
     cfg = _compose("experiment=paper")
-    assert cfg.scenes.count == 500
-    assert (cfg.scenes.procedural.width, cfg.scenes.procedural.height) == (512, 512)
+    assert cfg.procedural.count == 500
+    assert (cfg.procedural.width, cfg.procedural.height) == (512, 512)
     assert cfg.gt.paths == 1_000_000_000 and cfg.device == "cuda"
 
 
@@ -47,7 +48,7 @@ def test_experiment_overrides_only_what_differs():
     base = OmegaConf.to_container(_compose(), resolve=True)
     smoke = OmegaConf.to_container(_compose("experiment=smoke"), resolve=True)
     # Untouched keys keep the defaults.
-    assert smoke["scenes"]["procedural"]["p_specular"] == base["scenes"]["procedural"]["p_specular"]
+    assert smoke["procedural"]["p_specular"] == base["procedural"]["p_specular"]
     assert smoke["seed"] == base["seed"]
 
 

@@ -58,7 +58,16 @@ def test_foreign_parquet_and_nan_rejected(tmp_path):
         read_photons(p)
     bad = _photons(10)
     bad.flux[3, 1] = np.nan
-    write_photons(tmp_path / "nan.parquet", bad)
+    with pytest.raises(ArtifactError, match="column flux: non-finite values; the photon set is not written"):
+        write_photons(tmp_path / "nan.parquet", bad)
+    assert not (tmp_path / "nan.parquet").exists()
+    write_photons(tmp_path / "nan.parquet", _photons(10))   # a NaN made elsewhere is refused on reading
+    t = pq.read_table(tmp_path / "nan.parquet")
+    flux = t.column("flux").combine_chunks().flatten().to_numpy().copy()
+    flux[4] = np.nan
+    t = t.set_column(t.schema.get_field_index("flux"), t.schema.field("flux"),
+                     pa.FixedSizeListArray.from_arrays(pa.array(flux), 3))
+    pq.write_table(t, tmp_path / "nan.parquet")
     with pytest.raises(ArtifactError, match="column flux: non-finite"):
         read_photons(tmp_path / "nan.parquet")
 
@@ -81,7 +90,14 @@ def test_exr_layers_round_trip(tmp_path):
 def test_exr_errors_name_file_and_channel(tmp_path):
     img = np.ones((4, 4, 3), np.float32)
     img[1, 2, 0] = np.nan
-    write_exr(tmp_path / "n.exr", {"RGB": img})
+    with pytest.raises(ArtifactError, match=r"n.exr: RGB: 1 non-finite values; not written"):
+        write_exr(tmp_path / "n.exr", {"RGB": img})
+    assert not (tmp_path / "n.exr").exists()
+    import OpenEXR  # a NaN image made elsewhere is refused on reading
+
+    with OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage},
+                      {c: np.ascontiguousarray(img[..., i]) for i, c in enumerate("RGB")}) as f:
+        f.write(str(tmp_path / "n.exr"))
     with pytest.raises(ArtifactError, match=r"n.exr: channel R: 1 non-finite values"):
         read_exr(tmp_path / "n.exr", ["RGB"])
     with pytest.raises(ArtifactError, match=r"n.exr: channel albedo.R: missing"):

@@ -126,7 +126,7 @@ def test_gt_rejects_bad_config_and_missing_inputs(tmp_path):
     assert proc.returncode == 2 and "gt.paths_per_pass: at most 429496729 paths per pass" in proc.stderr
     proc = run_cli("pipeline.gt", f"paths.out={tmp_path}", check=False)
     assert proc.returncode == 2 and "no scenes to work on" in proc.stderr
-    run_cli("pipeline.scenes", f"paths.out={tmp_path}", "scenes.count=1")
+    run_cli("pipeline.scenes", f"paths.out={tmp_path}", "procedural.count=1")
     proc = run_cli("pipeline.gt", f"paths.out={tmp_path}", "device=cpu", check=False)
     assert proc.returncode == 2 and "gbuffer.exr: missing input 'gbuffer' of stage gt" in proc.stderr
 

@@ -15,9 +15,10 @@ from test_scene_io import OBJ, ROOT_SCENE
 
 
 def _files(root: Path) -> dict[str, bytes]:
-    """Every final (non-hidden, non-manifest) file under root, by relative path."""
+    """Every final (non-hidden, non-manifest, non-log) file under root, by relative path."""
     return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
-            if p.is_file() and not any(part.startswith((".", "_")) for part in p.relative_to(root).parts)}
+            if p.is_file() and p.relative_to(root).parts[0] != "logs"
+            and not any(part.startswith((".", "_")) for part in p.relative_to(root).parts)}
 
 
 @pytest.mark.parametrize("edit,message", [
@@ -50,12 +51,12 @@ def test_cli_rejects_bad_scene(tmp_path, edit, message):
 
 
 def test_cli_rejects_bad_config(tmp_path):
-    proc = run_cli("pipeline.scenes", "scenes.count=0", f"paths.out={tmp_path}", check=False)
-    assert proc.returncode == 2 and "scenes.count: must be >= 1, got 0" in proc.stderr
+    proc = run_cli("pipeline.scenes", "procedural.count=0", f"paths.out={tmp_path}", check=False)
+    assert proc.returncode == 2 and "procedural.count: must be >= 1, got 0" in proc.stderr
     proc = run_cli("pipeline.scenes", "scenes.shard=5", "scenes.num_shards=2", f"paths.out={tmp_path}", check=False)
     assert proc.returncode == 2 and "scenes.shard: must be in [0, scenes.num_shards=2), got 5" in proc.stderr
-    proc = run_cli("pipeline.scenes", "scenes.procedural.max_shapes=0", f"paths.out={tmp_path}", check=False)
-    assert proc.returncode == 2 and "scenes.min_shapes/max_shapes" in proc.stderr
+    proc = run_cli("pipeline.scenes", "procedural.max_shapes=0", f"paths.out={tmp_path}", check=False)
+    assert proc.returncode == 2 and "min_shapes/max_shapes" in proc.stderr
 
 
 def test_user_scene_with_mesh_is_self_contained(tmp_path):
@@ -75,7 +76,7 @@ def test_user_scene_with_mesh_is_self_contained(tmp_path):
 
 
 def test_manifest_skip_and_force(tmp_path):
-    args = ("scenes.count=3", f"paths.out={tmp_path}")
+    args = ("procedural.count=3", f"paths.out={tmp_path}")
     first = run_cli("pipeline.scenes", *args)
     assert "3 written, 0 up to date" in first.stdout
     scene = tmp_path / "scenes" / "p0_00001" / "scene.yaml"
@@ -87,22 +88,22 @@ def test_manifest_skip_and_force(tmp_path):
     assert "3 written" in forced.stdout
     assert scene.stat().st_mtime_ns != mtime
     # A config change that alters the scenes redoes them; the manifest says why it is current.
-    changed = run_cli("pipeline.scenes", *args, "scenes.procedural.p_bump=0.1")
+    changed = run_cli("pipeline.scenes", *args, "procedural.p_bump=0.1")
     assert "3 written" in changed.stdout
     m = json.loads((tmp_path / "stages" / "scenes" / "_manifest.json").read_text())
     for key in ("stage", "config", "config_hash", "inputs", "code_version", "seed", "device", "wall_s", "packages"):
         assert key in m
-    assert m["config"]["scenes"]["procedural"]["p_bump"] == 0.1
+    assert m["config"]["procedural"]["p_bump"] == 0.1
     # A scene whose file was deleted is redone on the next run.
     scene.unlink()
-    again = run_cli("pipeline.scenes", *args, "scenes.procedural.p_bump=0.1")
+    again = run_cli("pipeline.scenes", *args, "procedural.p_bump=0.1")
     assert "1 written, 2 up to date" in again.stdout
 
 
 def test_killed_stage_resumes_to_identical_files(tmp_path):
     n = 400
     killed, clean = tmp_path / "killed", tmp_path / "clean"
-    cmd = [sys.executable, "-m", "pipeline.scenes", f"scenes.count={n}", f"paths.out={killed}"]
+    cmd = [sys.executable, "-m", "pipeline.scenes", f"procedural.count={n}", f"paths.out={killed}"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while time.time() < deadline and len(list((killed / "scenes").glob("*/_manifest.json"))) < 20:
@@ -113,14 +114,14 @@ def test_killed_stage_resumes_to_identical_files(tmp_path):
     done = len(list((killed / "scenes").glob("*/_manifest.json")))
     assert 20 <= done < n, "the stage was not killed mid-way"
     assert not (killed / "stages" / "scenes" / "_manifest.json").exists()
-    resumed = run_cli("pipeline.scenes", f"scenes.count={n}", f"paths.out={killed}")
+    resumed = run_cli("pipeline.scenes", f"procedural.count={n}", f"paths.out={killed}")
     assert f"{n - done} written, {done} up to date" in resumed.stdout
-    run_cli("pipeline.scenes", f"scenes.count={n}", f"paths.out={clean}")
+    run_cli("pipeline.scenes", f"procedural.count={n}", f"paths.out={clean}")
     assert _files(killed) == _files(clean)
 
 
 def test_submitit_local_fan_out(tmp_path):
-    run_cli("pipeline.scenes", "-m", "hydra/launcher=local", "scenes.count=4", "scenes.num_shards=2",
+    run_cli("pipeline.scenes", "-m", "hydra/launcher=local", "procedural.count=4", "scenes.num_shards=2",
             "scenes.shard=range(0,2)", f"paths.out={tmp_path}")
     got = sorted(p.name for p in (tmp_path / "scenes").iterdir())
     assert got == [f"p0_{i:05d}" for i in range(4)]
@@ -131,5 +132,5 @@ def test_submitit_local_fan_out(tmp_path):
         assert sorted(m["scenes"]) == [f"p0_{j:05d}" for j in range(4) if j % 2 == i]
     # The same scenes as one unsharded job would write.
     one = tmp_path / "one"
-    run_cli("pipeline.scenes", "scenes.count=4", f"paths.out={one}")
+    run_cli("pipeline.scenes", "procedural.count=4", f"paths.out={one}")
     assert _files(one / "scenes") == _files(tmp_path / "scenes")

@@ -82,6 +82,6 @@ def test_bad_device_is_a_one_line_error(tmp_path):
     if wp.get_cuda_device_count() == 0:   # the CI machines: asking for a GPU must not fall back silently
         proc = run_cli("pipeline.trace", f"scenes.file={src}", f"paths.out={tmp_path}", "device=cuda", check=False)
         assert proc.returncode == 2 and "'cuda' requested but no CUDA device is visible" in proc.stderr
-    proc = run_cli("pipeline.trace", f"scenes.file={src}", f"paths.out={tmp_path}", "trace.max_stored=0",
+    proc = run_cli("pipeline.trace", f"scenes.file={src}", f"paths.out={tmp_path}", "photons.max_stored=0",
                    check=False)
-    assert proc.returncode == 2 and "trace.max_stored: must be >= 1, got 0" in proc.stderr
+    assert proc.returncode == 2 and "photons.max_stored: must be >= 1, got 0" in proc.stderr

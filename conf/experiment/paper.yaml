@@ -4,15 +4,14 @@
 # a cluster: combine with hydra/launcher=slurm and a scenes.shard sweep.
 name: paper
 device: cuda
-scenes:
+procedural:
   count: 500
-  procedural:
-    width: 512
-    height: 512
+  width: 512
+  height: 512
 trace:
   sets:
     train: {paths: 10000000, seeds: 4}
     eval: {paths: 800000, seeds: 1}
 gt:
   paths: 1000000000
-  paths_per_pass: 16777216   # measured fastest on an H100 (1e9 paths in 1.06 s; ~4 GB of photon slots)
+  paths_per_pass: 16777216   # measured fastest on an H100 (docs/benchmarks.md; ~4 GB of photon slots)

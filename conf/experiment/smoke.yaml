@@ -2,13 +2,12 @@
 # CPU smoke run: a few tiny scenes through every stage in minutes.
 name: smoke
 device: cpu
-scenes:
+procedural:
   count: 3
-  procedural:
-    width: 32
-    height: 32
-    max_shapes: 4
-    max_lights: 2
+  width: 32
+  height: 32
+  max_shapes: 4
+  max_lights: 2
 trace:
   chunk_paths: 65536
   sets:

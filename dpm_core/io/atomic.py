@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import contextlib
 import os
+import socket
 import tempfile
 from pathlib import Path
 from typing import Iterator
 
-TMP_MARK = ".tmp-"  # hidden temporaries are named ``.<name>.tmp-XXXX<suffix>``
+TMP_MARK = ".tmp-"  # hidden temporaries are named ``.<name>.tmp-<host>-<pid>-XXXX<suffix>``
 
 
 @contextlib.contextmanager
@@ -22,7 +23,8 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}{TMP_MARK}",
+    owner = f"{socket.gethostname().replace('-', '_')}-{os.getpid()}-"
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}{TMP_MARK}{owner}",
                                suffix=suffix if suffix is not None else path.suffix)
     os.close(fd)
     tmp = Path(tmp)
@@ -32,6 +34,17 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def temporary_owner(path: Path) -> tuple[str, int] | None:
+    """``(host, pid)`` of the process that made a temporary of :func:`atomic_path`, or None if
+    ``path`` is not one."""
+    name = Path(path).name
+    if not name.startswith(".") or TMP_MARK not in name:
+        return None
+    host, _, rest = name.split(TMP_MARK, 1)[1].partition("-")
+    pid = rest.split("-", 1)[0]
+    return (host, int(pid)) if pid.isdigit() else None
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:

@@ -38,6 +38,9 @@ def write_exr(path: str | os.PathLike, layers: dict[str, np.ndarray], meta: dict
         if shape is not None and a.shape[:2] != shape:
             raise ValueError(f"{key}: shape {a.shape[:2]} differs from {shape}")
         shape = a.shape[:2]
+        if not np.isfinite(a).all():
+            # never write an image a later stage would have to reject (e.g. infinite photon flux)
+            raise ArtifactError(f"{path}: {key}: {int((~np.isfinite(a)).sum())} non-finite values; not written")
         for i, n in enumerate(names):
             # OpenEXR writes strided views wrongly: give it contiguous planes.
             channels[n] = np.ascontiguousarray(a[..., i])

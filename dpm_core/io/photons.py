@@ -66,6 +66,9 @@ class PhotonWriter:
                                  row_group_size=self.row_group_size)
 
     def write(self, photons: PhotonSet) -> None:
+        for c in COLUMNS:
+            if not np.isfinite(getattr(photons, c)).all():
+                raise ArtifactError(f"{self.path}: column {c}: non-finite values; the photon set is not written")
         while len(self._pending) >= 2:
             self._pending.popleft().result()   # re-raises a failed write here
         self._pending.append(self._pool.submit(self._write_now, photons))

@@ -1,0 +1,219 @@
+"""The typed configuration of every stage: one dataclass per config group, defaults in code.
+
+Hydra composes ``conf/config.yaml`` (the defaults list, run folders), an experiment file and the
+command-line overrides; the groups' defaults are the dataclasses below, registered in Hydra's
+ConfigStore (there are no per-group YAML copies to drift). Library settings are the library's own
+dataclasses (``procedural`` is :class:`dpm_core.scene.ProceduralConfig` plus ``count``).
+
+:func:`validate` runs once at start-up, before any work: it merges the composed config into the
+schema (so a misspelt key, ``+gt.alpah=0.5``, a wrong type, ``seed=1.5`` or ``gt.alpha=abc``, is
+an error, not silently ignored or truncated) and checks every field's range from its ``range``
+metadata. Each failure is one line naming the key, e.g. ``gt.log_every: must be >= 1, got 0``.
+
+Groups: ``paths`` (run folder), ``scenes`` (which scenes every stage works on: one user file,
+or a shard of the run folder's scenes), ``procedural`` (the ``scenes`` stage's generator),
+``photons`` (light-path settings ``trace`` and ``gt`` share), ``trace``, ``gt``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+from omegaconf import DictConfig, ListConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from dpm_core.scene import ProceduralConfig
+from .errors import UserError
+
+# A ground-truth run of more paths than this is almost certainly a typo (1000x the paper's 1e9
+# per scene: ~20 minutes of an H100 per scene); raise it here if you mean it.
+MAX_GT_PATHS = 10**12
+
+
+def _range(lo=None, hi=None, *, lo_open=False, hi_open=False) -> dict:
+    return {"range": (lo, hi, lo_open, hi_open)}
+
+
+@dataclass
+class PathsConfig:
+    root: str = "data/runs"                 # every run lives under here
+    out: str = "${paths.root}/${name}"      # this run's folder: a rerun lands here and resumes
+
+
+@dataclass
+class ScenesConfig:
+    """Which scenes a stage works on. ``file``: one user scene file instead of the run folder's
+    scenes. ``shard``/``num_shards``: this job takes scene i when i % num_shards == shard."""
+
+    file: Optional[str] = None
+    shard: Optional[int] = field(default=None, metadata=_range(0))
+    num_shards: int = field(default=1, metadata=_range(1))
+
+
+# The ``scenes`` stage's generator: the library's ProceduralConfig fields (same defaults; a
+# mutable copy, since OmegaConf makes frozen dataclasses read-only) plus ``count``, the number of
+# scenes drawn with the root ``seed``.
+ProceduralGroup = dataclasses.make_dataclass("ProceduralGroup", [
+    *((f.name, typing.get_type_hints(ProceduralConfig)[f.name], field(default=f.default))
+      for f in dataclasses.fields(ProceduralConfig)),
+    ("count", int, field(default=4, metadata=_range(1, 10**7))),
+])
+
+
+@dataclass
+class PhotonsConfig:
+    """Light-path settings shared by ``trace`` (stored photon sets) and ``gt`` (PPM passes)."""
+
+    max_depth: int = field(default=16, metadata=_range(1, 1024))   # bounces before a path is cut
+    rr_depth: int = field(default=3, metadata=_range(1, 1024))     # bounce from which roulette acts
+    max_stored: int = field(default=5, metadata=_range(1, 64))     # photons stored per path (paper: 5)
+
+
+@dataclass
+class PhotonSetSpec:
+    paths: int = field(default=1_000_000, metadata=_range(1, 2**40))   # emitted paths: the estimator's N
+    seeds: int = field(default=1, metadata=_range(0, 10**4))           # independent sets of that size
+
+
+@dataclass
+class TraceConfig:
+    """Camera G-buffer and light-specular photon sets per scene. The paper traces ~0.8M paths
+    (15k-125k light-specular photons) for evaluation and 0.3M-4M photons for training."""
+
+    camera_depth: int = field(default=8, metadata=_range(1, 1024))  # specular bounces of a camera ray
+    chunk_paths: int = field(default=1 << 20, metadata=_range(1, 2**31))  # paths per launch, streamed to disk
+    sets: dict[str, PhotonSetSpec] = field(default_factory=lambda: {
+        "train": PhotonSetSpec(1_000_000, 4), "eval": PhotonSetSpec(800_000, 1)})
+
+
+@dataclass
+class GtConfig:
+    """Progressive photon mapping ground truth (Hachisuka et al. 2008), float64 per-point state."""
+
+    paths: int = field(default=100_000_000, metadata=_range(1, MAX_GT_PATHS))  # paper: ~1e9
+    paths_per_pass: int = field(default=1 << 20, metadata=_range(1))
+    time_budget_s: Optional[float] = field(default=None, metadata=_range(0, lo_open=True))
+    alpha: float = field(default=2.0 / 3.0, metadata=_range(0, 1, lo_open=True))
+    initial_radius_px: float = field(default=2.0, metadata=_range(0, 1e6, lo_open=True))  # pixel footprints
+    checkpoint_every_s: float = field(default=60.0, metadata=_range(0))
+    log_every: int = field(default=1, metadata=_range(1))   # passes between convergence-log rows
+
+
+@dataclass
+class RootConfig:
+    name: str = "default"        # experiment name: the run folder is <paths.root>/<name>
+    seed: int = field(default=0, metadata=_range(0, 2**63 - 1))  # base seed of every derived seed
+    device: str = "auto"         # auto | cpu | cuda[:N]
+    force: bool = False          # redo work whose manifest says it is up to date
+    stages: list[str] = field(default_factory=lambda: ["scenes", "trace", "gt"])  # for pipeline.run
+    paths: PathsConfig = field(default_factory=PathsConfig)
+    scenes: ScenesConfig = field(default_factory=ScenesConfig)
+    procedural: ProceduralGroup = field(default_factory=ProceduralGroup)
+    photons: PhotonsConfig = field(default_factory=PhotonsConfig)
+    trace: TraceConfig = field(default_factory=TraceConfig)
+    gt: GtConfig = field(default_factory=GtConfig)
+
+
+GROUPS = {f.name: f.default_factory for f in dataclasses.fields(RootConfig) if f.default_factory is not dataclasses.MISSING
+          and dataclasses.is_dataclass(f.default_factory)}
+
+
+def register() -> None:
+    """Register each group's defaults as ``<group>/default`` in Hydra's ConfigStore (plain data:
+    typing is enforced by :func:`validate`, which gives one-line errors)."""
+    from hydra.core.config_store import ConfigStore
+
+    cs = ConfigStore.instance()
+    for name, cls in GROUPS.items():
+        cs.store(group=name, name="default", node=OmegaConf.to_container(OmegaConf.structured(cls)))
+
+
+def validate(cfg: DictConfig) -> DictConfig:
+    """The composed config merged into the typed schema, every range checked; a
+    :class:`UserError` naming the key on the first problem."""
+    schema = OmegaConf.structured(RootConfig)
+    cfg = _integral_floats(RootConfig, OmegaConf.to_container(cfg))
+    try:
+        typed = OmegaConf.merge(schema, cfg)
+        OmegaConf.resolve(typed)
+    except OmegaConfBaseException as e:
+        key = getattr(e, "full_key", None) or "config"
+        msg = str(getattr(e, "msg", None) or e).splitlines()[0]
+        if "not in" in msg or "Key '" in msg:
+            raise UserError(f"{key}: unknown key") from None
+        raise UserError(f"{key}: {_short(msg)}") from None
+    _check_ranges(RootConfig, typed, "")
+    return typed
+
+
+def _integral_floats(cls: type, node: Any) -> Any:
+    """Hydra reads ``gt.paths=1e9`` as a float: give integer fields integral floats as ints."""
+    if not isinstance(node, dict):
+        return node
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if f.name not in node:
+            continue
+        tp, v = hints[f.name], node[f.name]
+        if tp is int and isinstance(v, float) and v.is_integer():
+            node[f.name] = int(v)
+        elif dataclasses.is_dataclass(tp):
+            node[f.name] = _integral_floats(tp, v)
+        elif typing.get_origin(tp) is dict and isinstance(v, dict):
+            inner = typing.get_args(tp)[1]
+            node[f.name] = {k: _integral_floats(inner, x) for k, x in v.items()}
+    return node
+
+
+def _short(msg: str, n: int = 160) -> str:
+    return msg if len(msg) <= n else msg[: n - 3] + "..."
+
+
+def _check_ranges(cls: type, node: Any, prefix: str) -> None:
+    for f in dataclasses.fields(cls):
+        key = f"{prefix}{f.name}"
+        value = node[f.name]
+        if isinstance(value, DictConfig) and dataclasses.is_dataclass(f.default_factory):
+            _check_ranges(f.default_factory, value, key + ".")
+            continue
+        if isinstance(value, DictConfig):   # dict[str, dataclass] (trace.sets)
+            for k, v in value.items():
+                _check_ranges(PhotonSetSpec, v, f"{key}.{k}.")
+            continue
+        if isinstance(value, ListConfig) or value is None or isinstance(value, (str, bool)):
+            continue
+        if isinstance(value, float) and not math.isfinite(value):
+            raise UserError(f"{key}: must be finite, got {value}")
+        rng = f.metadata.get("range")
+        if rng is None:
+            continue
+        lo, hi, lo_open, hi_open = rng
+        below = lo is not None and (value <= lo if lo_open else value < lo)
+        above = hi is not None and (value >= hi if hi_open else value > hi)
+        if below or above:
+            if lo is not None and hi is not None:
+                want = f"in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+            elif lo is not None:
+                want = f"{'>' if lo_open else '>='} {lo:g}"
+            else:
+                want = f"{'<' if hi_open else '<='} {hi:g}"
+            raise UserError(f"{key}: must be {want}, got {value}")
+
+
+def procedural_config(cfg: DictConfig) -> ProceduralConfig:
+    """The library's :class:`ProceduralConfig` from the ``procedural`` group."""
+    p = {f.name: cfg.procedural[f.name] for f in dataclasses.fields(ProceduralConfig)}
+    p = {k: tuple(v) if isinstance(v, ListConfig) else v for k, v in p.items()}
+    try:
+        return ProceduralConfig(**p)
+    except (ValueError, TypeError) as e:
+        raise UserError(str(e)) from None
+
+
+def path_settings(cfg: DictConfig) -> dict[str, int]:
+    """The ``photons`` group as keyword arguments of the tracer."""
+    return {k: int(cfg.photons[k]) for k in ("max_depth", "max_stored", "rr_depth")}
