@@ -59,16 +59,18 @@ def _save_checkpoint(path: Path, state: ProgressiveState, rows: list, key: str) 
                  key=np.array(key))
 
 
-def _load_checkpoint(path: Path, key: str, device: str) -> tuple[ProgressiveState, list] | None:
-    """The checkpointed state if it belongs to this config and G-buffer, else None."""
+def _load_checkpoint(path: Path, key: str, device: str, n_points: int) -> tuple[ProgressiveState, list] | None:
+    """The checkpointed state if it belongs to this config and G-buffer and is intact, else None."""
     try:
         with np.load(path, allow_pickle=False) as z:
             if str(z["key"]) != key:
                 return None
             d = {k: z[k] for k in z.files}
-    except Exception:  # noqa: BLE001 -- truncated, bit-flipped (BadZipFile, zlib.error, EOFError...)
-        return None  # unreadable or from another version: start over
-    return ProgressiveState.from_dict(d, device=device), [list(r) for r in d["log"]]
+        if any(len(d[n]) != n_points for n in ProgressiveState.ARRAYS):
+            return None
+        return ProgressiveState.from_dict(d, device=device), [list(r) for r in d["log"]]
+    except Exception:  # noqa: BLE001 -- truncated, bit-flipped (BadZipFile, zlib.error, EOFError...), missing arrays
+        return None  # damaged or from another version: start over
 
 
 def run(cfg: DictConfig) -> None:
@@ -91,7 +93,7 @@ def run(cfg: DictConfig) -> None:
         albedo = layers["albedo.RGB"][mask]
         key = f"{stage.config_hash}:{file_hash(d / 'gbuffer.exr')}"
         ckpt = d / "gt_state.npz"
-        resumed = _load_checkpoint(ckpt, key, device) if ckpt.exists() and not stage.force else None
+        resumed = _load_checkpoint(ckpt, key, device, int(mask.sum())) if ckpt.exists() and not stage.force else None
         if resumed is not None:
             state, rows = resumed
             log(NAME, f"{scene_id}: resuming at pass {state.passes} ({state.n_emitted:.3g} paths)")

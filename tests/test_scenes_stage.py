@@ -52,7 +52,7 @@ def test_cli_rejects_bad_scene(tmp_path, edit, message):
 
 def test_cli_rejects_bad_config(tmp_path):
     proc = run_cli("pipeline.scenes", "procedural.count=0", f"paths.out={tmp_path}", check=False)
-    assert proc.returncode == 2 and "procedural.count: must be >= 1, got 0" in proc.stderr
+    assert proc.returncode == 2 and "procedural.count: must be in [1, 1e+07], got 0" in proc.stderr
     proc = run_cli("pipeline.scenes", "scenes.shard=5", "scenes.num_shards=2", f"paths.out={tmp_path}", check=False)
     assert proc.returncode == 2 and "scenes.shard: must be in [0, scenes.num_shards=2), got 5" in proc.stderr
     proc = run_cli("pipeline.scenes", "procedural.max_shapes=0", f"paths.out={tmp_path}", check=False)

@@ -84,4 +84,4 @@ def test_bad_device_is_a_one_line_error(tmp_path):
         assert proc.returncode == 2 and "'cuda' requested but no CUDA device is visible" in proc.stderr
     proc = run_cli("pipeline.trace", f"scenes.file={src}", f"paths.out={tmp_path}", "photons.max_stored=0",
                    check=False)
-    assert proc.returncode == 2 and "photons.max_stored: must be >= 1, got 0" in proc.stderr
+    assert proc.returncode == 2 and "photons.max_stored: must be in [1, 64], got 0" in proc.stderr
