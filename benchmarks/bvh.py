@@ -17,24 +17,21 @@ Example::
 
     .venv/bin/python benchmarks/bvh.py --device cpu --rays 100000
     .venv/bin/python benchmarks/bvh.py --device cuda --rays 16777216
-    .venv/bin/python benchmarks/bvh.py --device cuda --leaf 2 4 --wide   # + 4-wide collapse rows
+    .venv/bin/python benchmarks/bvh.py --device cuda --leaf 2 4
 """
 
 from __future__ import annotations
 
 import argparse
 import math
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import warp as wp
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from dpm_core.device import resolve_device  # noqa: E402
-from dpm_core.render.bvh import Bvh, build_bvh, bvh_closest, upload_bvh  # noqa: E402
-from dpm_core.render.geometry import tessellate_sphere  # noqa: E402
+from dpm_core.device import resolve_device
+from dpm_core.render.bvh import Bvh, build_bvh, bvh_closest, upload_bvh
+from dpm_core.render.geometry import tessellate_sphere
 
 
 def blob(n_theta: int = 194, n_phi: int = 388):
@@ -93,8 +90,6 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--resolution", type=int, default=194, help="blob rings (194: 149,768 triangles)")
     ap.add_argument("--leaf", type=int, nargs="*", default=[1, 2, 4, 8], help="leaf sizes of the project's BVH")
-    ap.add_argument("--wide", action="store_true",
-                    help="also a 4-wide collapse of each leaf size's tree (experiment, benchmarks/bvh_wide.py)")
     ap.add_argument("--wp-mesh", nargs="*", default=["sah:1", "lbvh:4"],
                     help="wp.Mesh baselines, constructor:leaf size")
     args = ap.parse_args()
@@ -121,12 +116,6 @@ def main() -> None:
         b = upload_bvh(build_bvh(V, F, leaf), device)
         wp.synchronize_device(device)
         candidates.append((f"dpm bvh leaf {leaf}", query_own, b, time.perf_counter() - t0, b))
-        if args.wide:
-            from bvh_wide import query_wide, upload_wide
-            t0 = time.perf_counter()
-            w = upload_wide(build_bvh(V, F, leaf), device)
-            wp.synchronize_device(device)
-            candidates.append((f"dpm bvh4 leaf {leaf}", query_wide, w, time.perf_counter() - t0, w))
     print(f"device {device} ({wp.get_device(device).name}), {len(F)} triangles, {n} rays per set, "
           f"best of {args.repeat}")
     print(f"{'bvh':<20} {'build s':>8} " + " ".join(f"{s + ' rays/s':>16}" for s, _, _ in sets)

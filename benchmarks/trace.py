@@ -13,8 +13,6 @@ Rows (all in one run, same device, same paths):
 * ``primitives-host``   ``trace_photons`` (device trace + copy of the photons to host numpy)
 * ``<row>+tk``          with ``--torus-kernel``: a torus-free row traced with the kernel
                         compiled for tori (what every scene used before the two variants)
-* ``<row>+wf``          with ``--wavefront``: the row with the wavefront schedule (analytic,
-                        BVH and shading kernels in turn over path slots in device memory)
 
 Timings include the prefix-sum compaction of the photons in device memory and
 exclude compilation (one warm-up launch per row). Example:
@@ -26,7 +24,8 @@ exclude compilation (one warm-up launch per row). Example:
     .venv/bin/python benchmarks/trace.py --device cuda --torus-kernel --max-registers 0 --threads 33792
 
 Each row's register cap and launch size come from ``photons.launch_config``; ``--max-registers``
-replaces the cap in every row, ``--threads`` and ``--block-dim`` add rows at those launch sizes.
+replaces the cap in every row, ``--threads`` and ``--block-dim`` add rows at those launch sizes
+(all three through the public ``TraceTuning``).
 In the last example the ``<row>+tk@T33792`` rows are the configuration before the kernel
 variants (torus kernel, no cap, 256 threads per SM): a baseline in the same run.
 """
@@ -44,7 +43,8 @@ import warp as wp
 from bvh import blob  # benchmarks/bvh.py (this script's directory is on sys.path)
 
 from dpm_core.device import resolve_device
-from dpm_core.render import PhotonBuffers, build_device_scene, trace_photons, trace_photons_device
+from dpm_core.render import (PhotonBuffers, SceneBuildOptions, TraceTuning, build_device_scene, trace_photons,
+                             trace_photons_device)
 from dpm_core.scene import model as m
 from dpm_core.scene import random_scene
 
@@ -69,10 +69,9 @@ def mesh_scene(base: m.Scene, root: Path) -> m.Scene:
     return sc
 
 
-def time_device(ds, n_paths: int, seed: int, repeat: int, threads: int | None = None,
-                schedule: str = "megakernel", block_dim: int = 256, max_registers: int | None = None):
+def time_device(ds, n_paths: int, seed: int, repeat: int, tuning: TraceTuning = TraceTuning()):
     buffers = PhotonBuffers(ds.device)
-    kw = dict(threads=threads, block_dim=block_dim, max_registers=max_registers, schedule=schedule)
+    kw = dict(tuning=tuning)
     trace_photons_device(ds, min(n_paths, 1024), seed, buffers=buffers, **kw)  # compile
     trace_photons_device(ds, n_paths, seed, buffers=buffers, **kw)
     wp.synchronize_device(ds.device)
@@ -118,10 +117,8 @@ def main() -> None:
                          "launch_config's per scene; spills to local memory beyond it)")
     ap.add_argument("--torus-kernel", action="store_true",
                     help="also time every torus-free row with the tracer compiled for tori (row name+tk)")
-    ap.add_argument("--wavefront", action="store_true",
-                    help="also time every row with the wavefront schedule (row name+wf)")
     ap.add_argument("--profile", action="store_true",
-                    help="CUDA: device time per kernel of one launch of each row and schedule (wp.timing_begin)")
+                    help="CUDA: device time per kernel of one launch of each row (wp.timing_begin)")
     ap.add_argument("--rows", nargs="*", default=None,
                     help="only rows whose name starts with one of these (the first row is the ratio's base)")
     args = ap.parse_args()
@@ -134,11 +131,13 @@ def main() -> None:
         mesh = mesh_scene(base, Path(tmp))
         builders = [("primitives", lambda: build_device_scene(base, device)),
                     ("primitives-torus", lambda: build_device_scene(random_scene(args.seed, 0), device)),
-                    ("primitives-tess", lambda: build_device_scene(base, device, analytic=False)),
+                    ("primitives-tess",
+                     lambda: build_device_scene(base, device, options=SceneBuildOptions(analytic=False))),
                     ("mesh-150k", lambda: build_device_scene(mesh, device))]
         for leaf in args.leaf:
             builders.append((f"mesh-150k-leaf{leaf}",
-                             lambda leaf=leaf: build_device_scene(mesh, device, bvh_leaf_size=leaf)))
+                             lambda leaf=leaf: build_device_scene(mesh, device,
+                                                                  options=SceneBuildOptions(bvh_leaf_size=leaf))))
         wanted = lambda name: args.rows is None or any(name.startswith(r) for r in args.rows)  # noqa: E731
         for name, build in builders:
             if not wanted(name):
@@ -147,24 +146,20 @@ def main() -> None:
             variants = [("", ds)]
             if args.torus_kernel and not ds.has_torus:
                 variants.append(("+tk", dataclasses.replace(ds, has_torus=True)))
-            for schedule in ("megakernel", "wavefront") if args.wavefront else ("megakernel",):
-                blocks = [None, *args.block_dim] if schedule == "megakernel" else [None]
-                for tag, dsv in variants if schedule == "megakernel" else variants[:1]:
-                    for threads in [None, *args.threads]:
-                        for bd in blocks:
-                            dt, n = time_device(dsv, n_paths, 1, args.repeat, threads, schedule, bd or 256,
-                                                args.max_registers)
-                            rows.append((name + tag + ("+wf" if schedule == "wavefront" else "")
-                                         + (f"@T{threads}" if threads else "") + (f"@B{bd}" if bd else ""),
-                                         dsv, dt, n))
+            for tag, dsv in variants:
+                for threads in [None, *args.threads]:
+                    for bd in [None, *args.block_dim]:
+                        tuning = TraceTuning(threads=threads, block_dim=bd or 256, max_registers=args.max_registers)
+                        dt, n = time_device(dsv, n_paths, 1, args.repeat, tuning)
+                        rows.append((name + tag + (f"@T{threads}" if threads else "") + (f"@B{bd}" if bd else ""),
+                                     dsv, dt, n))
             if args.profile and wp.get_device(device).is_cuda:
-                for schedule in ("megakernel", "wavefront") if args.wavefront else ("megakernel",):
-                    buffers = PhotonBuffers(ds.device)
-                    trace_photons_device(ds, n_paths, 1, buffers=buffers, schedule=schedule)
-                    wp.synchronize_device(device)
-                    wp.timing_begin(cuda_filter=wp.TIMING_ALL)
-                    trace_photons_device(ds, n_paths, 1, path_offset=n_paths, buffers=buffers, schedule=schedule)
-                    profiles.append((name + ("+wf" if schedule == "wavefront" else ""), wp.timing_end()))
+                buffers = PhotonBuffers(ds.device)
+                trace_photons_device(ds, n_paths, 1, buffers=buffers)
+                wp.synchronize_device(device)
+                wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+                trace_photons_device(ds, n_paths, 1, path_offset=n_paths, buffers=buffers)
+                profiles.append((name, wp.timing_end()))
         if wanted("primitives-host"):
             ds = build_device_scene(base, device)
             dt, n = time_host(ds, n_paths, 1, args.repeat, args.chunk)

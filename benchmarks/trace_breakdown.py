@@ -18,7 +18,7 @@ import warp as wp
 wp.config.log_level = wp.LOG_WARNING
 
 from dpm_core.device import resolve_device  # noqa: E402
-from dpm_core.render import PhotonBuffers, build_device_scene, trace_photons_device  # noqa: E402
+from dpm_core.render import PhotonBuffers, TraceTuning, build_device_scene, trace_photons_device  # noqa: E402
 from dpm_core.scene import Sphere, Torus, random_scene  # noqa: E402
 
 
@@ -34,12 +34,13 @@ def variants(seed: int, idx: int):
 
 def timed(ds, device: str, n: int, threads: int | None) -> tuple[float, int]:
     buf = PhotonBuffers(device)
-    trace_photons_device(ds, n, 1, buffers=buf, threads=threads)   # compile + allocate
+    tuning = TraceTuning(threads=threads)
+    trace_photons_device(ds, n, 1, buffers=buf, tuning=tuning)   # compile + allocate
     wp.synchronize_device(device)
     best = math.inf
     for r in range(3):
         t0 = time.perf_counter()
-        dp = trace_photons_device(ds, n, 2, path_offset=r * n, buffers=buf, threads=threads)
+        dp = trace_photons_device(ds, n, 2, path_offset=r * n, buffers=buf, tuning=tuning)
         wp.synchronize_device(device)
         best = min(best, time.perf_counter() - t0)
     return best, dp.n_photons

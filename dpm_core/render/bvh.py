@@ -91,27 +91,7 @@ def build_bvh(vertices: np.ndarray, faces: np.ndarray, leaf_size: int = 4) -> Bv
         # binned SAH: bin of each centroid on each axis
         scale = np.where(ext > 0, N_BINS / np.where(ext > 0, ext, 1), 0)
         b = np.minimum(((c - clo[seg_id]) * scale[seg_id]).astype(np.int64), N_BINS - 1)  # (P, 3)
-        cost = np.full((m, 3, N_BINS - 1), np.inf)
-        for ax in range(3):
-            key = seg_id * N_BINS + b[:, ax]
-            cnt = np.bincount(key, minlength=m * N_BINS).reshape(m, N_BINS)
-            blo = np.full((m * N_BINS, 3), np.inf, np.float32)
-            bhi = np.full((m * N_BINS, 3), -np.inf, np.float32)
-            np.minimum.at(blo, key, lo_t[prim])
-            np.maximum.at(bhi, key, hi_t[prim])
-            blo, bhi = blo.reshape(m, N_BINS, 3), bhi.reshape(m, N_BINS, 3)
-            # left = bins 0..i, right = bins i+1..
-            llo, lhi = np.minimum.accumulate(blo, 1), np.maximum.accumulate(bhi, 1)
-            rlo = np.minimum.accumulate(blo[:, ::-1], 1)[:, ::-1]
-            rhi = np.maximum.accumulate(bhi[:, ::-1], 1)[:, ::-1]
-            nl = np.cumsum(cnt, 1)
-            nr = seg_count[:, None] - nl
-            al = _area(llo[:, :-1], lhi[:, :-1])
-            ar = _area(rlo[:, 1:], rhi[:, 1:])
-            cst = al * nl[:, :-1] + ar * nr[:, :-1]
-            cst[(nl[:, :-1] == 0) | (nr[:, :-1] == 0)] = np.inf
-            cost[:, ax] = cst
-        flat = cost.reshape(m, -1)
+        flat = _sah_costs(seg_id, seg_count, b, lo_t[prim], hi_t[prim]).reshape(m, -1)
         best = flat.argmin(1)
         best_cost = flat[np.arange(m), best]
         best_ax, best_bin = best // (N_BINS - 1), best % (N_BINS - 1)
@@ -124,14 +104,7 @@ def build_bvh(vertices: np.ndarray, faces: np.ndarray, leaf_size: int = 4) -> Bv
         # sides: 0 left, 1 right
         side = (b[np.arange(len(prim)), best_ax[seg_id]] > best_bin[seg_id]).astype(np.int64)
         if median.any():
-            # median along the widest centroid axis; coincident centroids: split the range in half
-            wide = ext.argmax(1)
-            sel = median[seg_id]
-            rank = np.empty(len(prim), np.int64)
-            keyv = c[np.arange(len(prim)), wide[seg_id]]
-            o2 = np.lexsort((keyv, seg_id))
-            rank[o2] = np.arange(len(prim)) - starts[seg_id[o2]]
-            side = np.where(sel, (rank >= seg_count[seg_id] // 2).astype(np.int64), side)
+            side = np.where(median[seg_id], _median_sides(seg_id, seg_count, starts, c, ext), side)
         side[leaf[seg_id]] = 0
         # stable partition of each splitting node's range: left then right
         perm = np.lexsort((side, seg_id))
@@ -155,6 +128,55 @@ def build_bvh(vertices: np.ndarray, faces: np.ndarray, leaf_size: int = 4) -> Bv
         nodes = np.stack([lo[0], hi[0], lo[0], hi[0]])[None].astype(np.float32)
         childs = np.full((1, 2), _leaf_code(np.array([0]), np.array([n]))[0], np.int32)
         return BvhArrays(nodes, childs, tri[order], order.astype(np.int32), 1)
+    assert depth - 1 <= MAX_DEPTH, depth
+    nodes, childs = _inner_nodes(n_inner, slot_boxes, codes)
+    return BvhArrays(nodes, childs, tri[order], order.astype(np.int32), depth - 1)
+
+
+def _median_sides(seg_id: np.ndarray, seg_count: np.ndarray, starts: np.ndarray, c: np.ndarray,
+                  ext: np.ndarray) -> np.ndarray:
+    """Side (0 left, 1 right) of each primitive in a median split of its node along the node's
+    widest centroid axis; coincident centroids: the range is split in half (stable order)."""
+    wide = ext.argmax(1)
+    rank = np.empty(len(c), np.int64)
+    keyv = c[np.arange(len(c)), wide[seg_id]]
+    o2 = np.lexsort((keyv, seg_id))
+    rank[o2] = np.arange(len(c)) - starts[seg_id[o2]]
+    return (rank >= seg_count[seg_id] // 2).astype(np.int64)
+
+
+def _sah_costs(seg_id: np.ndarray, seg_count: np.ndarray, b: np.ndarray, lo_p: np.ndarray,
+               hi_p: np.ndarray) -> np.ndarray:
+    """SAH cost (without the constant traversal term) of splitting each of the level's ``m``
+    nodes after bin ``i`` on each axis: (m, 3, N_BINS - 1), inf where a side would be empty.
+    ``b`` (P, 3): each primitive's bin per axis, ``lo_p``/``hi_p`` (P, 3) its box."""
+    m = len(seg_count)
+    cost = np.full((m, 3, N_BINS - 1), np.inf)
+    for ax in range(3):
+        key = seg_id * N_BINS + b[:, ax]
+        cnt = np.bincount(key, minlength=m * N_BINS).reshape(m, N_BINS)
+        blo = np.full((m * N_BINS, 3), np.inf, np.float32)
+        bhi = np.full((m * N_BINS, 3), -np.inf, np.float32)
+        np.minimum.at(blo, key, lo_p)
+        np.maximum.at(bhi, key, hi_p)
+        blo, bhi = blo.reshape(m, N_BINS, 3), bhi.reshape(m, N_BINS, 3)
+        # left = bins 0..i, right = bins i+1..
+        llo, lhi = np.minimum.accumulate(blo, 1), np.maximum.accumulate(bhi, 1)
+        rlo = np.minimum.accumulate(blo[:, ::-1], 1)[:, ::-1]
+        rhi = np.maximum.accumulate(bhi[:, ::-1], 1)[:, ::-1]
+        nl = np.cumsum(cnt, 1)
+        nr = seg_count[:, None] - nl
+        al = _area(llo[:, :-1], lhi[:, :-1])
+        ar = _area(rlo[:, 1:], rhi[:, 1:])
+        cst = al * nl[:, :-1] + ar * nr[:, :-1]
+        cst[(nl[:, :-1] == 0) | (nr[:, :-1] == 0)] = np.inf
+        cost[:, ax] = cst
+    return cost
+
+
+def _inner_nodes(n_inner: int, slot_boxes: list, codes: list) -> tuple[np.ndarray, np.ndarray]:
+    """The inner-node arrays (``nodes`` float32 (n_inner, 4, 3), ``child`` int32 (n_inner, 2))
+    from every level's (slots, lower, upper) boxes and (slots, codes); slot = 2 * parent + side."""
     nodes = np.empty((n_inner, 4, 3), np.float32)
     childs = np.empty((n_inner, 2), np.int64)
     for (slots, lo, hi), (_, code) in zip(slot_boxes[1:], codes[1:]):
@@ -162,8 +184,7 @@ def build_bvh(vertices: np.ndarray, faces: np.ndarray, leaf_size: int = 4) -> Bv
         nodes[parent, 2 * s] = lo
         nodes[parent, 2 * s + 1] = hi
         childs[parent, s] = code
-    assert depth - 1 <= MAX_DEPTH, depth
-    return BvhArrays(nodes, childs.astype(np.int32), tri[order], order.astype(np.int32), depth - 1)
+    return nodes, childs.astype(np.int32)
 
 
 def _ranges(first: np.ndarray, count: np.ndarray) -> np.ndarray:

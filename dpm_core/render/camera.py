@@ -23,8 +23,9 @@ import numpy as np
 import warp as wp
 
 from .materials import dielectric_event, mirror_direction
+from .records import MAT_DIELECTRIC, MAT_DIFFUSE, MAT_MIRROR, SceneData
 from .scene import DeviceScene
-from .shapes import MAT_DIELECTRIC, MAT_DIFFUSE, MAT_MIRROR, SceneData, intersect_scene, spawn_origin
+from .surface import intersect_scene, spawn_origin
 
 wp.set_module_options({"enable_backward": False})  # nothing is differentiated: half the generated code
 

@@ -35,10 +35,10 @@ import warp as wp
 
 from ..photons import PhotonSet
 from .materials import dielectric_event, mirror_direction
+from .records import MAT_DIFFUSE, MAT_MIRROR, Hit, SceneData
 from .sampling import rand_uniform, sample_cosine_hemisphere, seed_key
 from .scene import DeviceScene
-from .shapes import (MAT_DIFFUSE, MAT_MIRROR, Hit, SceneData, closest_analytic, closest_mesh, finish_analytic,
-                     shading_normal, spawn_origin, surface_functions)
+from .surface import shading_normal, spawn_origin, surface_functions
 
 wp.set_module_options({"enable_backward": False})  # nothing is differentiated: half the generated code
 
@@ -175,7 +175,7 @@ def trace_photons_kernel(torus: bool, max_registers: int = 0) -> wp.Kernel:
     """The megakernel for scenes with (``torus=True``) or without tori, with at most
     ``max_registers`` registers per thread on CUDA (0: as many as the compiler wants). The
     torus's float64 solver takes registers from every thread of the kernel it is compiled into
-    (:func:`.shapes.surface_functions`); a cap trades spills to local memory for resident warps
+    (:func:`.surface.surface_functions`); a cap trades spills to local memory for resident warps
     (:func:`launch_config`). Each variant is a Warp module of its own, compiled once."""
     intersect_surface = surface_functions(torus).intersect_surface
 
@@ -200,58 +200,6 @@ def trace_photons_kernel(torus: bool, max_registers: int = 0) -> wp.Kernel:
     if max_registers:
         wp.set_module_options({"cuda_max_registers": int(max_registers)}, module=trace_photons_kernel.module)
     return trace_photons_kernel
-
-
-# Wavefront schedule: the same paths and bounces, but each bounce is three kernels over T path
-# slots (state in device memory): nearest analytic primitive, triangle BVH (a kernel of its own,
-# small, so that many warps hide the node loads; skipped without a mesh), then shading.
-@wp.kernel
-def wavefront_start_kernel(scene: SceneData, seed: wp.uint32, path_base: wp.uint32, n_paths: int,
-                           states: wp.array(dtype=PathState)):
-    t = wp.tid()
-    states[t] = start_path(scene, seed_key(seed), path_base, t, n_paths)
-
-
-@wp.kernel
-def wavefront_analytic_kernel(scene: SceneData, n_paths: int, states: wp.array(dtype=PathState),
-                              hits: wp.array(dtype=Hit), alive: wp.array(dtype=wp.int32)):
-    t = wp.tid()
-    if states[t].k < n_paths:
-        hits[t] = closest_analytic(scene, states[t].o, states[t].d)
-        alive[t // 256] = 1  # a warp's stores go to one address: no contention to speak of
-
-
-@wp.kernel
-def wavefront_mesh_kernel(scene: SceneData, n_paths: int, states: wp.array(dtype=PathState),
-                          hits: wp.array(dtype=Hit)):
-    t = wp.tid()
-    if states[t].k < n_paths:
-        hits[t] = closest_mesh(scene, states[t].o, states[t].d, hits[t])
-
-
-@wp.kernel
-def wavefront_shade_kernel(scene: SceneData, seed: wp.uint32, path_base: wp.uint32, n_paths: int, stride: int,
-                           max_depth: int, max_stored: int, rr_depth: int, states: wp.array(dtype=PathState),
-                           hits: wp.array(dtype=Hit),
-                           slot_position: wp.array(dtype=wp.vec3), slot_wi: wp.array(dtype=wp.vec3),
-                           slot_flux: wp.array(dtype=wp.vec3), slot_normal: wp.array(dtype=wp.vec3),
-                           count: wp.array(dtype=wp.int32)):
-    t = wp.tid()
-    st = states[t]
-    if st.k < n_paths:
-        hit = finish_analytic(scene, st.o, st.d, hits[t])
-        states[t] = advance(scene, seed_key(seed), path_base, n_paths, stride, max_depth, max_stored,
-                            rr_depth, st, hit, slot_position, slot_wi, slot_flux, slot_normal, count)
-
-
-@wp.kernel
-def any_nonzero_kernel(flags: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.int32)):
-    if flags[wp.tid()] != 0:
-        out[0] = 1
-
-
-WAVEFRONT_SLOTS = 1 << 20  # path slots of the wavefront schedule (state + hit: ~110 MB)
-WAVEFRONT_CHECK_EVERY = 8  # bounces launched between two checks (one read-back) for live slots
 
 
 @wp.kernel
@@ -287,8 +235,7 @@ class PhotonBuffers:
         self.count = self.offset = None
         self.total = wp.empty(1, dtype=wp.int32, device=device)
         self.out: list = []
-        self._paths = self._slots = self._out = self._wf_slots = 0
-        self._wf: tuple = ()
+        self._paths = self._slots = self._out = 0
 
     def slots(self, n_paths: int, max_stored: int) -> list:
         """Slot arrays (position, wi, flux, normal) for ``n_paths * max_stored`` photons."""
@@ -301,17 +248,6 @@ class PhotonBuffers:
             self.count = wp.empty(n_paths, dtype=wp.int32, device=dev)
             self.offset = wp.empty(n_paths, dtype=wp.int32, device=dev)
         return self.slot
-
-    def wavefront(self, n_slots: int):
-        """Path states and hits of ``n_slots`` slots, per-256-slot alive flags and their OR."""
-        if self._wf_slots < n_slots:
-            self._wf_slots = n_slots
-            self._wf = (wp.empty(n_slots, dtype=PathState, device=self.device),
-                        wp.empty(n_slots, dtype=Hit, device=self.device),
-                        wp.zeros((n_slots + 255) // 256, dtype=wp.int32, device=self.device),
-                        wp.zeros(1, dtype=wp.int32, device=self.device))
-        states, hits, alive, any_alive = self._wf
-        return states[:n_slots], hits[:n_slots], alive[: (n_slots + 255) // 256], any_alive
 
     def output(self, n: int) -> list:
         """Compact output arrays, views of length ``n``."""
@@ -341,14 +277,44 @@ class DevicePhotons:
         return PhotonSet(*a, n_emitted=self.n_emitted, seed=self.seed, scene_hash=scene_hash, meta=dict(meta or {}))
 
 
+@dataclass(frozen=True)
+class TraceTuning:
+    """How the photon megakernel is launched; no field changes the photons (a path's result
+    depends only on (seed, path index)), only the speed. The defaults are what every stage uses;
+    the other values exist for benchmarks (``benchmarks/trace.py --threads/--block-dim/
+    --max-registers``) and for the tests that show the photons do not depend on them.
+
+    * ``threads``: launch size, i.e. threads that trace paths in turn (path regeneration); at
+      most ``n_paths`` are used. ``None``: :func:`launch_config`'s per-scene size (enough to
+      fill a GPU; one thread per path on the CPU).
+    * ``block_dim``: CUDA threads per block (1..1024; ignored on the CPU).
+    * ``max_registers``: CUDA register cap per thread of the megakernel, 0 for none or 16..255
+      (values beyond what the kernel needs change nothing; below it, spills to local memory).
+      ``None``: :func:`launch_config`'s per-scene cap. Ignored on the CPU (no recompile).
+    """
+
+    threads: int | None = None
+    block_dim: int = 256
+    max_registers: int | None = None
+
+    def __post_init__(self) -> None:
+        integer = lambda x: isinstance(x, (int, np.integer)) and not isinstance(x, bool)  # noqa: E731
+        if self.threads is not None and (not integer(self.threads) or self.threads < 1):
+            raise ValueError(f"TraceTuning.threads: must be None or an int >= 1, got {self.threads!r}")
+        if not integer(self.block_dim) or not 1 <= self.block_dim <= 1024:
+            raise ValueError(f"TraceTuning.block_dim: must be an int in 1..1024, got {self.block_dim!r}")
+        cap = self.max_registers
+        if cap is not None and (not integer(cap) or (cap != 0 and not 16 <= cap <= 255)):
+            raise ValueError(f"TraceTuning.max_registers: must be None, 0 (no cap) or 16..255, got {cap!r}")
+
+
 def launch_config(dscene: DeviceScene) -> tuple[int, int]:
-    """The megakernel's CUDA register cap (0: none) and launch size for a scene.
-    Measured on an H100 (benchmarks/trace.py --max-registers/--threads, docs/benchmarks.md,
-    2026-12-15): the triangle BVH's traversal and the torus's root finder wait on memory and
-    long float64 chains and want many warps, so scenes with a mesh or a torus get 80 registers
-    (spilling) and 768 threads (24 warps) per SM: the 150k-triangle scene 1.72e8 -> 3.04e8
-    paths/s, a scene with tori 1.32e9 -> 1.74e9. Analytic scenes without tori keep their 128
-    registers and 512 threads (16 warps) per SM: 2.07e9 -> 2.85e9 (80 registers: 2.36e9).
+    """The megakernel's default CUDA register cap (0: none) and launch size for a scene.
+    The triangle BVH's traversal and the torus's root finder wait on memory and long float64
+    chains and want many warps, so scenes with a mesh or a torus get a cap of 80 registers
+    (spilling) and 768 threads (24 warps) per SM; analytic scenes without tori, whose time is
+    arithmetic, keep their registers and 512 threads (16 warps) per SM (the caps and launch
+    sizes tried, and the gain over the previous configuration: measured in docs/benchmarks.md).
     With path regeneration each thread traces many paths in turn, so a launch is sized to what
     can be resident at once, not to one thread per path. On the CPU Warp runs a launch
     serially: no cap, and one thread per path is as good as any."""
@@ -358,8 +324,7 @@ def launch_config(dscene: DeviceScene) -> tuple[int, int]:
     return cap, int(wp.get_device(dscene.device).sm_count) * per_sm
 
 
-def _check(n_paths: int, path_offset: int, max_depth: int, max_stored: int, rr_depth: int,
-           max_registers: int | None = None) -> None:
+def _check(n_paths: int, path_offset: int, max_depth: int, max_stored: int, rr_depth: int) -> None:
     if n_paths < 0:
         raise ValueError(f"n_paths: must be >= 0, got {n_paths}")
     if path_offset < 0 or path_offset + n_paths > MAX_PATH_INDEX:
@@ -367,59 +332,25 @@ def _check(n_paths: int, path_offset: int, max_depth: int, max_stored: int, rr_d
                          f"{path_offset} + {n_paths}")
     if max_depth < 1 or max_stored < 1 or rr_depth < 1:
         raise ValueError(f"max_depth, max_stored, rr_depth: must be >= 1, got {max_depth}, {max_stored}, {rr_depth}")
-    if max_registers is not None and max_registers != 0 and not 16 <= max_registers <= 255:
-        raise ValueError(f"max_registers: must be 0 (no cap) or 16..255, got {max_registers}")
     if n_paths * max_stored >= 2 ** 31:
         raise ValueError(f"n_paths * max_stored: must be < 2^31 per launch, got {n_paths} * {max_stored}; "
                          "trace in chunks (iter_photon_chunks)")
 
 
-def _trace_wavefront(dscene: DeviceScene, key, path_offset: int, n_paths: int, T: int, params: list,
-                     slot: list, count: wp.array, buffers: PhotonBuffers) -> None:
-    """The wavefront schedule: T path slots, per bounce the analytic, BVH (scenes with
-    triangles) and shading kernels, until a check of the alive flags finds every slot done."""
-    dev = dscene.device
-    states, hits, alive, any_alive = buffers.wavefront(T)
-    wp.launch(wavefront_start_kernel, dim=T, device=dev,
-              inputs=[dscene.data, key, wp.uint32(path_offset), int(n_paths), states])
-    while True:
-        alive.zero_()
-        for _ in range(WAVEFRONT_CHECK_EVERY):
-            wp.launch(wavefront_analytic_kernel, dim=T, device=dev,
-                      inputs=[dscene.data, int(n_paths), states, hits, alive])
-            if dscene.n_triangles > 0:
-                wp.launch(wavefront_mesh_kernel, dim=T, device=dev, inputs=[dscene.data, int(n_paths), states, hits])
-            wp.launch(wavefront_shade_kernel, dim=T, device=dev,
-                      inputs=[dscene.data, key, wp.uint32(path_offset), int(n_paths), T, *params, states, hits,
-                              *slot, count])
-        any_alive.zero_()
-        wp.launch(any_nonzero_kernel, dim=alive.shape[0], device=dev, inputs=[alive, any_alive])
-        if int(any_alive.numpy()[0]) == 0:
-            return
-
-
 def trace_photons_device(dscene: DeviceScene, n_paths: int, seed: int, *, path_offset: int = 0,
                          max_depth: int = 16, max_stored: int = 5, rr_depth: int = 3,
-                         buffers: PhotonBuffers | None = None, threads: int | None = None,
-                         block_dim: int = 256, max_registers: int | None = None,
-                         schedule: str = "megakernel") -> DevicePhotons:
+                         buffers: PhotonBuffers | None = None,
+                         tuning: TraceTuning = TraceTuning()) -> DevicePhotons:
     """Trace paths ``path_offset .. path_offset + n_paths - 1`` of the run ``seed`` in one
     launch and leave the compact photons on the device (only the photon count, 4 bytes,
     comes back to the host). ``max_depth`` bounds the surfaces a path visits; roulette
     starts at bounce ``rr_depth``. A long run (e.g. ground truth: many passes of M paths)
     calls this with ``path_offset = pass * M`` and one :class:`PhotonBuffers`.
-    ``threads``: launch size (default: enough to fill the device); any value gives the
-    same photons, since each path's result depends only on (seed, path index).
-    ``block_dim``: CUDA threads per block of the megakernel (any value, same photons).
-    ``max_registers``: the megakernel's CUDA register cap (0: none; default and the default
-    launch size: :func:`launch_config`; any value, same photons).
-    ``schedule``: ``megakernel`` (one kernel, each thread traces its paths to the end) or
-    ``wavefront`` (``threads`` path slots whose state lives in device memory; per bounce an
-    analytic-primitive kernel, a BVH kernel and a shading kernel, until every slot is done).
-    Both run the same bounce code (``advance``) and give identical photons."""
-    _check(n_paths, path_offset, max_depth, max_stored, rr_depth, max_registers)
-    if schedule not in ("megakernel", "wavefront"):
-        raise ValueError(f"schedule: must be megakernel or wavefront, got {schedule!r}")
+    ``tuning``: launch size, CUDA block size and register cap (:class:`TraceTuning`; the
+    default is :func:`launch_config`'s per-scene choice); any value gives the same photons."""
+    _check(n_paths, path_offset, max_depth, max_stored, rr_depth)
+    if not isinstance(tuning, TraceTuning):
+        raise TypeError(f"tuning: must be a TraceTuning, got {type(tuning).__name__}")
     dev = dscene.device
     buffers = buffers if buffers is not None else PhotonBuffers(dev)
     if n_paths == 0:
@@ -428,17 +359,13 @@ def trace_photons_device(dscene: DeviceScene, n_paths: int, seed: int, *, path_o
     slot = buffers.slots(n_paths, max_stored)
     count, offset = buffers.count[:n_paths], buffers.offset[:n_paths]
     key = wp.uint32(int(seed) & 0xFFFFFFFF)
-    params = [int(max_depth), int(max_stored), int(rr_depth)]
-    if schedule == "megakernel":
-        cap, default_threads = launch_config(dscene)
-        if max_registers is not None and dev.startswith("cuda"):  # no cap on the CPU: no recompile
-            cap = int(max_registers)
-        T = max(1, min(n_paths, threads or default_threads))
-        wp.launch(trace_photons_kernel(dscene.has_torus, cap), dim=T, device=dev, block_dim=int(block_dim),
-                  inputs=[dscene.data, key, wp.uint32(path_offset), int(n_paths), T, *params, *slot, count])
-    else:
-        T = max(1, min(n_paths, threads or WAVEFRONT_SLOTS))
-        _trace_wavefront(dscene, key, path_offset, n_paths, T, params, slot, count, buffers)
+    cap, default_threads = launch_config(dscene)
+    if tuning.max_registers is not None and dev.startswith("cuda"):  # no cap on the CPU: no recompile
+        cap = int(tuning.max_registers)
+    T = max(1, min(n_paths, int(tuning.threads or default_threads)))
+    wp.launch(trace_photons_kernel(dscene.has_torus, cap), dim=T, device=dev, block_dim=int(tuning.block_dim),
+              inputs=[dscene.data, key, wp.uint32(path_offset), int(n_paths), T, int(max_depth), int(max_stored),
+                      int(rr_depth), *slot, count])
     wp.utils.array_scan(count, offset, inclusive=False)
     wp.launch(scan_total_kernel, dim=1, device=dev, inputs=[count, offset, n_paths, buffers.total])
     n = int(buffers.total.numpy()[0])

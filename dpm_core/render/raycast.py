@@ -8,8 +8,9 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from .records import SceneData
 from .scene import DeviceScene
-from .shapes import SceneData, intersect_scene
+from .surface import intersect_scene
 
 wp.set_module_options({"enable_backward": False})  # nothing is differentiated: half the generated code
 

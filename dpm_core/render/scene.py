@@ -1,28 +1,29 @@
 """Scene upload: a :class:`~dpm_core.scene.model.Scene` -> device arrays.
 
-Sphere, quad, box, cylinder and torus become analytic :class:`~.shapes.Prim`
-records; triangle meshes (OBJ/PLY) go into one world-space ``wp.Mesh`` BVH, so a
-procedural scene has no BVH at all (``analytic=False`` tessellates every shape
-into the BVH, for comparisons and the mechanism benchmark). See docs/render.md
-for the why.
+Sphere, quad, box, cylinder and torus become analytic :class:`~.records.Prim`
+records; triangle meshes (OBJ/PLY) go into one world-space triangle BVH (the project's
+own, :mod:`.bvh`), so a procedural scene has no BVH at all
+(``SceneBuildOptions(analytic=False)`` tessellates every shape into the BVH, for comparisons
+and the mechanism benchmark). See docs/render.md for the why.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 
 import numpy as np
 import warp as wp
 
+from ..errors import InputError
 from ..scene import model as m
 from ..scene.io import scene_hash
 from ..scene.meshfile import load_mesh
 from . import geometry as geo
 from .bvh import build_bvh, empty_bvh, upload_bvh
-from .shapes import (MAT_DIELECTRIC, MAT_DIFFUSE, MAT_MIRROR, PRIM_BOX, PRIM_CYLINDER, PRIM_MESH,
-                     PRIM_QUAD, PRIM_SPHERE, PRIM_TORUS, Light, Material, Prim, SceneData)
+from .records import (MAT_DIELECTRIC, MAT_DIFFUSE, MAT_MIRROR, PRIM_BOX, PRIM_CYLINDER, PRIM_MESH,
+                      PRIM_QUAD, PRIM_SPHERE, PRIM_TORUS, Light, Material, Prim, SceneData)
 
 
 @dataclass
@@ -110,100 +111,201 @@ def _mesh_shape_local(shape: m.Shape, root: str | None, n_minor: int):
     raise TypeError(f"unknown shape {shape!r}")
 
 
-def build_device_scene(scene: m.Scene, device: str = "cpu", *, analytic: bool = True,
-                       torus_segments: int = 48, eps: float | None = None,
-                       bvh_leaf_size: int = 4) -> DeviceScene:
-    """Upload ``scene`` to ``device`` (``cpu`` or ``cuda[:N]``).
+@dataclass(frozen=True)
+class SceneBuildOptions:
+    """How :func:`build_device_scene` builds the device scene; for comparisons and benchmarks.
+    The defaults are what every stage uses.
 
-    ``analytic=True``: sphere/quad/box/cylinder/torus are intersected analytically,
-    triangle meshes go into one BVH. ``analytic=False``: everything is tessellated
-    into the BVH (comparison and benchmark baseline); only then does
-    ``torus_segments`` apply (segments around the tube, proportionally more around
-    the ring). ``eps``: ray-origin offset in metres (default 1e-5 of the scene's
-    bounding-box diagonal, at least 1e-6). ``bvh_leaf_size``: most triangles per BVH leaf
-    (:func:`.bvh.build_bvh`; ``benchmarks/trace.py --leaf`` compares).
+    * ``analytic`` (default True): sphere/quad/box/cylinder/torus are intersected analytically
+      and only triangle meshes go into the BVH. False: every shape is tessellated into the BVH
+      (the baseline of the mechanism comparison, ``benchmarks/trace.py``'s ``primitives-tess``
+      row, and the tests that check both mechanisms agree).
+    * ``torus_segments`` (default 48): segments around a tessellated torus's tube
+      (proportionally more around the ring); applies only with ``analytic=False``.
+    * ``bvh_leaf_size`` (default 4): most triangles per BVH leaf, 1..8
+      (:func:`.bvh.build_bvh`; ``benchmarks/trace.py --leaf`` compares).
     """
-    wp.init()
-    materials: list[Material] = []
-    mat_index: dict = {}
 
-    def material(mat) -> int:
-        if mat not in mat_index:
-            mat_index[mat] = len(materials)
-            materials.append(_material_record(mat))
-        return mat_index[mat]
+    analytic: bool = True
+    torus_segments: int = 48
+    bvh_leaf_size: int = 4
 
-    analytic_prims: list[Prim] = []
-    meshed: list[tuple[m.Shape, tuple]] = []
-    points = [np.zeros((0, 3))]
-    for s in scene.shapes:
-        mi = material(s.material)
-        if analytic and isinstance(s, m.Sphere):
-            analytic_prims.append(_prim(PRIM_SPHERE, s.center, np.eye(3), mi, s.bump, (s.radius, 0, 0)))
-            points.append(np.asarray(s.center) + np.array([[-1.0] * 3, [1.0] * 3]) * s.radius)
-        elif analytic and isinstance(s, m.Quad):
-            eu, ev = np.asarray(s.edge_u, np.float64), np.asarray(s.edge_v, np.float64)
-            n, nh, R = _quad_frame(eu, ev)
-            p = _prim(PRIM_QUAD, s.corner, R, mi, s.bump)
-            p.edge_u, p.edge_v, p.normal = wp.vec3(*eu), wp.vec3(*ev), wp.vec3(*nh)
-            p.w = wp.vec3(*(n / (n @ n)))
-            p.thin = 1
-            analytic_prims.append(p)
-            points.append(np.asarray(s.corner) + np.stack([np.zeros(3), eu, ev, eu + ev]))
-        elif analytic and isinstance(s, m.Box):
-            half = np.asarray(s.size, np.float64) / 2
-            analytic_prims.append(_prim(PRIM_BOX, s.center, geo.euler_xyz_matrix(s.rotation), mi, s.bump, half))
-            points.append(np.asarray(s.center) + np.array([-1.0, 1.0])[:, None] * np.linalg.norm(half))
-        elif analytic and isinstance(s, m.Cylinder):
-            analytic_prims.append(_prim(PRIM_CYLINDER, s.center, geo.euler_xyz_matrix(s.rotation), mi, s.bump,
-                                        (s.radius, s.height / 2, 0)))
-            points.append(np.asarray(s.center) + np.array([-1.0, 1.0])[:, None] * math.hypot(s.radius, s.height))
-        elif analytic and isinstance(s, m.Torus):
-            analytic_prims.append(_prim(PRIM_TORUS, s.center, geo.euler_xyz_matrix(s.rotation), mi, s.bump,
-                                        (s.major_radius, s.minor_radius, 0)))
-            points.append(np.asarray(s.center) + np.array([-1.0, 1.0])[:, None] * (s.major_radius + s.minor_radius))
-        else:
-            meshed.append((s, (mi,)))
+    def __post_init__(self) -> None:
+        if not isinstance(self.torus_segments, (int, np.integer)) or self.torus_segments < 3:
+            raise ValueError(f"SceneBuildOptions.torus_segments: must be an int >= 3, got {self.torus_segments!r}")
 
-    prims = list(analytic_prims)
-    verts, faces, normals, face_prim = [], [], [], []
+
+_F32_MAX = float(np.finfo(np.float32).max)
+
+
+def _require_f32(values, where: str) -> None:
+    """Raise :class:`InputError` unless every number of ``values`` is finite in float32 (the
+    precision of every device record): a value beyond ~3.4e38 becomes inf on upload and
+    infinite or NaN photon flux, positions or normals downstream."""
+    try:
+        a = np.asarray(values, np.float64)
+    except OverflowError:  # a Python int too large for float64
+        a = np.array([np.inf])
+    if not np.all(np.abs(a) <= _F32_MAX):  # False for NaN too
+        shown = values if a.size <= 3 else f"an array of {a.size} values"
+        raise InputError(f"{where}: must be finite in float32 (|x| <= 3.4e38), got {shown!r}")
+
+
+def _require_f32_fields(obj, where: str) -> None:
+    """:func:`_require_f32` on every number and tuple of numbers of a scene-model dataclass,
+    nested ones (material, bump) included; the message names the key path."""
+    for f in fields(obj):
+        value = getattr(obj, f.name)
+        if is_dataclass(value):
+            _require_f32_fields(value, f"{where}.{f.name}")
+        elif isinstance(value, (int, float)) or (
+                isinstance(value, (tuple, list)) and all(isinstance(x, (int, float)) for x in value)):
+            _require_f32(value, f"{where}.{f.name}")
+
+
+def _analytic_record(s: m.Shape, mi: int) -> tuple[Prim, np.ndarray] | None:
+    """The analytic :class:`Prim` of a sphere/quad/box/cylinder/torus and points (world, m) that
+    bound it; None for a triangle mesh."""
+    if isinstance(s, m.Sphere):
+        return (_prim(PRIM_SPHERE, s.center, np.eye(3), mi, s.bump, (s.radius, 0, 0)),
+                np.asarray(s.center) + np.array([[-1.0] * 3, [1.0] * 3]) * s.radius)
+    if isinstance(s, m.Quad):
+        eu, ev = np.asarray(s.edge_u, np.float64), np.asarray(s.edge_v, np.float64)
+        n, nh, R = _quad_frame(eu, ev)
+        p = _prim(PRIM_QUAD, s.corner, R, mi, s.bump)
+        p.edge_u, p.edge_v, p.normal = wp.vec3(*eu), wp.vec3(*ev), wp.vec3(*nh)
+        p.w = wp.vec3(*(n / (n @ n)))
+        p.thin = 1
+        return p, np.asarray(s.corner) + np.stack([np.zeros(3), eu, ev, eu + ev])
+    if isinstance(s, m.Box):
+        half = np.asarray(s.size, np.float64) / 2
+        return (_prim(PRIM_BOX, s.center, geo.euler_xyz_matrix(s.rotation), mi, s.bump, half),
+                np.asarray(s.center) + np.array([-1.0, 1.0])[:, None] * np.linalg.norm(half))
+    if isinstance(s, m.Cylinder):
+        return (_prim(PRIM_CYLINDER, s.center, geo.euler_xyz_matrix(s.rotation), mi, s.bump,
+                      (s.radius, s.height / 2, 0)),
+                np.asarray(s.center) + np.array([-1.0, 1.0])[:, None] * math.hypot(s.radius, s.height))
+    if isinstance(s, m.Torus):
+        return (_prim(PRIM_TORUS, s.center, geo.euler_xyz_matrix(s.rotation), mi, s.bump,
+                      (s.major_radius, s.minor_radius, 0)),
+                np.asarray(s.center) + np.array([-1.0, 1.0])[:, None] * (s.major_radius + s.minor_radius))
+    return None
+
+
+@dataclass
+class _Triangles:
+    """World-space triangles of every meshed shape (float64 until upload)."""
+
+    prims: list = field(default_factory=list)       # one PRIM_MESH record per shape
+    verts: list = field(default_factory=list)
+    faces: list = field(default_factory=list)
+    normals: list = field(default_factory=list)
+    face_prim: list = field(default_factory=list)
+
+
+def _triangles(scene: m.Scene, meshed: list, first_prim: int, torus_segments: int) -> _Triangles:
+    """Tessellate/load ``meshed`` ((shape index, shape, material index), in scene order) into
+    world-space triangles; their prim records are numbered from ``first_prim``."""
+    tris = _Triangles()
     n_verts = 0
-    for s, (mi,) in meshed:
+    for i, s, mi in meshed:
         v, f, n, center, R = _mesh_shape_local(s, scene.root, torus_segments)
         p = _prim(PRIM_MESH, center, R, mi, s.bump)
         p.thin = 1 if isinstance(s, m.Quad) else 0
-        face_prim.append(np.full(len(f), len(prims), np.int32))
-        prims.append(p)
-        verts.append(np.asarray(center, np.float64) + v @ R.T)
-        normals.append(n @ R.T)
-        faces.append(f + n_verts)
+        tris.face_prim.append(np.full(len(f), first_prim + len(tris.prims), np.int32))
+        tris.prims.append(p)
+        world = np.asarray(center, np.float64) + v @ R.T
+        what = f"shapes[{i}]" + (f" (mesh {s.file})" if isinstance(s, m.Mesh) else "")
+        _require_f32(world, f"scene {scene.name!r}: {what}: vertices")
+        tris.verts.append(world)
+        tris.normals.append(n @ R.T)
+        tris.faces.append(f + n_verts)
         n_verts += len(v)
-    if verts:
-        points.append(np.concatenate(verts))
+    return tris
 
-    lights = []
+
+def _light_records(scene: m.Scene) -> tuple[list[Light], np.ndarray, list[np.ndarray]]:
+    """The :class:`Light` records, the inclusive CDF of light selection (float64) and the
+    points (world, m) of every light quad."""
     sums = np.array([sum(l.power) for l in scene.lights], np.float64)
     total = sums.sum()
     if not len(scene.lights) or total <= 0:
         raise ValueError(f"scene {scene.name!r}: lights: total power must be > 0")
-    for l, lsum in zip(scene.lights, sums):
+    lights, points = [], []
+    for i, (l, lsum) in enumerate(zip(scene.lights, sums)):
         eu, ev = np.asarray(l.edge_u, np.float64), np.asarray(l.edge_v, np.float64)
         rec = Light()
         rec.corner, rec.edge_u, rec.edge_v = wp.vec3(*l.corner), wp.vec3(*eu), wp.vec3(*ev)
         rec.normal = wp.vec3(*(np.cross(eu, ev) / np.linalg.norm(np.cross(eu, ev))))
         # Phi = power / p_light with p_light = lsum / total (a light of zero power is never chosen)
-        rec.Phi = wp.vec3(*(np.asarray(l.power, np.float64) * (total / lsum if lsum > 0 else 0.0)))
+        phi = np.asarray(l.power, np.float64) * (total / lsum if lsum > 0 else 0.0)
+        _require_f32(phi, f"scene {scene.name!r}: lights[{i}].power: photon flux Phi = power / p_light")
+        rec.Phi = wp.vec3(*phi)
         lights.append(rec)
         points.append(np.asarray(l.corner) + np.stack([np.zeros(3), eu, ev, eu + ev]))
     cdf = np.cumsum(sums) / total
     cdf[-1] = 1.0
+    return lights, cdf, points
 
+
+def build_device_scene(scene: m.Scene, device: str = "cpu", *, eps: float | None = None,
+                       options: SceneBuildOptions = SceneBuildOptions()) -> DeviceScene:
+    """Upload ``scene`` to ``device`` (``cpu`` or ``cuda[:N]``).
+
+    Sphere/quad/box/cylinder/torus become analytic records, triangle meshes go into one BVH
+    (``options``: :class:`SceneBuildOptions`, e.g. everything tessellated into the BVH for
+    comparisons). ``eps``: ray-origin offset in metres (default 1e-5 of the scene's
+    bounding-box diagonal, at least 1e-6). Raises :class:`~dpm_core.errors.InputError` naming
+    the field when a shape or light parameter, a mesh vertex or a light's photon flux is not
+    finite in float32 (the device's precision).
+    """
+    if not isinstance(options, SceneBuildOptions):
+        raise TypeError(f"options: must be a SceneBuildOptions, got {type(options).__name__}")
+    for i, s in enumerate(scene.shapes):
+        _require_f32_fields(s, f"scene {scene.name!r}: shapes[{i}]")
+    for i, l in enumerate(scene.lights):
+        _require_f32_fields(l, f"scene {scene.name!r}: lights[{i}]")
+    wp.init()
+    materials: list[Material] = []
+    mat_index: dict = {}
+    analytic_prims: list[Prim] = []
+    meshed: list[tuple[int, m.Shape, int]] = []
+    points = [np.zeros((0, 3))]
+    for i, s in enumerate(scene.shapes):
+        if s.material not in mat_index:
+            mat_index[s.material] = len(materials)
+            materials.append(_material_record(s.material))
+        mi = mat_index[s.material]
+        rec = _analytic_record(s, mi) if options.analytic else None
+        if rec is not None:
+            analytic_prims.append(rec[0])
+            points.append(rec[1])
+        else:
+            meshed.append((i, s, mi))
+    tris = _triangles(scene, meshed, len(analytic_prims), options.torus_segments)
+    if tris.verts:
+        points.append(np.concatenate(tris.verts))
+    lights, cdf, light_points = _light_records(scene)
+    points += light_points
     pts = np.concatenate(points)
     diag = float(np.linalg.norm(pts.max(0) - pts.min(0)))
     if eps is None:
         eps = max(1e-5 * diag, 1e-6)
+    d, keep, n_tri = _upload(analytic_prims + tris.prims, len(analytic_prims), materials, lights, cdf, tris,
+                             float(eps), options.bvh_leaf_size, device)
+    total_rgb = np.sum([l.power for l in scene.lights], axis=0).astype(np.float64)
+    try:
+        h = scene_hash(scene)
+    except OSError:
+        h = ""
+    return DeviceScene(scene=scene, device=str(device), data=d, n_analytic=len(analytic_prims), n_triangles=n_tri,
+                       total_power=total_rgb, eps=float(eps), scene_hash=h, _keep=keep,
+                       has_torus=any(p.kind == PRIM_TORUS for p in analytic_prims))
 
-    dev = device
+
+def _upload(prims: list, n_analytic: int, materials: list, lights: list, cdf: np.ndarray, tris: _Triangles,
+            eps: float, leaf_size: int, dev: str) -> tuple[SceneData, list, int]:
+    """The :class:`SceneData` struct on ``dev``, the arrays that keep it alive, the triangle count."""
     keep: list = []
 
     def arr(data, dtype):
@@ -213,23 +315,23 @@ def build_device_scene(scene: m.Scene, device: str = "cpu", *, analytic: bool = 
 
     d = SceneData()
     d.prims = arr(prims if prims else [Prim()], Prim)
-    d.n_analytic = len(analytic_prims)
+    d.n_analytic = n_analytic
     d.materials = arr(materials, Material)
     d.lights = arr(lights, Light)
     d.light_cdf = arr(cdf.astype(np.float32), float)
     d.n_lights = len(lights)
-    d.eps = float(eps)
+    d.eps = eps
     n_tri = 0
-    if verts:
-        V = np.concatenate(verts).astype(np.float32)
-        F = np.concatenate(faces).astype(np.int32).ravel()
-        N = np.concatenate(normals)
+    if tris.verts:
+        V = np.concatenate(tris.verts).astype(np.float32)
+        F = np.concatenate(tris.faces).astype(np.int32).ravel()
+        N = np.concatenate(tris.normals)
         N = (N / np.linalg.norm(N, axis=1, keepdims=True)).astype(np.float32)
-        d.bvh, d.has_mesh = upload_bvh(build_bvh(V, F.reshape(-1, 3), bvh_leaf_size), dev), 1
+        d.bvh, d.has_mesh = upload_bvh(build_bvh(V, F.reshape(-1, 3), leaf_size), dev), 1
         keep.append(d.bvh)
         d.mesh_indices = arr(F, wp.int32)
         d.mesh_normals = arr(N, wp.vec3)
-        d.face_prim = arr(np.concatenate(face_prim), wp.int32)
+        d.face_prim = arr(np.concatenate(tris.face_prim), wp.int32)
         n_tri = len(F) // 3
     else:
         d.bvh, d.has_mesh = empty_bvh(dev), 0
@@ -237,11 +339,4 @@ def build_device_scene(scene: m.Scene, device: str = "cpu", *, analytic: bool = 
         d.mesh_indices = arr(np.zeros(3, np.int32), wp.int32)
         d.mesh_normals = arr(np.zeros((1, 3), np.float32), wp.vec3)
         d.face_prim = arr(np.zeros(1, np.int32), wp.int32)
-    total_rgb = np.sum([l.power for l in scene.lights], axis=0).astype(np.float64)
-    try:
-        h = scene_hash(scene)
-    except OSError:
-        h = ""
-    return DeviceScene(scene=scene, device=str(dev), data=d, n_analytic=len(analytic_prims), n_triangles=n_tri,
-                       total_power=total_rgb, eps=float(eps), scene_hash=h, _keep=keep,
-                       has_torus=any(p.kind == PRIM_TORUS for p in analytic_prims))
+    return d, keep, n_tri

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from dpm_core.render import build_device_scene, gbuffer_preview, render_gbuffer
+from dpm_core.render import SceneBuildOptions, build_device_scene, gbuffer_preview, render_gbuffer
 from dpm_core.scene import ProceduralConfig, random_scene
 from dpm_core.scene import model as m
 
@@ -90,7 +90,7 @@ def test_glass_pane_folds_fresnel_and_transmittance_into_albedo():
 def test_preview_and_mechanisms_agree_on_a_procedural_room():
     sc = random_scene(3, 1, ProceduralConfig(width=40, height=30))
     a = render_gbuffer(build_device_scene(sc))
-    t = render_gbuffer(build_device_scene(sc, analytic=False))
+    t = render_gbuffer(build_device_scene(sc, options=SceneBuildOptions(analytic=False)))
     assert a.mask.mean() > 0.5
     assert np.mean(a.mask == t.mask) > 0.97
     both = (a.mask > 0) & (t.mask > 0)

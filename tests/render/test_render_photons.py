@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 import warp as wp
 
-from dpm_core.render import build_device_scene, iter_photon_chunks, trace_photons, trace_photons_device
+from dpm_core.errors import InputError
+from dpm_core.render import (SceneBuildOptions, TraceTuning, build_device_scene, iter_photon_chunks, trace_photons,
+                              trace_photons_device)
 from dpm_core.scene import model as m
 
 CAM = m.Camera(eye=(0, 1, 5), look_at=(0, 0, 0))
@@ -270,11 +272,19 @@ def test_launch_configuration_does_not_change_photons(mirror_box, device):
     ref = trace_photons_device(ds, 5_000, 9, max_depth=32).to_host()
     for threads, block_dim, cap in ((1, 256, None), (7, 256, None), (1024, 256, None), (1024, 64, None),
                                     (None, 256, 0), (None, 256, 64), (333, 128, 128)):
-        got = trace_photons_device(ds, 5_000, 9, max_depth=32, threads=threads, block_dim=block_dim,
-                                   max_registers=cap).to_host()
+        tuning = TraceTuning(threads=threads, block_dim=block_dim, max_registers=cap)
+        got = trace_photons_device(ds, 5_000, 9, max_depth=32, tuning=tuning).to_host()
         for name in ("position", "wi", "flux", "normal"):
-            assert getattr(got, name).tobytes() == getattr(ref, name).tobytes(), (threads, block_dim, cap, name)
+            assert getattr(got, name).tobytes() == getattr(ref, name).tobytes(), (tuning, name)
     assert len(ref) > 0
+
+
+@pytest.mark.parametrize("bad", [dict(threads=0), dict(threads=1.5), dict(block_dim=0), dict(block_dim=2048),
+                                 dict(max_registers=-1), dict(max_registers=8), dict(max_registers=256)])
+def test_trace_tuning_rejects_values_no_launch_can_take(bad):
+    (field, value), = bad.items()
+    with pytest.raises(ValueError, match=f"TraceTuning.{field}"):
+        TraceTuning(**bad)
 
 
 def test_torus_free_kernel_variant_gives_the_same_photons():
@@ -293,24 +303,60 @@ def test_torus_free_kernel_variant_gives_the_same_photons():
     for name in ("position", "wi", "flux", "normal"):
         assert getattr(got, name).tobytes() == getattr(ref, name).tobytes(), name
     assert len(ref) > 0
-    for bad in (-1, 8, 256):
-        with pytest.raises(ValueError, match="max_registers"):
-            trace_photons_device(ds, 10, 1, max_registers=bad)
 
 
-@pytest.mark.parametrize("scene_index, analytic", [(0, True), (10, True), (10, False)])
-def test_wavefront_schedule_gives_the_megakernels_photons(scene_index, analytic):
-    """The two schedules run the same bounce code: identical bytes for procedural scenes with
-    mirrors, glass, bumps and tori, analytic or tessellated into the BVH (the wavefront's mesh
-    kernel), with any number of wavefront slots."""
+def test_mesh_mechanism_traces_finite_photons_with_a_bounded_count():
+    """Every shape tessellated into the BVH (``SceneBuildOptions(analytic=False)``): the tracer
+    still stores finite photons, at most ``max_stored`` per path, with unit ``wi`` and normals."""
     from dpm_core.scene import random_scene
 
-    ds = build_device_scene(random_scene(3, scene_index), "cpu", analytic=analytic)
-    ref = trace_photons_device(ds, 4_000, 11, path_offset=5).to_host()
-    for threads in (1, 333, None):
-        got = trace_photons_device(ds, 4_000, 11, path_offset=5, threads=threads, schedule="wavefront").to_host()
-        for name in ("position", "wi", "flux", "normal"):
-            assert getattr(got, name).tobytes() == getattr(ref, name).tobytes(), (threads, name)
-    assert len(ref) > 0
-    with pytest.raises(ValueError, match="schedule"):
-        trace_photons_device(ds, 10, 1, schedule="sideways")
+    ds = build_device_scene(random_scene(3, 10), "cpu", options=SceneBuildOptions(analytic=False, bvh_leaf_size=2))
+    assert ds.n_analytic == 0 and ds.n_triangles > 0
+    ps = trace_photons_device(ds, 2_000, 11, max_stored=5).to_host()
+    assert 0 < len(ps) <= 5 * 2_000
+    assert all(np.isfinite(getattr(ps, f)).all() for f in ("position", "wi", "flux", "normal"))
+    np.testing.assert_allclose(np.linalg.norm(ps.wi, axis=1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(ps.normal, axis=1), 1.0, atol=1e-5)
+
+
+def _light(power, corner=(0.0, 2.0, 0.0)):
+    return m.QuadLight(corner=corner, edge_u=(0.5, 0, 0), edge_v=(0, 0, 0.5), power=power)
+
+
+FLOOR = m.Quad(corner=(-2, 0, -2), edge_u=(4, 0, 0), edge_v=(0, 0, 4))
+
+
+@pytest.mark.parametrize("lights, where", [
+    ((_light((1e300, 1.0, 1.0)),), r"lights\[0\]\.power"),                 # overflows on conversion
+    ((_light((1, 1, 1)), _light((math.inf, 1, 1))), r"lights\[1\]\.power"),
+    ((_light((1, 1, 1)), _light((1, 1, 1), corner=(math.nan, 2, 0))), r"lights\[1\]\.corner"),
+    # each power is finite in float32, but Phi = power / p_light (p_light = 1e-9 / total) is not
+    ((_light((3e38, 3e38, 3e38)), _light((1e-9, 0, 0))), r"lights\[1\]\.power: photon flux"),
+])
+def test_build_refuses_light_values_that_overflow_float32(lights, where):
+    """A light whose power (or the photon flux Phi derived from it) is not finite in float32
+    would give infinite or NaN photon flux: refused, naming the light and the field."""
+    with pytest.raises(InputError, match=where):
+        build_device_scene(scene_of([FLOOR], lights))
+
+
+@pytest.mark.parametrize("shape, where", [
+    (m.Sphere(center=(0, 1, 0), radius=1e39), r"shapes\[1\]\.radius"),
+    (m.Box(center=(0, math.nan, 0), size=(1, 1, 1)), r"shapes\[1\]\.center"),
+    (m.Sphere(center=(0, 1, 0), radius=0.5, material=m.Dielectric(ior=1e300)), r"shapes\[1\]\.material\.ior"),
+    (m.Torus(center=(0, 1, 0), major_radius=1.0, minor_radius=0.2, bump=m.Bump(frequency=math.inf)),
+     r"shapes\[1\]\.bump\.frequency"),
+])
+def test_build_refuses_shape_parameters_that_overflow_float32(shape, where):
+    with pytest.raises(InputError, match=where):
+        build_device_scene(scene_of([FLOOR, shape], [_light((1, 1, 1))]))
+
+
+def test_build_refuses_mesh_vertices_that_overflow_float32(tmp_path):
+    """A mesh scaled beyond float32 (every value in the file and the scale finite): refused,
+    naming the shape and its mesh file (NaN in the file itself is the mesh loader's error)."""
+    (tmp_path / "tri.obj").write_text("v 0 0 0\nv 1e10 0 0\nv 0 1 0\nf 1 2 3\n")
+    big = m.Mesh(file="tri.obj", scale=1e30)  # both finite in float32, their product is not
+    sc = m.Scene(camera=CAM, shapes=(FLOOR, big), lights=(_light((1, 1, 1)),), root=str(tmp_path))
+    with pytest.raises(InputError, match=r"shapes\[1\] \(mesh tri.obj\): vertices"):
+        build_device_scene(sc)

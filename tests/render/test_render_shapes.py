@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 import warp as wp
-from dpm_core.render import build_device_scene, cast_rays
+from dpm_core.render import SceneBuildOptions, build_device_scene, cast_rays
 from dpm_core.render.geometry import euler_xyz_matrix, tessellate_sphere
-from dpm_core.render.shapes import gradient_noise, gradient_noise_grad
+from dpm_core.render.bump import gradient_noise, gradient_noise_grad
 from dpm_core.scene import model as m
 
 CAM = m.Camera(eye=(0, 0, 10), look_at=(0, 0, 0))
@@ -131,7 +131,7 @@ def test_torus_analytic_and_within_tessellation_tolerance(rng, analytic):
     R_, r = 1.0, 0.3
     center, rot = np.array([0.0, 0.5, 0.0]), (40.0, 10.0, 0.0)
     ds = build_device_scene(scene_of(m.Torus(center=tuple(center), major_radius=R_, minor_radius=r, rotation=rot)),
-                            analytic=analytic, torus_segments=48)
+                            options=SceneBuildOptions(analytic=analytic, torus_segments=48))
     assert (ds.n_analytic, ds.n_triangles == 0) == ((1, True) if analytic else (0, False))
     Rm = euler_xyz_matrix(rot)
     u = rng.uniform(0, 2 * math.pi, 400)
@@ -210,7 +210,7 @@ def test_tessellated_scene_agrees_with_analytic(rng):
     shapes = (m.Sphere(center=(0, 0, 0), radius=0.5), m.Box(center=(1.5, 0, 0), size=(0.6, 0.8, 0.5), rotation=(0, 30, 0)),
               m.Cylinder(center=(-1.5, 0, 0), radius=0.3, height=0.9), m.Quad(corner=(-3, -1, -3), edge_u=(6, 0, 0), edge_v=(0, 0, 6)))
     a = build_device_scene(scene_of(*shapes))
-    t = build_device_scene(scene_of(*shapes), analytic=False)
+    t = build_device_scene(scene_of(*shapes), options=SceneBuildOptions(analytic=False))
     assert a.n_triangles == 0 and t.n_analytic == 0 and t.n_triangles > 1000
     o = rng.uniform(-2.5, 2.5, (500, 3)) + [0, 0, 5]
     d = unit(rng.uniform(-2, 2, (500, 3)) * [1, 0.5, 0] + [0, -0.3, -5] - o + o * [0, 0, 0])

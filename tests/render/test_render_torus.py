@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from dpm_core.render import build_device_scene, cast_rays, trace_photons
+from dpm_core.render import SceneBuildOptions, build_device_scene, cast_rays, trace_photons
 from dpm_core.render.geometry import euler_xyz_matrix
 from dpm_core.scene import model as m
 from dpm_core.scene import random_scene
@@ -273,7 +273,7 @@ def test_procedural_scenes_need_no_bvh():
         assert ds.n_analytic == len(sc.shapes)
     assert n_tori >= 6
     # the tessellated baseline still puts the tori into the BVH
-    t = build_device_scene(random_scene(0, 0), analytic=False, torus_segments=16)
+    t = build_device_scene(random_scene(0, 0), options=SceneBuildOptions(analytic=False, torus_segments=16))
     assert t.n_analytic == 0 and t.n_triangles > 0
 
 
@@ -289,7 +289,7 @@ def test_glass_and_mirror_tori_photons_agree_with_tessellation():
     light = m.QuadLight(corner=(-0.5, 3.0, -0.5), edge_u=(1, 0, 0), edge_v=(0, 0, 1), power=(1, 1, 1))
     sc = m.Scene(camera=CAM, shapes=(floor,) + tori, lights=(light,))
     a = build_device_scene(sc)
-    t = build_device_scene(sc, analytic=False, torus_segments=96)
+    t = build_device_scene(sc, options=SceneBuildOptions(analytic=False, torus_segments=96))
     assert a.n_triangles == 0 and t.n_triangles > 10000
     N = 400_000
     pa, pt = trace_photons(a, N, seed=1), trace_photons(t, N, seed=2)
