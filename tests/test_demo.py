@@ -2,9 +2,13 @@
 
 import json
 
+import pytest
+
 from pipeline_helpers import run_cli
 from dpm_core.io.exr import read_exr
 from dpm_core.io.photons import read_photons
+
+pytestmark = pytest.mark.integration  # runs the real CLI in subprocesses
 
 
 def test_smoke_experiment_end_to_end(tmp_path):

@@ -13,6 +13,8 @@ import yaml
 from pipeline_helpers import ROOT, run_cli
 from dpm_core.io.exr import read_exr
 
+pytestmark = pytest.mark.integration  # runs the real CLI in subprocesses
+
 # A light facing up under a large horizontal mirror: every photon reaching the floor took
 # the path light -> mirror -> floor, so the floor sees the mirror image of the light (a
 # downward-facing quad at height 2*H_MIRROR - H_LIGHT) times the mirror's reflectance. The

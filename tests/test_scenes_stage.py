@@ -13,6 +13,8 @@ import yaml
 from pipeline_helpers import ROOT, run_cli
 from test_scene_io import OBJ, ROOT_SCENE
 
+pytestmark = pytest.mark.integration  # runs the real CLI in subprocesses
+
 
 def _files(root: Path) -> dict[str, bytes]:
     """Every final (non-hidden, non-manifest, non-log) file under root, by relative path."""

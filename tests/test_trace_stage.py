@@ -1,5 +1,6 @@
 """Stage `trace` through the real CLI: artifacts, metadata, determinism."""
 
+import pytest
 import json
 
 import numpy as np
@@ -8,6 +9,8 @@ from pipeline_helpers import run_cli
 from dpm_core.io.exr import read_exr
 from dpm_core.io.photons import read_photons
 from test_gt_stage import MIRROR_SCENE, POWER, RHO, _scene_file
+
+pytestmark = pytest.mark.integration  # runs the real CLI in subprocesses
 
 ARGS = ("stages=[trace]", "device=cpu", "trace.sets.train.paths=3000", "trace.sets.train.seeds=2",
         "trace.sets.eval.paths=5000", "trace.sets.eval.seeds=1", "trace.chunk_paths=1024")
