@@ -11,11 +11,11 @@ baseline (scipy, host, all cores) runs in the same process on the same data.
 
 kNN rows: ``hashgrid`` is the default (cell grid, pilot radius + growing rings, in the device's
 default variant: ``warp`` on CUDA, one warp per query with its buffer in shared memory;
-``thread`` on CPU, each thread with its row of a candidate buffer); the ``tile`` variant (the
-previous CUDA default) and any tuning rows asked for are timed on the same data, with the fraction of
-indices identical to the default's (differences are float32 distance ties). ``--sorts`` rows are
-also timed on the sparse room. Baselines of earlier code: run this script
-from a checkout of that commit in the same session (docs/benchmarks.md does).
+``thread`` on CPU, each thread with its row of a candidate buffer); on CUDA the ``thread``
+variant and any tuning rows asked for (``dpm_core.density.KnnTuning``) are timed on the same
+data, with the fraction of indices identical to the default's (differences are float32 distance
+ties). ``--variants`` rows are also timed on the sparse room. Baselines of earlier code: run this
+script from a checkout of that commit in the same session (docs/benchmarks.md does).
 """
 
 from __future__ import annotations
@@ -34,9 +34,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 import warp as wp  # noqa: E402
 
-from dpm_core.density import gather_neighbours, kernel_estimate, knn, ppm_pass, progressive_init  # noqa: E402
-from dpm_core.density.knn import (TILE_SORT_MAX, _knn_hashgrid, buffer_capacity, default_sort,  # noqa: E402
-                                  knn_kdtree)
+from dpm_core.density import (KnnTuning, default_variant, gather_neighbours, kernel_estimate, knn,  # noqa: E402
+                              knn_hashgrid, knn_kdtree, ppm_pass, progressive_init)
 from dpm_core.device import resolve_device  # noqa: E402
 
 
@@ -85,6 +84,48 @@ def timed(fn, device, repeat):
     return best, out
 
 
+def profile_knn(wqp, wqn, wpp, wpn, ks, device) -> None:
+    """CUDA: per-kernel and per-copy times (wp.timing_begin) and the host profile of one
+    default kNN call per K."""
+    for k in ks:
+        knn(wqp, wqn, wpp, wpn, k, method="hashgrid")   # warm
+        wp.synchronize_device(device)
+        t0 = time.perf_counter()
+        wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+        knn(wqp, wqn, wpp, wpn, k, method="hashgrid")
+        results = wp.timing_end()
+        wall = time.perf_counter() - t0
+        print(f"\nprofile of one kNN call, K={k}: wall {wall * 1e3:.2f} ms "
+              f"(device activities below; the rest is host work and synchronisation)")
+        for r in results:
+            print(f"  {r.name[:70]:<70} {r.elapsed:9.3f} ms")
+        # host side of the same call: where the wall time outside the kernels goes
+        pr = cProfile.Profile()
+        pr.enable()
+        knn(wqp, wqn, wpp, wpn, k, method="hashgrid")
+        wp.synchronize_device(device)
+        pr.disable()
+        print(f"host profile (cProfile, cumulative), K={k}:")
+        pstats.Stats(pr).sort_stats("cumulative").print_stats(18)
+    print(f"mempool release threshold: {wp.get_mempool_release_threshold(device)} bytes")
+
+
+def ppm_row(wqp, wqn, wpp, wflux, wpn, r_ppm, passes, device):
+    """Mean time of a PPM pass (grid build + gather + update) over the same photons."""
+    P = wpp.shape[0]
+    state = progressive_init(wqp, wqn, r_ppm, device=device)
+    ppm_pass(state, wpp, wflux, wpn, n_emitted=P)  # warm-up (compile)
+    wp.synchronize_device(device)
+    t0 = time.perf_counter()
+    for _ in range(passes):
+        ppm_pass(state, wpp, wflux, wpn, n_emitted=P)
+    wp.synchronize_device(device)
+    tp = (time.perf_counter() - t0) / passes
+    mean_m = float(np.mean(state.count.numpy())) / (1 + passes) / state.alpha
+    return (f"PPM pass (build + gather + update), R0={r_ppm:.3g} m", tp,
+            f"{P / tp / 1e6:.3g} M stored photons/s (~{mean_m:.0f} photons/point/pass)")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="auto", help="cpu | cuda | auto")
@@ -98,15 +139,14 @@ def main(argv=None):
                     help="CUDA only: per-kernel and per-copy times of one default kNN call per K "
                          "(wp.timing_begin), to see which phase dominates")
     ap.add_argument("--no-variants", action="store_true",
-                    help="skip the row of the tile variant")
+                    help="skip the row of the non-default variant (thread on CUDA)")
     ap.add_argument("--cell-scales", type=float, nargs="*", default=[],
-                    help="extra kNN rows: grid cell width = this times the estimated K-th radius (default 1)")
+                    help=f"extra kNN rows: KnnTuning.cell_scale, grid cell width / the estimated K-th radius "
+                         f"(default {KnnTuning().cell_scale})")
     ap.add_argument("--margins", type=float, nargs="*", default=[],
-                    help="extra kNN rows: pilot radius margin (default 1.3)")
-    ap.add_argument("--sorts", nargs="*", default=[],
-                    help="extra kNN rows: variant warp (CUDA) | tile | thread")
-    ap.add_argument("--sort-blocks", type=int, nargs="*", default=[],
-                    help="extra kNN rows (CUDA): the tile variant with this many threads per sort block")
+                    help=f"extra kNN rows: KnnTuning.margin, the pilot radius factor (default {KnnTuning().margin})")
+    ap.add_argument("--variants", nargs="*", default=[], choices=["thread", "warp"],
+                    help="extra kNN rows: KnnTuning.variant, warp (CUDA) | thread")
     args = ap.parse_args(argv)
 
     wp.config.quiet = True
@@ -122,21 +162,16 @@ def main(argv=None):
         t, res = timed(lambda: knn(wqp, wqn, wpp, wpn, k, method="hashgrid"), device, args.repeat)
         rows.append((f"kNN hashgrid K={k}", t, f"{Q / t / 1e6:.3g} Mquery/s"))
         idx, d2, cnt = res
-        tuning = [(f"cell_scale={c:g}", dict(cell_scale=c)) for c in args.cell_scales]
-        tuning += [(f"margin={c:g}", dict(margin=c)) for c in args.margins]
-        tuning += [(f"sort={c}", dict(sort=c)) for c in args.sorts]
-        tuning += [(f"sort=tile block={b}", dict(sort="tile", sort_block_dim=b)) for b in args.sort_blocks]
-        for name, kw in tuning:
-            tv, rv = timed(lambda: _knn_hashgrid(wqp, wqn, wpp, wpn, k, **kw), device, args.repeat)
-            same = float((rv[0].numpy() == idx.numpy()).mean())
+        tuning = [(f"cell_scale={c:g}", KnnTuning(cell_scale=c)) for c in args.cell_scales]
+        tuning += [(f"margin={c:g}", KnnTuning(margin=c)) for c in args.margins]
+        tuning += [(f"variant={c}", KnnTuning(variant=c)) for c in args.variants]
+        # the other variant (thread per query) beside the CUDA default; the CPU has only thread
+        if not args.no_variants and default_variant(device, k) != "thread" and "thread" not in args.variants:
+            tuning += [("variant=thread", KnnTuning(variant="thread"))]
+        for name, tn in tuning:
+            tv, rv = timed(lambda: knn_hashgrid(wqp, wqn, wpp, wpn, k, tuning=tn), device, args.repeat)
+            same = float((rv.index.numpy() == idx.numpy()).mean())
             rows.append((f"kNN hashgrid K={k} {name}", tv, f"same indices as default {same:.4%}"))
-            del rv
-        # the previous CUDA default (thread per query + tile sort); on CPU, tile beside thread
-        other = "tile" if buffer_capacity(k) <= TILE_SORT_MAX else "thread"
-        if not args.no_variants and other != default_sort(device, k):
-            tv, rv = timed(lambda: _knn_hashgrid(wqp, wqn, wpp, wpn, k, sort=other), device, args.repeat)
-            same = float((rv[0].numpy() == idx.numpy()).mean())
-            rows.append((f"kNN hashgrid K={k} sort={other}", tv, f"same indices as default {same:.4%}"))
             del rv
         if not args.no_kdtree:
             tk, ref = timed(lambda: knn_kdtree(qp, qn, pp, pn, k), "cpu", 1)
@@ -154,22 +189,12 @@ def main(argv=None):
     for k in args.k:
         t, _ = timed(lambda: knn(*sq, k, method="hashgrid"), device, args.repeat)
         rows.append((f"kNN hashgrid K={k}, sparse room (4096 queries, 5000 clustered photons)", t, ""))
-        for c in args.sorts:
-            t, _ = timed(lambda: _knn_hashgrid(*sq, k, sort=c), device, args.repeat)
-            rows.append((f"kNN hashgrid K={k}, sparse room sort={c}", t, ""))
+        for c in args.variants:
+            t, _ = timed(lambda: knn_hashgrid(*sq, k, tuning=KnnTuning(variant=c)), device, args.repeat)
+            rows.append((f"kNN hashgrid K={k}, sparse room variant={c}", t, ""))
 
     # PPM: radius ~ the K-th neighbour radius of the first K, one fresh photon map per pass
-    state = progressive_init(wqp, wqn, r_ppm, device=device)
-    ppm_pass(state, wpp, wflux, wpn, n_emitted=P)  # warm-up (compile)
-    wp.synchronize_device(device)
-    t0 = time.perf_counter()
-    for _ in range(args.ppm_passes):
-        ppm_pass(state, wpp, wflux, wpn, n_emitted=P)
-    wp.synchronize_device(device)
-    tp = (time.perf_counter() - t0) / args.ppm_passes
-    mean_m = float(np.mean(state.count.numpy())) / (1 + args.ppm_passes) / state.alpha
-    rows.append((f"PPM pass (build + gather + update), R0={r_ppm:.3g} m", tp,
-                 f"{P / tp / 1e6:.3g} M stored photons/s (~{mean_m:.0f} photons/point/pass)"))
+    rows.append(ppm_row(wqp, wqn, wpp, wflux, wpn, r_ppm, args.ppm_passes, device))
 
     w = max(len(r[0]) for r in rows)
     print(f"{'operation':<{w}}  {'ms':>10}  note")
@@ -178,27 +203,7 @@ def main(argv=None):
     print("ground truth: paths/s = stored photons/s / (stored photons per emitted path of the scene)")
 
     if args.profile and wp.get_device(device).is_cuda:
-        for k in args.k:
-            knn(wqp, wqn, wpp, wpn, k, method="hashgrid")   # warm
-            wp.synchronize_device(device)
-            t0 = time.perf_counter()
-            wp.timing_begin(cuda_filter=wp.TIMING_ALL)
-            knn(wqp, wqn, wpp, wpn, k, method="hashgrid")
-            results = wp.timing_end()
-            wall = time.perf_counter() - t0
-            print(f"\nprofile of one kNN call, K={k}: wall {wall * 1e3:.2f} ms "
-                  f"(device activities below; the rest is host work and synchronisation)")
-            for r in results:
-                print(f"  {r.name[:70]:<70} {r.elapsed:9.3f} ms")
-            # host side of the same call: where the wall time outside the kernels goes
-            pr = cProfile.Profile()
-            pr.enable()
-            knn(wqp, wqn, wpp, wpn, k, method="hashgrid")
-            wp.synchronize_device(device)
-            pr.disable()
-            print(f"host profile (cProfile, cumulative), K={k}:")
-            pstats.Stats(pr).sort_stats("cumulative").print_stats(18)
-        print(f"mempool release threshold: {wp.get_mempool_release_threshold(device)} bytes")
+        profile_knn(wqp, wqn, wpp, wpn, args.k, device)
 
 
 if __name__ == "__main__":

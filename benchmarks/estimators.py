@@ -4,7 +4,7 @@ Users trade speed for accuracy; this table measures the trade. For each photon b
 light paths) it runs, on the same shading points and against the same PPM reference:
 
 * PM: K nearest photons of one photon map, uniform / cone / Epanechnikov kernel, several K
-  (paper Sec. 3; the DPM network replaces exactly this kernel);
+  (paper Sec. 3; the learned kernel of DPM replaces exactly this one);
 * PPM, SPPM, APPM: the same number of emitted paths split into passes.
 
 Time = estimate time including photon tracing and kNN, all on the device (photons of the PM rows are
@@ -27,10 +27,9 @@ import warp as wp
 
 wp.config.log_level = wp.LOG_WARNING
 
-from dpm_core.density import (appm_pass, gather_neighbours, kernel_estimate, knn, ppm_pass,  # noqa: E402
-                              radiance, sppm_pass)
+from dpm_core.density import (GroundTruth, appm_pass, gather_neighbours, initial_radius,  # noqa: E402
+                              kernel_estimate, knn, ppm_pass, progressive_init, radiance, sppm_pass)
 from dpm_core.device import resolve_device  # noqa: E402
-from dpm_core.groundtruth import init_state, ppm_ground_truth_pass  # noqa: E402
 from dpm_core.render import PhotonBuffers, build_device_scene, render_gbuffer, trace_photons_device  # noqa: E402
 from dpm_core.scene import load_scene  # noqa: E402
 
@@ -71,14 +70,19 @@ def run_scene(path: str, a, device: str) -> None:
     x, n, albedo = gb.position[m], gb.normal[m], gb.albedo[m]
     wx, wn = (wp.array(v.astype(np.float32), dtype=wp.vec3, device=device) for v in (x, n))
 
+    def init_state(radius_px):
+        return progressive_init(x, n, initial_radius(scene.camera, x, radius_px), alpha=2 / 3, device=device)
+
     # Reference: PPM with many more paths than any budget, passes of 1/64 of it.
     t0 = time.perf_counter()
-    ref_state = init_state(scene.camera, x, n, 2.0, 2 / 3, device)
     per = max(1, int(a.reference) // 64)
     buffers = PhotonBuffers(device)
-    for p in range(64):
-        ppm_ground_truth_pass(ds, ref_state, per, 10_000 + p, buffers)
-    ref = radiance(ref_state, albedo)
+    reference = GroundTruth(x, n, initial_radius(scene.camera, x, 2.0), alpha=2 / 3, total_paths=64 * per,
+                            paths_per_pass=per, max_stored=5, device=device, seed_of_pass=lambda p: 10_000 + p,
+                            trace=lambda m, seed, p: trace_photons_device(ds, m, seed, buffers=buffers))
+    while not reference.done:
+        reference.step()
+    ref = reference.radiance(albedo)
     print(f"device {device}; scene {path} at {a.size}x{a.size}, {len(x)} shading points; reference "
           f"PPM {64 * per:.3g} paths in {time.perf_counter() - t0:.1f} s")
     print(f"{'estimator':<22} {'paths':>9} {'photons':>9} {'time s':>8} {'rel MAE':>8} {'PSNR dB':>8}")
@@ -90,7 +94,7 @@ def run_scene(path: str, a, device: str) -> None:
         nb = knn(wx, wn, ps.position, ps.normal, k)
         kernel_estimate(gather_neighbours(nb.index, ps.flux), nb.dist2, 1000)
     for fn in (ppm_pass, appm_pass):
-        fn(init_state(scene.camera, x, n, 2.0, 2 / 3, device), ps.position, ps.flux, ps.normal, n_emitted=1000)
+        fn(init_state(2.0), ps.position, ps.flux, ps.normal, n_emitted=1000)
     for budget in (int(b) for b in a.budgets):
         wp.synchronize_device(device)
         t0 = time.perf_counter()
@@ -113,7 +117,7 @@ def run_scene(path: str, a, device: str) -> None:
         for name in ("PPM", "SPPM", "APPM"):
             wp.synchronize_device(device)
             t0 = time.perf_counter()
-            state = init_state(scene.camera, x, n, a.radius_px, 2 / 3, device)
+            state = init_state(a.radius_px)
             photons = 0
             for p in range(a.passes):
                 dp = trace_photons_device(ds, per_pass, 100 + p, buffers=buffers)

@@ -1,5 +1,6 @@
 """Ground-truth throughput: emitted light paths per second of the PPM loop
-(trace on the device + hash-grid gather + float64 update), at W x H shading points.
+(``dpm_core.density.GroundTruth``: trace on the device + cell-grid gather + float64 update),
+at W x H shading points.
 
 Prints one row per paths-per-pass setting, next to a trace-only baseline (same
 passes without the gather) so the gather's share is visible. Example::
@@ -17,8 +18,8 @@ import time
 
 import warp as wp
 
+from dpm_core.density import GroundTruth, initial_radius
 from dpm_core.device import resolve_device
-from dpm_core.groundtruth import init_state, ppm_ground_truth_pass
 from dpm_core.render import PhotonBuffers, build_device_scene, render_gbuffer, trace_photons_device
 from dpm_core.scene import load_scene, random_scene
 
@@ -49,23 +50,30 @@ def main() -> None:
           f"({a.width}x{a.height})")
     print(f"{'paths/pass':>11} {'passes':>7} {'paths':>10} {'trace-only s':>13} {'ppm s':>9} "
           f"{'paths/s':>10} {'photons/s':>10} {'s per 1e9':>10}")
+    r0 = initial_radius(scene.camera, pos, 2.0)
     for per_pass in a.per_pass:
         passes = max(1, math.ceil(a.paths / per_pass))
         buffers = PhotonBuffers(device)
+
+        def ground_truth(n_passes, seed_of_pass):
+            # the trace callable of the gt stage: the renderer, one PhotonBuffers for every pass
+            return GroundTruth(pos, nrm, r0, alpha=2 / 3, total_paths=n_passes * per_pass, paths_per_pass=per_pass,
+                               max_stored=5, device=device, seed_of_pass=seed_of_pass,
+                               trace=lambda n, seed, p: trace_photons_device(dscene, n, seed, buffers=buffers))
+
         # Warm-up: compile kernels and size buffers outside the timed region.
-        state = init_state(scene.camera, pos, nrm, 2.0, 2 / 3, device)
-        ppm_ground_truth_pass(dscene, state, per_pass, 12345, buffers)
+        ground_truth(1, lambda p: 12345).step()
         wp.synchronize_device(device)
         t0 = time.perf_counter()
         for p in range(passes):
             trace_photons_device(dscene, per_pass, p, buffers=buffers)
         wp.synchronize_device(device)
         t_trace = time.perf_counter() - t0
-        state = init_state(scene.camera, pos, nrm, 2.0, 2 / 3, device)
+        gt = ground_truth(passes, lambda p: p)
         photons = 0
         t0 = time.perf_counter()
-        for p in range(passes):
-            photons += ppm_ground_truth_pass(dscene, state, per_pass, p, buffers)
+        while not gt.done:
+            photons += gt.step()
         wp.synchronize_device(device)
         t_ppm = time.perf_counter() - t0
         paths = passes * per_pass

@@ -1,5 +1,6 @@
-"""Density estimation from photons: kNN search, classical kernel estimates, the DPM estimator
-form, and progressive estimators (PPM, SPPM, APPM). See docs/density.md.
+"""Density estimation from photons: kNN search, classical kernel estimates, the learned-kernel
+estimator form, progressive estimators (PPM, SPPM, APPM) and the PPM ground truth
+(``GroundTruth``). See docs/density.md.
 
 Units everywhere: positions m, flux W per emitted path, irradiance W/m^2, radiance W/m^2/sr.
 """
@@ -15,7 +16,9 @@ from dpm_core.density.kernels import (
     second_moment,
     uniform_estimate,
 )
-from dpm_core.density.knn import KnnResult, gather_neighbours, knn, knn_hashgrid, knn_kdtree
+from dpm_core.density.groundtruth import GroundTruth, initial_radius, pass_schedule, pixel_footprint
+from dpm_core.density.knn import (KnnResult, KnnTuning, default_variant, gather_neighbours, knn, knn_hashgrid,
+                                  knn_kdtree)
 from dpm_core.density.progressive import (
     ProgressiveState,
     appm_pass,
@@ -28,8 +31,9 @@ from dpm_core.density.progressive import (
 )
 
 __all__ = [
-    "DEFAULT_MIN_RADIUS", "KnnResult", "ProgressiveState", "appm_pass", "cone_estimate",
-    "epanechnikov_estimate", "gather_neighbours", "irradiance", "kernel_estimate", "kernel_value", "knn", "knn_hashgrid",
-    "knn_kdtree", "learned_estimate", "normalisation", "ppm_accumulate", "ppm_pass",
-    "progressive_init", "radiance", "second_moment", "sppm_pass", "uniform_estimate",
+    "DEFAULT_MIN_RADIUS", "GroundTruth", "KnnResult", "KnnTuning", "ProgressiveState", "appm_pass",
+    "cone_estimate", "default_variant", "epanechnikov_estimate", "gather_neighbours", "initial_radius",
+    "irradiance", "kernel_estimate", "kernel_value", "knn", "knn_hashgrid", "knn_kdtree", "learned_estimate",
+    "normalisation", "pass_schedule", "pixel_footprint", "ppm_accumulate", "ppm_pass", "progressive_init",
+    "radiance", "second_moment", "sppm_pass", "uniform_estimate",
 ]

@@ -227,7 +227,7 @@ def grid_layout(lo: np.ndarray, hi: np.ndarray, cell_width: float, max_cells: in
 
     A grid smaller than the box would pile the photons of the rest of the scene into its edge
     cells (``wp.HashGrid``, used before, folded them modulo its dims onto every cell instead: a
-    512x512 PPM run in an 8 m room slowed down ~100x on an H100 as its radii shrank). So the cell
+    PPM run in a large room slowed down ~100x as its radii shrank; docs/density.md). So the cell
     width is widened until the box fits in ``max_cells`` cells; it is never narrowed below
     ``cell_width``.
     """

@@ -1,13 +1,12 @@
-"""kNN with one CUDA warp (32 lanes) per shading point: the CUDA path for large K.
+"""kNN with one CUDA warp (32 lanes) per shading point: the CUDA default for K <= ``max_warp_k()``.
 
-The thread-per-query search (``knn.knn_select_kernel``) keeps each query's candidates in a row of
-a [Q, cap] buffer in global memory and sorts the rows afterwards in a second kernel. For K = 500
-among 4M photons on an H100 both halves cost about 15 ms: a thread appends ~850 candidates with
-scattered 4-byte stores, and the block-per-row tile sort then sorts 1024 slots per query. Here the
-32 lanes of a warp share one query instead:
+The thread-per-query search (``knn_thread``) keeps each query's candidates in a row of a [Q, cap]
+buffer in global memory: on a GPU a thread appends its candidates with scattered 4-byte stores and
+sorts them alone. Here the 32 lanes of a warp share one query instead (timings against the thread
+variant: docs/benchmarks.md):
 
-* **Collect.** The ring/cell walk is the same as the thread kernel's (same pilot radius, same
-  growing rings, same cell culling, written in Warp and warp-uniform because every lane computes
+* **Collect.** The ring/cell walk is the thread kernel's (the helpers of ``search``: same
+  pilot radius, same growing rings, same cell culling, warp-uniform because every lane computes
   it from the same inputs), but consecutive non-culled cells' photon ranges are merged (cells are
   stored in key order, so a row of cells is one range) and each range is read 32 photons at a
   time, one per lane: coalesced 16-byte loads, then a ``__ballot_sync`` of the lanes whose photon
@@ -32,7 +31,7 @@ per cap.
 import warp as wp
 
 from dpm_core.density.cellgrid import CellGrid, cell_index, cell_range_hi, cell_range_lo
-from dpm_core.density.knn import next_ring, pilot_radius, ring_skips_cell, search_limit
+from dpm_core.density.search import next_ring, pilot_radius, ring_skips_cell, search_limit
 
 wp.set_module_options({"enable_backward": False})  # nothing is differentiated: half the generated code
 
@@ -307,3 +306,16 @@ def knn_warp_kernel(g: CellGrid, query_position: wp.array(dtype=wp.vec3),
             lo2 = hi2
             r = next_ring(r, k, m, r_stop)
     warp_finish(buf, cap, k, q, index, dist2, count)
+
+
+def knn_warp(cells: CellGrid, query_position: wp.array, query_normal: wp.array, k: int, max_radius: float,
+             plane_tolerance: float, lo, hi, margin: float, index: wp.array, dist2: wp.array,
+             count: wp.array) -> None:
+    """Launch the warp-per-query search (CUDA, k <= ``max_warp_k()``) into the [Q, k]
+    ``index``/``dist2`` and [Q] ``count``; arguments as ``knn_thread.knn_thread``."""
+    cap = warp_capacity(k)
+    wp.launch(knn_warp_kernel, dim=32 * query_position.shape[0], device=query_position.device,
+              block_dim=32 * warps_per_block(cap),
+              inputs=[cells, query_position, query_normal, int(k), cap, float(max_radius),
+                      float(plane_tolerance), wp.vec3(*lo), wp.vec3(*hi), float(margin)],
+              outputs=[index, dist2, count])

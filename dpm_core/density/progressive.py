@@ -66,7 +66,7 @@ import warp as wp
 from dpm_core.density._arrays import device_of, to_wp
 from dpm_core.density.cellgrid import (CellGrid, build_cell_grid, cell_index, cell_min_dist2, cell_range_hi,
                                        cell_range_lo, grid_layout, max_grid_cells, photon_bbox)
-from dpm_core.density.knn import same_side
+from dpm_core.density.search import same_side
 
 wp.set_module_options({"enable_backward": False})  # nothing is differentiated: half the generated code
 

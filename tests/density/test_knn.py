@@ -1,22 +1,21 @@
 """Warp hash-grid kNN against the exact cKDTree reference, and the side-of-surface rules.
 
-Every variant of the pilot-radius + candidate-buffer search is checked: ``thread`` (each thread
-sorts its row, the CPU default), ``tile`` (one block per row sorts in shared memory with
-wp.tile_sort) and, where a GPU is present, ``warp`` (one CUDA warp per query, buffer in shared
-memory; ``knn_warp``), each against cKDTree."""
+Both variants of the pilot-radius + candidate-buffer search are checked against cKDTree:
+``thread`` (one thread per query collects and sorts its buffer row, the CPU default) and, where a
+GPU is present, ``warp`` (one CUDA warp per query, buffer in shared memory; ``knn_warp``)."""
 
 import numpy as np
 import pytest
 import warp as wp
 
-from dpm_core.density import KnnResult, knn, knn_kdtree
+from dpm_core.density import KnnResult, KnnTuning, knn, knn_hashgrid, knn_kdtree
 from dpm_core.density.cellgrid import (CellGrid, build_cell_grid, cell_coord, cell_index, cell_max_dist2,
                                        cell_min_dist2, grid_layout)
-from dpm_core.density.knn import _knn_hashgrid, buffer_capacity
+from dpm_core.density.knn_thread import buffer_capacity
 from density_helpers import plane_photons, up
 
 needs_cuda = pytest.mark.skipif(not wp.is_cuda_available(), reason="the warp variant runs on CUDA only")
-VARIANTS = ["thread", "tile", pytest.param("warp", marks=needs_cuda)]
+VARIANTS = ["thread", pytest.param("warp", marks=needs_cuda)]
 
 
 def assert_same_neighbours(a, b, qp=None, pp=None):
@@ -43,10 +42,8 @@ def hashgrid(qp, qn, pp, pn, k, variant="thread", margin=None, **kw):
     """One hash-grid variant (on CPU; ``warp`` on the first GPU), numpy out."""
     device = "cuda:0" if variant == "warp" else "cpu"
     arr = lambda a: wp.array(np.asarray(a, np.float32).reshape(-1, 3), dtype=wp.vec3, device=device)  # noqa: E731
-    opts = dict(sort=variant)
-    if margin is not None:
-        opts["margin"] = margin
-    out = _knn_hashgrid(arr(qp), arr(qn), arr(pp), arr(pn), k, **opts, **kw)
+    tuning = KnnTuning(variant=variant) if margin is None else KnnTuning(margin=margin, variant=variant)
+    out = knn_hashgrid(arr(qp), arr(qn), arr(pp), arr(pn), k, tuning=tuning, **kw)
     return KnnResult(*(a.numpy() for a in out))
 
 
@@ -161,8 +158,23 @@ def test_warp_arrays_in_warp_arrays_out(rng):
 def test_warp_variant_needs_cuda(rng):
     pp, pn = plane_photons(rng, 50)
     arr = lambda a: wp.array(a, dtype=wp.vec3, device="cpu")  # noqa: E731
-    with pytest.raises(ValueError, match="sort=warp needs a CUDA device"):
-        _knn_hashgrid(arr(pp), arr(pn), arr(pp), arr(pn), 5, sort="warp")
+    with pytest.raises(ValueError, match="variant='warp' needs a CUDA device"):
+        knn_hashgrid(arr(pp), arr(pn), arr(pp), arr(pn), 5, tuning=KnnTuning(variant="warp"))
+
+
+@pytest.mark.parametrize("field, value", [("margin", 0.0), ("margin", float("nan")), ("cell_scale", -1.0),
+                                          ("variant", "tile")])
+def test_bad_tuning_names_the_field(field, value):
+    with pytest.raises(ValueError, match=f"KnnTuning.{field}"):
+        KnnTuning(**{field: value})
+
+
+def test_tuning_changes_speed_not_neighbours(rng):
+    """Cell scale and pilot margin only change how the rings are walked: same neighbours."""
+    qp, qn, pp, pn = caustic_scene(rng, n_dense=4000, n_sparse=800)
+    base = knn(qp, qn, pp, pn, 20, device="cpu")
+    for tuning in (KnnTuning(cell_scale=0.5), KnnTuning(cell_scale=4.0, margin=0.7)):
+        assert_same_neighbours(knn(qp, qn, pp, pn, 20, device="cpu", tuning=tuning), base, qp, pp)
 
 
 def test_bad_k():
