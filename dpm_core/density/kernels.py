@@ -199,8 +199,8 @@ def learned_estimate(weights, flux, dist2, n_emitted: int, *, radius=None,
     """DPM estimator (paper Eqn. 2): E = 1/(N pi r^2) * sum_i w_i Phi_i, in W/m^2, float64 [Q,3].
 
     ``weights`` [Q,K] are per-photon kernel weights F(i), e.g. predicted by a learned model
-    (dimensionless; a uniform kernel is w_i = 1), r the distance to the farthest found neighbour (or ``radius``), missing slots
-    (dist2 = inf) are skipped. Torch tensors in -> a differentiable torch computation (float64
+    (dimensionless; a uniform kernel is w_i = 1), r the distance to the farthest found neighbour
+    (or ``radius``), missing slots (dist2 = inf) are skipped. Torch tensors in -> a differentiable torch computation (float64
     sum, gradients flow to ``weights``); numpy / wp.array -> the Warp kernel.
     """
     if is_torch(weights):
