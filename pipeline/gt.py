@@ -28,10 +28,9 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from dpm_core.density import ProgressiveState, radiance
+from dpm_core.density import GroundTruth, initial_radius, pass_schedule
 from dpm_core.io import read_exr, write_exr
-from dpm_core.groundtruth import init_state, ppm_ground_truth_pass
-from dpm_core.render import PhotonBuffers, build_device_scene
+from dpm_core.render import PhotonBuffers, build_device_scene, trace_photons_device
 from dpm_core.scene import load_scene
 from dpm_core.tonemap import preview_srgb8
 from .artifacts import atomic_path, file_hash, write_text_atomic
@@ -45,42 +44,90 @@ GBUFFER = ["position.XYZ", "normal.XYZ", "albedo.RGB", "mask.Y"]
 LOG_COLUMNS = ("pass", "emitted_paths", "photons", "mean_radius", "rel_change", "wall_s")
 
 
-def _check(cfg: DictConfig) -> None:
-    g, max_stored = cfg.gt, int(cfg.photons.max_stored)
-    slots = min(int(g.paths_per_pass), int(g.paths)) * max_stored
-    if slots >= 2**31:
-        raise UserError(f"gt.paths_per_pass: at most {(2**31 - 1) // max_stored} paths per pass "
-                        f"(x photons.max_stored={max_stored} photon slots < 2^31), got {g.paths_per_pass}")
-
-
-def _save_checkpoint(path: Path, state: ProgressiveState, rows: list, key: str) -> None:
+def _save_checkpoint(path: Path, gt: GroundTruth, rows: list, key: str) -> None:
     with atomic_path(path) as tmp:
-        np.savez(tmp, **state.to_dict(), log=np.array(rows, np.float64).reshape(-1, len(LOG_COLUMNS)),
+        np.savez(tmp, **gt.to_dict(), log=np.array(rows, np.float64).reshape(-1, len(LOG_COLUMNS)),
                  key=np.array(key))
 
 
-def _load_checkpoint(path: Path, key: str, device: str, n_points: int) -> tuple[ProgressiveState, list] | None:
-    """The checkpointed state if it belongs to this config and G-buffer and is intact, else None."""
+def _load_checkpoint(path: Path, key: str, **gt_kw) -> tuple[GroundTruth, list] | None:
+    """The checkpointed ground truth if it belongs to this config and G-buffer and is intact
+    (``GroundTruth.from_dict`` checks every array), else None: the scene starts over."""
     try:
         with np.load(path, allow_pickle=False) as z:
-            if str(z["key"]) != key:
+            if "key" not in z.files or str(z["key"]) != key:
                 return None
-            d = {k: z[k] for k in z.files}
-        if any(len(d[n]) != n_points for n in ProgressiveState.ARRAYS):
-            return None
-        return ProgressiveState.from_dict(d, device=device), [list(r) for r in d["log"]]
-    except Exception:  # noqa: BLE001 -- truncated, bit-flipped (BadZipFile, zlib.error, EOFError...), missing arrays
-        return None  # damaged or from another version: start over
+            gt = GroundTruth.from_dict(z, source=path.name, **gt_kw)
+            rows = [list(r) for r in z["log"]]
+    except Exception:  # noqa: BLE001 -- truncated or bit-flipped zips raise BadZipFile, zlib.error, EOFError...
+        return None
+    return gt, rows
+
+
+def _passes(gt: GroundTruth, albedo: np.ndarray, rows: list, g: DictConfig, scene_id: str,
+            save: callable) -> None:
+    """Run passes until done or the time budget; log rows, progress, checkpoints via ``save``."""
+    t0, last_ckpt, start = time.time(), time.time(), gt.n_emitted
+    wall0 = rows[-1][-1] if rows else 0.0
+    prev = gt.radiance(albedo) if gt.n_emitted else None
+    tty = sys.stderr.isatty()
+    bar = tqdm(total=gt.n_passes, initial=gt.passes, desc=f"gt {scene_id}", unit="pass",
+               file=sys.stderr, disable=not tty, dynamic_ncols=True)
+    budget = float(g.time_budget_s) if g.time_budget_s is not None else None
+    while not gt.done:
+        p = gt.passes
+        photons = gt.step()
+        elapsed = time.time() - t0
+        if p % int(g.log_every) == 0 or gt.done:
+            cur = gt.radiance(albedo)
+            change = (float(np.abs(cur - prev).sum() / max(np.abs(cur).sum(), 1e-300))
+                      if prev is not None else math.nan)
+            prev = cur
+            mean_r = float(gt.state.radius.numpy().mean()) if len(gt) else 0.0
+            rows.append([p, gt.n_emitted, photons, mean_r, change, wall0 + elapsed])
+            status = f"{(gt.n_emitted - start) / max(elapsed, 1e-9):.3g} paths/s, mean R {mean_r:.3g} m"
+            bar.set_postfix_str(status)
+            if not tty and (gt.passes % max(1, gt.n_passes // 10) == 0 or gt.done):
+                log(NAME, f"{scene_id}: pass {gt.passes}/{gt.n_passes}, {status}")  # logs get no bar
+        bar.update(1)
+        over = budget is not None and elapsed >= budget
+        if time.time() - last_ckpt >= float(g.checkpoint_every_s) or over:
+            save(rows)
+            last_ckpt = time.time()
+        if over:
+            log(NAME, f"{scene_id}: time budget {budget} s reached after {gt.passes} passes")
+            break
+    bar.close()
+    log(NAME, f"{scene_id}: {gt.n_emitted:.4g} paths in {gt.passes} passes, "
+              f"{(gt.n_emitted - start) / max(time.time() - t0, 1e-9):.3g} paths/s in this run")
+
+
+def _write(d: Path, gt: GroundTruth, mask: np.ndarray, albedo: np.ndarray, rows: list, alpha: float) -> None:
+    L = np.zeros(mask.shape + (3,), np.float32)
+    R = np.zeros(mask.shape, np.float32)
+    N = np.zeros(mask.shape, np.float32)
+    if len(gt):
+        L[mask] = gt.radiance(albedo)
+        R[mask], N[mask] = gt.state.radius.numpy(), gt.state.count.numpy()
+    write_exr(d / "gt.exr", {"RGB": L, "radius.Y": R, "count.Y": N},
+              {"n_emitted": str(gt.n_emitted), "passes": gt.passes, "alpha": alpha})
+    write_png(d / "gt_preview.png", preview_srgb8(L, mask))
+    csv = ",".join(LOG_COLUMNS) + "\n" + "".join(
+        f"{int(r[0])},{int(r[1])},{int(r[2])},{r[3]:.9g},{r[4]:.6g},{r[5]:.4f}\n" for r in rows)
+    write_text_atomic(d / "gt_convergence.csv", csv)
 
 
 def run(cfg: DictConfig) -> None:
-    _check(cfg)
     device = stage_device(cfg)
     g = cfg.gt
-    budget_keys = ("time_budget_s", "checkpoint_every_s")
+    trace_kw = path_settings(cfg)
+    try:  # the 2^31 photon-slot limit lives in the library
+        pass_schedule(int(g.paths), int(g.paths_per_pass), trace_kw["max_stored"])
+    except ValueError as e:
+        raise UserError(f"gt.{e} (x photons.max_stored={trace_kw['max_stored']})") from None
     # The time budget and checkpoint cadence do not change a converged image's definition
     # (paths, seeds, alpha do), so they stay out of the hash.
-    trace_kw = path_settings(cfg)
+    budget_keys = ("time_budget_s", "checkpoint_every_s")
     hashed = {"gt": {k: v for k, v in OmegaConf.to_container(g, resolve=True).items() if k not in budget_keys},
               "trace": trace_kw, "seed": int(cfg.seed), "device": device}
     stage = Stage(NAME, cfg, hashed, device=device)
@@ -93,73 +140,29 @@ def run(cfg: DictConfig) -> None:
         albedo = layers["albedo.RGB"][mask]
         key = f"{stage.config_hash}:{file_hash(d / 'gbuffer.exr')}"
         ckpt = d / "gt_state.npz"
-        resumed = _load_checkpoint(ckpt, key, device, int(mask.sum())) if ckpt.exists() and not stage.force else None
+        dscene = build_device_scene(scene, device)
+        buffers = PhotonBuffers(device)  # one set of trace buffers for every pass
+        run_kw = dict(device=device, seed_of_pass=lambda p: derive_seed(cfg.seed, scene_id, NAME, p),
+                      trace=lambda n, seed, p: trace_photons_device(dscene, n, seed, buffers=buffers, **trace_kw))
+        resumed = _load_checkpoint(ckpt, key, **run_kw) if ckpt.exists() and not stage.force else None
         if resumed is not None:
-            state, rows = resumed
-            log(NAME, f"{scene_id}: resuming at pass {state.passes} ({state.n_emitted:.3g} paths)")
+            gt, rows = resumed
+            log(NAME, f"{scene_id}: resuming at pass {gt.passes} ({gt.n_emitted:.3g} paths)")
         else:
             if ckpt.exists() and not stage.force:
-                log(NAME, f"{scene_id}: {ckpt.name} is unreadable or from another config/G-buffer; starting over")
-            state = init_state(scene.camera, position, normal, float(g.initial_radius_px), float(g.alpha), device)
+                log(NAME, f"{scene_id}: {ckpt.name} is damaged or from another config/G-buffer; starting over")
+            gt = GroundTruth(position, normal, initial_radius(scene.camera, position, float(g.initial_radius_px)),
+                             alpha=float(g.alpha), total_paths=int(g.paths), paths_per_pass=int(g.paths_per_pass),
+                             max_stored=trace_kw["max_stored"], **run_kw)
             rows = []
-        dscene = build_device_scene(scene, device)
-        buffers = PhotonBuffers(device)
-        total, per_pass = int(g.paths), int(g.paths_per_pass)
-        n_passes = math.ceil(total / per_pass)
-        t0, last_ckpt, start = time.time(), time.time(), state.n_emitted
-        wall0 = rows[-1][-1] if rows else 0.0
-        prev = radiance(state, albedo, max(state.n_emitted, 1)) if state.n_emitted else None
-        tty = sys.stderr.isatty()
-        bar = tqdm(total=n_passes, initial=state.passes, desc=f"gt {scene_id}", unit="pass",
-                   file=sys.stderr, disable=not tty, dynamic_ncols=True)
-        while state.passes < n_passes:
-            p = state.passes
-            m = min(per_pass, total - p * per_pass)
-            photons = ppm_ground_truth_pass(dscene, state, m, derive_seed(cfg.seed, scene_id, NAME, p),
-                                            buffers, **trace_kw)
-            elapsed = time.time() - t0
-            if p % int(g.log_every) == 0 or state.passes == n_passes:
-                cur = radiance(state, albedo)
-                change = (float(np.abs(cur - prev).sum() / max(np.abs(cur).sum(), 1e-300))
-                          if prev is not None else math.nan)
-                prev = cur
-                mean_r = float(state.radius.numpy().mean()) if len(state) else 0.0
-                rows.append([p, state.n_emitted, photons, mean_r, change, wall0 + elapsed])
-                status = f"{(state.n_emitted - start) / max(elapsed, 1e-9):.3g} paths/s, mean R {mean_r:.3g} m"
-                bar.set_postfix_str(status)
-                if not tty and (state.passes % max(1, n_passes // 10) == 0 or state.passes == n_passes):
-                    log(NAME, f"{scene_id}: pass {state.passes}/{n_passes}, {status}")  # logs get no bar
-            bar.update(1)
-            budget = g.time_budget_s
-            if time.time() - last_ckpt >= float(g.checkpoint_every_s) or (budget and elapsed >= float(budget)):
-                _save_checkpoint(ckpt, state, rows, key)
-                last_ckpt = time.time()
-            if budget and elapsed >= float(budget):
-                log(NAME, f"{scene_id}: time budget {budget} s reached after {state.passes} passes")
-                break
-        bar.close()
-
-        L = np.zeros(mask.shape + (3,), np.float32)
-        R = np.zeros(mask.shape, np.float32)
-        N = np.zeros(mask.shape, np.float32)
-        if len(state):
-            L[mask] = radiance(state, albedo)
-            R[mask], N[mask] = state.radius.numpy(), state.count.numpy()
-        write_exr(d / "gt.exr", {"RGB": L, "radius.Y": R, "count.Y": N},
-                  {"n_emitted": str(state.n_emitted), "passes": state.passes, "alpha": float(g.alpha)})
-        write_png(d / "gt_preview.png", preview_srgb8(L, mask))
-        csv = ",".join(LOG_COLUMNS) + "\n" + "".join(
-            f"{int(r[0])},{int(r[1])},{int(r[2])},{r[3]:.9g},{r[4]:.6g},{r[5]:.4f}\n" for r in rows)
-        write_text_atomic(d / "gt_convergence.csv", csv)
-        complete = state.passes >= n_passes
-        if complete:
+        _passes(gt, albedo, rows, g, scene_id, lambda r: _save_checkpoint(ckpt, gt, r, key))
+        _write(d, gt, mask, albedo, rows, float(g.alpha))
+        if gt.done:
             ckpt.unlink(missing_ok=True)
         # else: stopped by the time budget; the checkpoint stays, and the next run (with a
         # larger budget or none) resumes from it instead of counting the scene as done.
-        log(NAME, f"{scene_id}: {state.n_emitted:.4g} paths in {state.passes} passes, "
-                  f"{(state.n_emitted - start) / max(time.time() - t0, 1e-9):.3g} paths/s in this run")
-        return ["gt.exr", "gt_preview.png", "gt_convergence.csv"], {"n_emitted": state.n_emitted,
-                                                                    "passes": state.passes, "complete": complete}
+        return ["gt.exr", "gt_preview.png", "gt_convergence.csv"], {"n_emitted": gt.n_emitted,
+                                                                    "passes": gt.passes, "complete": gt.done}
 
     done, skipped = for_each_scene(stage, lambda d: {"scene": d / "scene.yaml", "gbuffer": d / "gbuffer.exr"},
                                    work)
