@@ -1,0 +1,86 @@
+"""Mitsuba 3 scene XML import (``version="3.x"``) into the project's scene model.
+
+    ms = load_mitsuba("scene.xml", params={"spp": 4}, lenient=False)
+    ms.scene      # dpm_core.scene.Scene; its Mesh shapes name keys of ms.meshes
+    ms.meshes     # {"meshes/003_bunny.ply": (vertices float32 [V,3] world m, faces int32 [F,3])}
+    ms.warnings   # what lenient=True skipped or approximated, one line each
+    write_imported(ms, "out/")   # out/scene.yaml + out/meshes/*.ply, loadable by load_scene
+
+Everything the importer cannot represent exactly is a :class:`~dpm_core.scene.SceneError`
+naming the file, the element path (``scene/shape[3]/bsdf/texture``) and the nearest
+supported alternative; ``lenient=True`` skips such elements instead and lists them in
+``warnings``. The supported subset is tabulated in the README ("Mitsuba scenes").
+Nothing is written by :func:`load_mitsuba`; meshes are baked to world space (identity
+placement in the returned Scene).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ...io.atomic import atomic_path, write_text_atomic
+from .. import model as m
+from ..io import SceneError, dump_scene, parse_scene, scene_to_dict
+from .convert import Converter
+from .xmltree import read_scene_tree
+
+__all__ = ["MitsubaScene", "load_mitsuba", "write_imported", "write_ply"]
+
+
+@dataclass(frozen=True)
+class MitsubaScene:
+    """An imported scene: ``scene`` (Mesh shapes refer to ``meshes`` keys, relative file
+    names, identity placement), ``meshes`` (world-space float32 vertices in metres and int32
+    triangles), ``warnings`` (lenient skips and approximations), ``params`` (the final
+    ``$name`` table: caller's values over the file's ``<default>``s)."""
+
+    scene: m.Scene
+    meshes: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
+    params: dict[str, str] = field(default_factory=dict)
+
+
+def load_mitsuba(path: str | os.PathLike, params: dict | None = None, lenient: bool = False) -> MitsubaScene:
+    """Import a Mitsuba 3 XML scene; ``params`` override its ``<default>`` values."""
+    path = Path(path)
+    root, final = read_scene_tree(path, params)
+    conv = Converter(path, lenient)
+    scene = conv.scene(root, path.stem)
+    # Backstop: the result must pass the project's own validation (what load_scene checks).
+    parse_scene(scene_to_dict(scene), str(path))
+    return MitsubaScene(scene=scene, meshes=dict(conv.meshes), warnings=tuple(conv.warnings), params=final)
+
+
+def write_ply(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray) -> None:
+    """Binary little-endian PLY (float32 x y z, uchar/int32 triangle lists), written atomically."""
+    v = np.ascontiguousarray(vertices, "<f4").reshape(-1, 3)
+    f = np.asarray(faces).reshape(-1, 3)
+    rec = np.empty(len(f), np.dtype([("n", "u1"), ("i", "<i4", (3,))]))
+    rec["n"], rec["i"] = 3, f
+    header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(v)}\nproperty float x\n"
+              f"property float y\nproperty float z\nelement face {len(f)}\n"
+              f"property list uchar int vertex_indices\nend_header\n")
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as out:
+            out.write(header.encode("ascii"))
+            out.write(v.tobytes())
+            out.write(rec.tobytes())
+
+
+def write_imported(ms: MitsubaScene, folder: str | os.PathLike) -> list[str]:
+    """Write ``folder/scene.yaml`` (canonical YAML) and every mesh as binary PLY beside it;
+    returns the written paths relative to ``folder``. Each file is written atomically and
+    ``scene.yaml`` last, so a reader never sees a scene whose meshes are missing."""
+    folder = Path(folder)
+    written = []
+    for name, (v, f) in ms.meshes.items():
+        write_ply(folder / name, v, f)
+        written.append(name)
+    write_text_atomic(folder / "scene.yaml", dump_scene(dataclasses.replace(ms.scene, root=None)))
+    written.append("scene.yaml")
+    return written
