@@ -408,6 +408,16 @@ def test_export_cli_writes_a_loadable_scene(tmp_path):
     np.testing.assert_array_equal(f, ms.meshes[ms.scene.shapes[2].file][1])
 
 
+def test_write_imported_leaves_unchanged_files_alone(tmp_path):
+    ms = load_mitsuba(FILES / "cornell.xml")
+    names = write_imported(ms, tmp_path)
+    assert names == ["meshes/002_tri.ply", "scene.yaml"]
+    before = {n: (tmp_path / n).stat().st_mtime_ns for n in names}
+    write_imported(ms, tmp_path)
+    assert {n: (tmp_path / n).stat().st_mtime_ns for n in names} == before
+    assert not [p for p in tmp_path.rglob("*") if ".tmp-" in p.name]
+
+
 # -------------------------------------------------------------- rendering
 def mitsuba_rays(xml_path: Path):
     """Pixel-centre rays of the file's perspective sensor from Mitsuba's definition
@@ -477,6 +487,60 @@ def test_against_mitsuba_itself(tmp_path):
                 n = np.array(si.n)
                 nrm[r, c] = -n if n @ np.array(ray.d) > 0 else n
     both = hit & (gb.mask > 0)
-    assert both.sum() > 0.9 * hit.sum() and (hit != (gb.mask > 0)).sum() <= 0.02 * H * W
+    assert hit.sum() > 0.5 * H * W and (hit != (gb.mask > 0)).sum() <= 1  # at most one grazing pixel
     np.testing.assert_allclose(gb.position[both], pos[both], atol=1e-4)
-    np.testing.assert_allclose(gb.normal[both], nrm[both], atol=2e-3)
+    np.testing.assert_allclose(gb.normal[both], nrm[both], atol=1e-4)
+
+
+@pytest.mark.parametrize("sensor", [
+    '<float name="fov" value="70"/>',
+    '<float name="fov" value="40"/><string name="fov_axis" value="y"/>',
+    '<float name="fov" value="50"/><string name="fov_axis" value="diagonal"/>',
+    '<float name="fov" value="50"/><string name="fov_axis" value="smaller"/>',
+    '<string name="focal_length" value="35mm"/>'])
+def test_camera_rays_match_mitsuba(tmp_path, sensor):
+    mi = pytest.importorskip("mitsuba", reason="the mitsuba wheel (dev extra) is not installed")
+    mi.set_variant("scalar_rgb")
+    from dpm_core.render.camera import camera_record
+    p = tmp_path / "cam.xml"
+    p.write_text(f"""<scene version="3.0.0"><sensor type="perspective">{sensor}<transform name="to_world">
+      <lookat origin="1, 2, 3" target="-0.5, 0.2, 0" up="0.1, 1, 0"/><rotate z="1" angle="10"/></transform>
+      <film type="hdrfilm"><integer name="width" value="9"/><integer name="height" value="5"/></film></sensor>
+      {LIGHT}</scene>""")
+    cam = load_mitsuba(p).scene.camera
+    rec = camera_record(cam)
+    f, r, u = (np.array([v[0], v[1], v[2]]) for v in (rec.forward, rec.right, rec.up))
+    sensor_mi = mi.load_file(str(p)).sensors()[0]
+    for row in range(cam.height):
+        for col in range(cam.width):
+            # the G-buffer kernel's pixel-centre ray (dpm_core.render.camera.camera_ray)
+            x = 2 * (col + 0.5) / cam.width - 1
+            y = 1 - 2 * (row + 0.5) / cam.height
+            d = f + x * r + y * u
+            ray, _ = sensor_mi.sample_ray(0.0, 0.5, mi.Point2f((col + 0.5) / cam.width, (row + 0.5) / cam.height),
+                                          mi.Point2f(0.5, 0.5))
+            np.testing.assert_allclose(d / np.linalg.norm(d), np.array(ray.d), atol=1e-6)
+            # Mitsuba starts the ray on its near plane: the origin lies on the same line from the eye
+            np.testing.assert_allclose(np.cross(np.array(ray.o) - cam.eye, np.array(ray.d)), 0, atol=1e-6)
+
+
+def test_light_side_matches_mitsuba(tmp_path):
+    mi = pytest.importorskip("mitsuba", reason="the mitsuba wheel (dev extra) is not installed")
+    mi.set_variant("scalar_rgb")
+    p = tmp_path / "l.xml"
+    p.write_text(f"""<scene version="3.0.0">{SENSOR}
+      <shape type="rectangle"><transform name="to_world"><scale x="0.5" y="0.3"/><rotate x="1" y="0.3" angle="120"/>
+        <translate y="2"/></transform><emitter type="area"><rgb name="radiance" value="1"/></emitter></shape>
+      <shape type="rectangle"><boolean name="flip_normals" value="true"/><transform name="to_world">
+        <scale x="-1"/><rotate y="1" angle="30"/></transform>
+        <emitter type="area"><rgb name="radiance" value="1"/></emitter></shape></scene>""")
+    lights = load_mitsuba(p).scene.lights
+    found = [(shape, shape.sample_position(0.0, mi.Point2f(0.5, 0.5))) for shape in mi.load_file(str(p)).shapes()]
+    assert len(found) == len(lights) == 2
+    for light in lights:
+        centre = np.add(light.corner, np.add(light.edge_u, light.edge_v) / 2)
+        shape, ps = min(found, key=lambda x: np.linalg.norm(np.array(x[1].p) - centre))  # Mitsuba's own order differs
+        np.testing.assert_allclose(np.array(ps.p), centre, atol=1e-6)
+        n = np.cross(light.edge_u, light.edge_v)
+        np.testing.assert_allclose(n / np.linalg.norm(n), np.array(ps.n), atol=1e-6)
+        assert np.linalg.norm(n) == pytest.approx(shape.surface_area(), rel=1e-6)

@@ -23,13 +23,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ...io.atomic import atomic_path, write_text_atomic
+from ...io.atomic import atomic_path
 from .. import model as m
 from ..io import SceneError, dump_scene, parse_scene, scene_to_dict
 from .convert import Converter
 from .xmltree import read_scene_tree
 
-__all__ = ["MitsubaScene", "load_mitsuba", "write_imported", "write_ply"]
+__all__ = ["MitsubaScene", "load_mitsuba", "ply_bytes", "write_imported"]
 
 
 @dataclass(frozen=True)
@@ -56,8 +56,8 @@ def load_mitsuba(path: str | os.PathLike, params: dict | None = None, lenient: b
     return MitsubaScene(scene=scene, meshes=dict(conv.meshes), warnings=tuple(conv.warnings), params=final)
 
 
-def write_ply(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray) -> None:
-    """Binary little-endian PLY (float32 x y z, uchar/int32 triangle lists), written atomically."""
+def ply_bytes(vertices: np.ndarray, faces: np.ndarray) -> bytes:
+    """Binary little-endian PLY: float32 ``x y z`` vertices, ``uchar``/``int32`` triangle lists."""
     v = np.ascontiguousarray(vertices, "<f4").reshape(-1, 3)
     f = np.asarray(faces).reshape(-1, 3)
     rec = np.empty(len(f), np.dtype([("n", "u1"), ("i", "<i4", (3,))]))
@@ -65,22 +65,27 @@ def write_ply(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray) 
     header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(v)}\nproperty float x\n"
               f"property float y\nproperty float z\nelement face {len(f)}\n"
               f"property list uchar int vertex_indices\nend_header\n")
+    return header.encode("ascii") + v.tobytes() + rec.tobytes()
+
+
+def _write_if_changed(path: Path, data: bytes) -> None:
+    if path.is_file() and path.read_bytes() == data:
+        return  # unchanged: keep the file (and its mtime) as it is
     with atomic_path(path) as tmp:
-        with open(tmp, "wb") as out:
-            out.write(header.encode("ascii"))
-            out.write(v.tobytes())
-            out.write(rec.tobytes())
+        tmp.write_bytes(data)
 
 
 def write_imported(ms: MitsubaScene, folder: str | os.PathLike) -> list[str]:
     """Write ``folder/scene.yaml`` (canonical YAML) and every mesh as binary PLY beside it;
-    returns the written paths relative to ``folder``. Each file is written atomically and
-    ``scene.yaml`` last, so a reader never sees a scene whose meshes are missing."""
+    returns the paths written or found up to date, relative to ``folder``. Each file is
+    written atomically, only when its bytes change, and ``scene.yaml`` last, so a reader
+    never sees a scene whose meshes are missing."""
     folder = Path(folder)
     written = []
     for name, (v, f) in ms.meshes.items():
-        write_ply(folder / name, v, f)
+        _write_if_changed(folder / name, ply_bytes(v, f))
         written.append(name)
-    write_text_atomic(folder / "scene.yaml", dump_scene(dataclasses.replace(ms.scene, root=None)))
+    text = dump_scene(dataclasses.replace(ms.scene, root=None))
+    _write_if_changed(folder / "scene.yaml", text.encode())
     written.append("scene.yaml")
     return written

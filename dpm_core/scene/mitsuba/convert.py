@@ -172,6 +172,9 @@ class Converter:
                 self.unsupported(c, f"<{c.tag}> inside a shape", "bsdf, emitter and the shape's properties")
         emitters = [c for c in node.children if c.tag == "emitter"]
         bsdfs = [c for c in node.children if c.tag == "bsdf"]
+        for group in (emitters, bsdfs):
+            if len(group) > 1:
+                fail(group[1], f"a shape takes one <{group[1].tag}>, got {len(group)}")
         if emitters:
             light = self.area_light(emitters[0], kind, M, flip)
             if light is not None:
@@ -185,6 +188,10 @@ class Converter:
             self.unsupported(bsdfs[0], f"thindielectric on a {kind}", "thindielectric on a rectangle, "
                              "or dielectric (a solid)")
             spec = mb.MatSpec(m.Diffuse((0.5, 0.5, 0.5)))
+        return self.geometry(node, k, kind, p, M, flip, spec)
+
+    def geometry(self, node: Node, k: int, kind: str, p: Props, M, flip: bool, spec: mb.MatSpec) -> list:
+        """The shape itself: an analytic primitive where exact, else a baked mesh."""
         dielectric = isinstance(spec.material, m.Dielectric)
         inside_out = dielectric and (flip != spec.inside_out)
         mat = spec.material
@@ -218,7 +225,7 @@ class Converter:
                 f = np.array([[0, 1, 2], [0, 2, 3]])
                 return [self.mesh(node, k, "rectangle", v, f, M, (np.linalg.det(M[:3, :3]) < 0) != inside_out, mat)]
             if spec.inside_out:
-                self.unsupported(bsdfs[0], "thindielectric with int_ior < ext_ior", "int_ior > ext_ior")
+                self.unsupported(node, "thindielectric with int_ior < ext_ior", "int_ior > ext_ior")
                 mat = m.Diffuse((0.5, 0.5, 0.5))
             return [m.Quad(corner=_t(corner), edge_u=_t(eu), edge_v=_t(ev), material=mat)]
         if kind in ("disk", "cylinder"):

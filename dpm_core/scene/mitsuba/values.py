@@ -134,7 +134,9 @@ def parse_transform(node: Node) -> np.ndarray:
                     fail(op, f"projective matrices are not supported (last row must be 0 0 0 1, got {t[3].tolist()})")
         elif op.tag == "lookat":
             o, tg = (numbers(op, op.get(a), (3,), a) for a in ("origin", "target"))
-            up = numbers(op, op.get("up"), (3,), "up") if op.get("up") is not None else [0.0, 1.0, 0.0]
+            if op.get("up") is None:  # Mitsuba then picks an arbitrary roll; the image would differ
+                fail(op, "lookat needs an up attribute (without it Mitsuba picks an arbitrary camera roll)")
+            up = numbers(op, op.get("up"), (3,), "up")
             try:
                 t = tf.look_at(o, tg, up)
             except ValueError as e:
