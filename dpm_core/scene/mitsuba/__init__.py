@@ -25,7 +25,7 @@ import numpy as np
 
 from ...io.atomic import atomic_path
 from .. import model as m
-from ..io import SceneError, dump_scene, parse_scene, scene_to_dict
+from ..io import dump_scene, parse_scene, scene_to_dict
 from .convert import Converter
 from .xmltree import read_scene_tree
 
