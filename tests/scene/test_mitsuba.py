@@ -381,7 +381,33 @@ def test_hostile_xml_is_one_line_error(name, expect, tmp_path):
     assert not out.exists()
 
 
-def test_deep_nesting_and_oversize_are_refused(tmp_path):
+@pytest.mark.parametrize("body, expect", [
+    ('<shape type="sphere"><float name="radius" value="1e999"/></shape>', "scene/shape[0]/radius: value: must be finite"),
+    ('<shape type="sphere"><float name="radius" value="0"/></shape>', "scene/shape[0]/radius: must be > 0"),
+    ('<include filename="nope.xml"/>', "scene/include[0]: included file not found"),
+    ('<include filename="s.xml"/>', "include cycle"),
+    ('<shape type="rectangle"><transform name="to_world"><lookat origin="0,0,0" target="1,0,0"/></transform></shape>',
+     "lookat needs an up attribute"),
+    ('<shape type="rectangle"><transform name="to_world"><scale x="0"/></transform></shape>', "singular"),
+    ('<shape type="obj"><string name="filename" value="/etc/hosts"/></shape>', "inside the scene's folder"),
+])
+def test_bad_values_name_the_element(tmp_path, body, expect):
+    with pytest.raises(SceneError) as e:
+        load_mitsuba(xml(tmp_path, body))
+    assert expect in one_line(e)
+
+
+def test_missing_file_is_one_line():
+    with pytest.raises(SceneError, match="nowhere.xml: cannot read"):
+        load_mitsuba(FILES / "nowhere.xml")
+
+
+def test_deep_nesting_and_oversize_are_refused(tmp_path, monkeypatch):
+    from dpm_core.scene.mitsuba import xmltree
+    monkeypatch.setattr(xmltree, "MAX_XML_BYTES", 1000)
+    with pytest.raises(SceneError, match="larger than"):
+        load_mitsuba(xml(tmp_path, "<!--" + "x" * 1000 + "-->"))
+    monkeypatch.undo()
     p = tmp_path / "deep.xml"
     p.write_text('<scene version="3.0.0">' + "<bsdf type='twosided'>" * 100 + "</bsdf>" * 100 + "</scene>")
     with pytest.raises(SceneError) as e:

@@ -196,7 +196,10 @@ class Converter:
         inside_out = dielectric and (flip != spec.inside_out)
         mat = spec.material
         if kind == "sphere":
-            full = M @ tf.translate(p.point("center", (0, 0, 0))) @ tf.scale([p.float("radius", 1.0)] * 3)
+            radius = p.float("radius", 1.0)
+            if radius <= 0:
+                fail(p.node_of("radius"), f"must be > 0, got {radius}")
+            full = M @ tf.translate(p.point("center", (0, 0, 0))) @ tf.scale([radius] * 3)
             s = tf.orthogonal_scales(full[:3, :3])
             if s is not None and np.ptp(s) <= 1e-6 * s.max() and not inside_out:
                 return [m.Sphere(center=_t(full[:3, 3]), radius=float(s.mean()), material=mat)]

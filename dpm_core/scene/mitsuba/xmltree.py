@@ -83,7 +83,7 @@ class _Reader:
         except OSError as e:
             raise SceneError(f"{shown}: cannot read: {e.strerror}") from None
         if size > MAX_XML_BYTES:
-            raise SceneError(f"{shown}: scene XML larger than {MAX_XML_BYTES >> 20} MiB ({size} bytes)")
+            raise SceneError(f"{shown}: scene XML larger than {MAX_XML_BYTES} bytes ({size} bytes)")
         data = path.read_bytes()
         try:
             root = DET.fromstring(data, forbid_dtd=True, forbid_entities=True, forbid_external=True)
