@@ -52,6 +52,8 @@ class ScenesConfig:
     file: Optional[str] = None
     shard: Optional[int] = field(default=None, metadata=_range(0))
     num_shards: int = field(default=1, metadata=_range(1))
+    params: dict[str, Any] = field(default_factory=dict)  # Mitsuba XML: $name overrides (+scenes.params.x=1)
+    lenient: bool = False   # Mitsuba XML: skip unsupported elements with a warning instead of an error
 
 
 # The ``scenes`` stage's generator: the library's ProceduralConfig fields (same defaults; a
@@ -179,6 +181,8 @@ def _check_ranges(cls: type, node: Any, prefix: str) -> None:
         value = node[f.name]
         if isinstance(value, DictConfig) and dataclasses.is_dataclass(f.default_factory):
             _check_ranges(f.default_factory, value, key + ".")
+            continue
+        if isinstance(value, DictConfig) and f.name == "params":
             continue
         if isinstance(value, DictConfig):   # dict[str, dataclass] (trace.sets)
             for k, v in value.items():

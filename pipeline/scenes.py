@@ -19,7 +19,8 @@ from omegaconf import DictConfig, OmegaConf
 from dpm_core.scene import dump_scene, random_scene
 from .artifacts import write_text_atomic
 from .config import procedural_config
-from .stage import Stage, entry_point, import_user_scene, log, select_shard
+from .stage import (Stage, entry_point, import_user_scene, log, select_shard, user_scene_hashed,
+                    user_scene_options)
 
 NAME = "scenes"
 
@@ -31,11 +32,11 @@ def run(cfg: DictConfig) -> None:
     hashed = {"file": None, "seed": int(cfg.seed), "procedural": generator}
     if user_file is not None:
         src = Path(str(user_file)).expanduser().resolve()
-        hashed = {"file": str(src)}
+        hashed = user_scene_hashed(cfg, src)
     stage = Stage(NAME, cfg, hashed)
     if user_file is not None:
         t0 = time.time()
-        scene_id, outputs = import_user_scene(stage.out, src)
+        scene_id, outputs = import_user_scene(stage.out, src, **user_scene_options(cfg))
         stage.record_scene(scene_id, {"source": src}, outputs, time.time() - t0)
         stage.finish()
         log(NAME, f"{scene_id}: imported -> {stage.scene_dir(scene_id)}")

@@ -97,15 +97,25 @@ def derive_seed(*parts: object) -> int:
     return int.from_bytes(digest[:4], "little") & 0x7FFFFFFF
 
 
-def import_user_scene(out: Path, src: Path) -> tuple[str, list[str]]:
+def import_user_scene(out: Path, src: Path, params: dict | None = None,
+                      lenient: bool = False) -> tuple[str, list[str]]:
     """Copy a user scene file (validated) and its meshes into ``out/scenes/<stem>/``.
 
     Returns ``(scene_id, written files)``. Files are rewritten only when their
-    bytes change, so downstream input hashes stay put on a rerun.
+    bytes change, so downstream input hashes stay put on a rerun. A Mitsuba 3 XML file is
+    imported (``params``: its ``$name`` overrides; ``lenient``: skip unsupported elements with a
+    warning) into the project's YAML with its meshes baked into PLY files.
     """
-    scene = load_scene(src)  # validates: errors name the file and the key path
     scene_id = src.stem
     out_dir = out / "scenes" / scene_id
+    if src.suffix.lower() == ".xml":
+        from dpm_core.scene.mitsuba import load_mitsuba, write_imported
+
+        ms = load_mitsuba(src, params=dict(params or {}), lenient=lenient)  # everything checked first
+        for w in ms.warnings:
+            log("scenes", f"warning: {w}")
+        return scene_id, write_imported(ms, out_dir)
+    scene = load_scene(src)  # validates: errors name the file and the key path
     outputs, shapes = ["scene.yaml"], []
     for i, s in enumerate(scene.shapes):
         if isinstance(s, Mesh):
@@ -124,15 +134,27 @@ def import_user_scene(out: Path, src: Path) -> tuple[str, list[str]]:
     return scene_id, outputs
 
 
+def user_scene_options(cfg: DictConfig) -> dict:
+    """``scenes.params`` and ``scenes.lenient``, the import options of a Mitsuba XML user file."""
+    return {"params": OmegaConf.to_container(cfg.scenes.params, resolve=True) or {},
+            "lenient": bool(cfg.scenes.lenient)}
+
+
+def user_scene_hashed(cfg: DictConfig, src: Path) -> dict:
+    """What decides the ``scenes`` stage's output for a user file."""
+    return {"file": str(src), **(user_scene_options(cfg) if src.suffix.lower() == ".xml" else {})}
+
+
 def select_scenes(stage: "Stage") -> list[str]:
     """The scene ids this job works on: the user file's (imported on the fly,
     so any stage can start from ``scenes.file=...``), or this shard of the
     scenes already in the run folder."""
     if stage.cfg.scenes.file is not None:
         src = Path(str(stage.cfg.scenes.file)).expanduser().resolve()
-        scene_id, outputs = import_user_scene(stage.out, src)
+        scene_id, outputs = import_user_scene(stage.out, src, **user_scene_options(stage.cfg))
         if stage.name != "scenes":  # the scenes stage records its own run
-            Stage("scenes", stage.cfg, {"file": str(src)}).record_scene(scene_id, {"source": src}, outputs, 0.0)
+            Stage("scenes", stage.cfg, user_scene_hashed(stage.cfg, src)).record_scene(
+                scene_id, {"source": src}, outputs, 0.0)
         return [scene_id]
     ids = select_shard(scene_ids(stage.out), stage.cfg)
     if not ids:
