@@ -1,0 +1,129 @@
+"""The streaming dataset: rank x worker split, equal batch counts, resume, errors, K re-taking."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "io"))
+from test_shards import random_rows  # noqa: E402  (one row generator for both format and loader tests)
+
+from dpm_core.errors import ArtifactError
+from dpm_core.io.shards import ShardWriter
+from dpm_core.nn.data import ShardBatch, ShardDataset, ShardLoader
+from dpm_core.nn.features import retake_k
+
+K_MAX = 6
+
+
+@pytest.fixture(scope="module")
+def shard_dir(tmp_path_factory):
+    """3 files (100, 150, 134 rows) in uneven row groups (13, 29, 40 rows); row id in n_photons."""
+    d = tmp_path_factory.mktemp("shards")
+    first = 0
+    for i, (n, rg) in enumerate(((100, 13), (150, 29), (134, 40))):
+        with ShardWriter(d / f"part-{i}.parquet", k_max=K_MAX, row_group_rows=rg) as w:
+            w.write(random_rows(n, K_MAX, seed=i, first_id=first))
+        first += n
+    return d  # 384 rows
+
+
+def ids(batches):
+    return [b.n_photons.long().tolist() for b in batches]
+
+
+def _epoch(d, rank, world, workers, batch=8, epoch=0, **kw):
+    ds = ShardDataset(d, batch, k=(2, K_MAX), seed=3, rank=rank, world_size=world, shuffle_rows=50, **kw)
+    loader = ShardLoader(ds, num_workers=workers)
+    ds.epoch = epoch
+    return list(loader), ds
+
+
+def test_every_row_once_per_epoch_over_2_ranks_x_2_workers(shard_dir):
+    # 384 rows = 2 ranks x 2 workers x 12 batches x 8: nothing is left out
+    per_rank = [_epoch(shard_dir, r, 2, 2)[0] for r in range(2)]
+    assert [len(b) for b in per_rank] == [24, 24]
+    seen = sorted(i for b in per_rank for row in ids(b) for i in row)
+    assert seen == list(range(384))
+    # K drawn per step is the same on both ranks, and within a batch for every row
+    assert [b.k for b in per_rank[0]] == [b.k for b in per_rank[1]]
+    assert len({b.k for b in per_rank[0]}) > 1
+    for b in per_rank[0]:
+        assert b.features.shape == (8, b.k, 9) and b.mask.shape == (8, b.k) and b.flux.shape == (8, b.k, 3)
+
+
+def test_uneven_rows_give_equal_counts_and_no_duplicates(shard_dir):
+    # batch 10: 384 // (3 ranks x 2 workers x 10) = 6 batches per worker, 24 rows left out
+    per_rank = [_epoch(shard_dir, r, 3, 2, batch=10)[0] for r in range(3)]
+    assert [len(b) for b in per_rank] == [12, 12, 12]
+    seen = [i for b in per_rank for row in ids(b) for i in row]
+    assert len(seen) == len(set(seen)) == 360
+
+
+def test_epochs_reshuffle(shard_dir):
+    a = ids(_epoch(shard_dir, 0, 1, 0, epoch=0)[0])
+    b = ids(_epoch(shard_dir, 0, 1, 0, epoch=1)[0])
+    assert sorted(sum(a, [])) == sorted(sum(b, [])) and a != b
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_save_restore_gives_the_identical_continuation(shard_dir, workers):
+    full, _ = _epoch(shard_dir, 1, 2, workers)
+    ds = ShardDataset(shard_dir, 8, k=(2, K_MAX), seed=3, rank=1, world_size=2, shuffle_rows=50)
+    loader = ShardLoader(ds, num_workers=workers)
+    head = []
+    for b in loader:
+        head.append(b)
+        if len(head) == 7:
+            break
+    state = loader.state_dict()
+    assert state["position"] == 7
+    ds2 = ShardDataset(shard_dir, 8, k=(2, K_MAX), seed=3, rank=1, world_size=2, shuffle_rows=50)
+    loader2 = ShardLoader(ds2, num_workers=workers)
+    loader2.load_state_dict(state)
+    rest = list(loader2)
+    assert len(head) + len(rest) == len(full)
+    for got, want in zip(head + rest, full):
+        assert got.k == want.k
+        torch.testing.assert_close(got.features, want.features, atol=0, rtol=0)
+        torch.testing.assert_close(got.n_photons, want.n_photons, atol=0, rtol=0)
+    assert loader2.state_dict()["epoch"] == 1 and loader2.state_dict()["position"] == 0
+
+
+def test_batch_is_the_retaken_stored_rows(shard_dir):
+    ds = ShardDataset(shard_dir / "part-0.parquet", 10, k=4, shuffle=False)
+    b = next(iter(ds))
+    rows = random_rows(100, K_MAX, seed=0)
+    t = {c: torch.from_numpy(np.asarray(rows[c])[:10]) for c in ("features", "flux", "distance", "valid", "radius")}
+    feats, flux, mask, r = retake_k(t["features"], t["flux"], t["distance"], t["valid"], t["radius"],
+                                    torch.full((10,), 20000.0, dtype=torch.float64), 4)
+    assert isinstance(b, ShardBatch) and b.k == 4
+    torch.testing.assert_close(b.features, feats)
+    torch.testing.assert_close(b.mask, mask)
+    torch.testing.assert_close(b.radius, r)
+    assert b.n_emitted.dtype == torch.float64 and (b.n_emitted == 20000).all()
+    assert (b.features[~b.mask] == 0).all() and (b.flux[~b.mask] == 0).all()
+    c = b.to("cpu")
+    assert c is not b and c.k == b.k
+
+
+def test_bad_shards_name_the_file(shard_dir, tmp_path):
+    good = shard_dir / "part-0.parquet"
+    (tmp_path / "a.parquet").write_bytes(good.read_bytes()[:-100])
+    with pytest.raises(ArtifactError, match=r"a\.parquet: not a readable"):
+        ShardDataset(tmp_path, 8)
+    (tmp_path / "a.parquet").unlink()
+    t = pq.read_table(good)
+    pq.write_table(t.drop_columns(["flux"]), tmp_path / "b.parquet")
+    with pytest.raises(ArtifactError, match=r"b\.parquet: "):
+        ShardDataset(tmp_path, 8)
+    (tmp_path / "b.parquet").unlink()
+    m = {k.decode(): v.decode() for k, v in t.schema.metadata.items()}
+    pq.write_table(t.replace_schema_metadata({**m, "schema_version": "99"}), tmp_path / "c.parquet")
+    with pytest.raises(ArtifactError, match=r"c\.parquet: metadata\.schema_version"):
+        ShardDataset([shard_dir / "part-1.parquet", tmp_path / "c.parquet"], 8)
+    with pytest.raises(ValueError, match="K_max"):
+        ShardDataset(shard_dir, 8, k=K_MAX + 1)
