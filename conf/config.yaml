@@ -6,6 +6,7 @@ defaults:
   - scenes: default
   - trace: default
   - gt: default
+  - shard: default
   - _self_
   - experiment: null
   - override hydra/launcher: basic

@@ -17,3 +17,7 @@ trace:
 gt:
   paths: 400000
   paths_per_pass: 50000
+shard:
+  points_per_scene: 128
+  k_max: 32
+  row_group_rows: 256

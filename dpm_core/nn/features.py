@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 FLUX_A = 0.01          # the constant a of t(u); stored in every shard's metadata
@@ -156,3 +157,61 @@ def retake_k(features: torch.Tensor, flux: torch.Tensor, dist: torch.Tensor, val
     fl = torch.where(m3, flux[:, :k].float(), torch.zeros((), device=flux.device))
     out = torch.cat([pos, wi, flux_channels(fl, n_emitted, r_k)], -1).clamp(-1.0, 1.0)
     return torch.where(m3, out, torch.zeros_like(out)), fl, mask, r_k
+
+
+# ------------------------------------------------------------------------ shard construction
+
+
+def sample_points(valid: np.ndarray, caustic: np.ndarray, n: int, caustic_fraction: float,
+                  rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Draw ``n`` pixels (flat indices, with replacement) among the ``valid`` ones [H*W] bool:
+    ``round(caustic_fraction * n)`` uniformly among ``caustic`` & valid pixels (non-zero ground
+    truth), the rest uniformly among all valid ones. Returns (index [n] int64, weight [n]
+    float32): weight = (1 / |V|) / q(x), q the mixture density of the draw, divided by its mean,
+    so a weighted mean over the sample estimates the uniform mean over the valid pixels
+    without bias. No caustic pixel: all draws uniform (weights 1)."""
+    V = np.flatnonzero(valid)
+    C = np.flatnonzero(valid & caustic)
+    if len(V) == 0 or n <= 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.float32)
+    n_c = int(round(caustic_fraction * n)) if len(C) else 0
+    idx = np.concatenate([C[rng.integers(0, len(C), n_c)] if n_c else np.zeros(0, np.int64),
+                          V[rng.integers(0, len(V), n - n_c)]])
+    q = (n - n_c) / n / len(V) + np.where(caustic[idx], n_c / n / max(len(C), 1), 0.0)
+    w = (1.0 / len(V)) / q
+    return idx.astype(np.int64), (w / w.mean()).astype(np.float32)
+
+
+def neighbourhood_rows(position, normal, photons, k_max: int, angle, *, search_radius: float = math.inf,
+                       device: str = "cpu") -> dict:
+    """kNN + preprocessing for Q shading points against one photon set, on ``device``.
+
+    ``position``, ``normal`` [Q,3] (world m, unit) and ``angle`` [Q] numpy; ``photons`` a
+    dpm_core.photons.PhotonSet. Returns numpy columns of the shard schema: ``distance`` [Q,K]
+    float32 (m, inf = pad), ``valid`` [Q] int32, ``radius`` [Q] float32 (m),
+    ``features`` [Q,K,9] float16, ``flux`` [Q,K,3] float32 (0 = pad).
+    """
+    from dpm_core.density import knn
+
+    dev = torch.device(device)
+    t = lambda a: torch.from_numpy(np.array(a, np.float32)).to(dev)  # noqa: E731  (copy: EXR arrays are read-only)
+    x, n = t(position), t(normal)
+    Q = x.shape[0]
+    if len(photons) == 0 or Q == 0:
+        d2 = torch.full((Q, k_max), math.inf, device=dev)
+        index, count = torch.full((Q, k_max), -1, dtype=torch.int32, device=dev), torch.zeros(Q, dtype=torch.int32, device=dev)
+    else:
+        index, d2, count = knn(x, n, t(photons.position), t(photons.normal), k_max,
+                               max_radius=search_radius, device=device)
+    index, count = index.long(), count.long()
+    dist = d2.float().sqrt()                                           # inf stays inf
+    radius = neighbourhood_radius(dist, count, k_max, search_radius)
+    safe = index.clamp_min(0)
+    pick = lambda a: t(a)[safe] if len(photons) else torch.zeros(Q, k_max, 3, device=dev)  # noqa: E731
+    pos, wi, flux = pick(photons.position), pick(photons.wi), pick(photons.flux)
+    mask = valid_mask(count, k_max)[..., None]
+    flux = torch.where(mask, flux, torch.zeros((), device=dev))
+    feats = photon_features(x, n, pos, wi, flux, count, radius, t(angle),
+                            torch.full((Q,), float(photons.n_emitted), dtype=torch.float64, device=dev))
+    return {"distance": dist.cpu().numpy(), "valid": count.int().cpu().numpy(), "radius": radius.cpu().numpy(),
+            "features": feats.half().cpu().numpy(), "flux": flux.cpu().numpy()}

@@ -1,0 +1,150 @@
+"""Stage ``shard``: photon neighbourhoods of sampled shading points to Parquet training shards.
+
+Per scene and per photon set of the ``shard.roles`` of ``trace`` (the files listed in the scene
+manifest's ``trace.photon_sets``): sample ``shard.points_per_scene`` valid pixels (seeded by
+(seed, scene, set); ``shard.caustic_fraction`` of them among pixels with non-zero ground truth,
+the rest uniform, with the importance weights recorded), find their ``shard.k_max`` nearest
+photons on the run's device, preprocess them (``dpm_core.nn.features``) and write one row per
+point (schema: ``dpm_core.io.shards``). Pixels that are masked out or whose ``gt.exr`` value is
+not finite are never drawn; their counts go to the scene manifest.
+
+Splits are by scene: ``train``/``val``/``test`` by a hash of (``shard.split.seed``, scene id)
+against the configured fractions; hand-authored scenes (ids other than ``p<seed>_<index>``) are
+always ``test``. Output: ``shards/<split>/part-<scene_id>-<n>.parquet`` (one scene's rows, cut
+into files of about ``shard.file_target_mb``), each written atomically, then recorded in the
+scene's manifest: a killed run resumes at the first unrecorded scene and, since every draw is
+seeded, gives the same bytes. Files are per scene so that ``scenes.num_shards`` jobs never
+write the same file. Usage::
+
+    python -m pipeline.shard shard.points_per_scene=4096 shard.k_max=500 device=cuda
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+from omegaconf import DictConfig, OmegaConf
+
+from dpm_core.io import read_exr
+from dpm_core.io.photons import read_photons
+from dpm_core.io.shards import ShardWriter, column_type, COLUMNS
+from dpm_core.nn.features import neighbourhood_rows, sample_points
+from .artifacts import read_json
+from .errors import UserError
+from .stage import Stage, derive_seed, entry_point, for_each_scene, log, stage_device
+
+NAME = "shard"
+SPLITS = ("train", "val", "test")
+PROCEDURAL_ID = re.compile(r"p\d+_\d+")
+
+
+def _check(s: DictConfig) -> None:
+    if int(s.points_per_scene) < 1 or int(s.k_max) < 1 or int(s.row_group_rows) < 1:
+        raise UserError(f"shard.points_per_scene, k_max, row_group_rows: must be >= 1, got "
+                        f"{s.points_per_scene}, {s.k_max}, {s.row_group_rows}")
+    if not 0.0 <= float(s.caustic_fraction) <= 1.0:
+        raise UserError(f"shard.caustic_fraction: must be in [0, 1], got {s.caustic_fraction}")
+    fr = [float(s.split[k]) for k in SPLITS]
+    if min(fr) < 0 or not math.isclose(sum(fr), 1.0, abs_tol=1e-9):
+        raise UserError(f"shard.split: train + val + test must be fractions summing to 1, got {fr}")
+    if s.search_radius is not None and not float(s.search_radius) > 0:
+        raise UserError(f"shard.search_radius: must be > 0 metres or null, got {s.search_radius}")
+
+
+def split_of(scene_id: str, s: DictConfig) -> str:
+    """The scene's split: hashed for procedural scenes, ``test`` for hand-authored ones."""
+    if not PROCEDURAL_ID.fullmatch(scene_id):
+        return "test"
+    u = derive_seed(s.split.seed, "split", scene_id) / 2**31
+    return "train" if u < float(s.split.train) else ("val" if u < float(s.split.train) + float(s.split.val) else "test")
+
+
+def _photon_files(d: Path, roles) -> list[tuple[str, str]]:
+    """(role, file) of the scene's photon sets of these roles, from the trace manifest entry."""
+    rec = (read_json(d / "_manifest.json") or {}).get("trace") or {}
+    sets = rec.get("photon_sets")
+    if sets is None:
+        raise UserError(f"{d / '_manifest.json'}: trace.photon_sets: missing (run the trace stage first)")
+    return [(str(r), f) for r in roles for f in sets.get(str(r), [])]
+
+
+def _row_bytes(k_max: int) -> int:
+    """Uncompressed bytes of one row (strings counted at ~32 bytes): sizes the files."""
+    size = 0
+    for c in COLUMNS:
+        t = column_type(c, k_max)
+        size += 32 if pa.types.is_string(t) else (t.list_size * t.value_type.bit_width // 8
+                                                  if pa.types.is_fixed_size_list(t) else t.bit_width // 8)
+    return size
+
+
+def run(cfg: DictConfig) -> None:
+    s = cfg.shard
+    _check(s)
+    device = stage_device(cfg)
+    k_max, search = int(s.k_max), (math.inf if s.search_radius is None else float(s.search_radius))
+    hashed = {"shard": OmegaConf.to_container(s, resolve=True), "seed": int(cfg.seed), "device": device}
+    stage = Stage(NAME, cfg, hashed, device=device)
+    shards = stage.out / "shards"
+    per_file = max(1, int(float(s.file_target_mb) * 2**20 // _row_bytes(k_max)))
+    totals = {k: 0 for k in SPLITS}
+
+    def inputs(d: Path) -> dict[str, Path]:
+        files = {f"photons:{f}": d / f for _, f in _photon_files(d, s.roles)}
+        return {"gbuffer": d / "gbuffer.exr", "gt": d / "gt.exr", **files}
+
+    def work(scene_id: str, d: Path) -> tuple[list[str], dict]:
+        gb, _ = read_exr(d / "gbuffer.exr", ["position.XYZ", "normal.XYZ", "albedo.RGB", "mask.Y"])
+        gt, _ = read_exr(d / "gt.exr", ["RGB"], allow_nan=True)
+        H, W = gb["mask.Y"].shape[:2]
+        flat = lambda a: a.reshape(H * W, -1)  # noqa: E731
+        L, mask = flat(gt["RGB"]), gb["mask.Y"].reshape(-1) > 0.5
+        finite = np.isfinite(L).all(1)
+        valid, caustic = mask & finite, (L > 0).any(1) & finite
+        split = split_of(scene_id, s)
+        cols: dict[str, list] = {c: [] for c in COLUMNS}
+        for role, name in _photon_files(d, s.roles):
+            photons = read_photons(d / name)
+            rng = np.random.default_rng(derive_seed(cfg.seed, scene_id, NAME, name))
+            idx, weight = sample_points(valid, caustic, int(s.points_per_scene), float(s.caustic_fraction), rng)
+            angle = rng.uniform(0.0, 2.0 * math.pi, len(idx)).astype(np.float32)
+            pos, nrm = flat(gb["position.XYZ"])[idx], flat(gb["normal.XYZ"])[idx]
+            rows = neighbourhood_rows(pos, nrm, photons, k_max, angle, search_radius=search, device=device)
+            n = len(idx)
+            rows.update(scene_id=np.full(n, scene_id), pixel=np.stack([idx // W, idx % W], 1),
+                        photon_set=np.full(n, name), role=np.full(n, role), n_emitted=np.full(n, photons.n_emitted),
+                        n_photons=np.full(n, len(photons)), albedo=flat(gb["albedo.RGB"])[idx], normal=nrm,
+                        position=pos, gt=L[idx], weight=weight, angle=angle)
+            for c in COLUMNS:
+                cols[c].append(rows[c])
+        n_rows = sum(len(v) for v in cols["radius"])
+        table = {c: np.concatenate(v) for c, v in cols.items()} if n_rows else {}
+        for old in shards.glob(f"*/part-{scene_id}-*.parquet"):        # a rerun with another split or size
+            if re.fullmatch(rf"part-{re.escape(scene_id)}-\d+\.parquet", old.name):
+                old.unlink()
+        outputs = []
+        for part, lo in enumerate(range(0, n_rows, per_file)):   # no rows (no photon sets): no file
+            rel = f"shards/{split}/part-{scene_id}-{part}.parquet"
+            with ShardWriter(stage.out / rel, k_max, int(s.row_group_rows), search_radius=search,
+                             compression=str(s.compression), scene_id=scene_id, split=split) as w:
+                w.write({c: v[lo:lo + per_file] for c, v in table.items()})
+            outputs.append(f"../../{rel}")                               # manifest outputs are scene-relative
+        totals[split] += n_rows
+        log(NAME, f"{scene_id} -> {split}: {n_rows} rows, {int((~mask).sum())} masked and "
+                  f"{int((mask & ~finite).sum())} non-finite pixels skipped, {int(caustic.sum())} caustic")
+        return outputs, {"split": split, "rows": n_rows, "masked_pixels": int((~mask).sum()),
+                         "nonfinite_pixels": int((mask & ~finite).sum()), "caustic_pixels": int(caustic.sum())}
+
+    done, skipped = for_each_scene(stage, inputs, work)
+    stage.finish(rows_written=totals)
+    log(NAME, f"{done} sharded, {skipped} up to date -> {shards}")
+
+
+main = entry_point(run)
+
+if __name__ == "__main__":
+    main()
