@@ -189,7 +189,7 @@ class ShardDataset(IterableDataset):
                     if fi not in files:
                         files[fi] = open_shard(self.files[fi])
                     f, info = files[fi]
-                    cached = ((fi, g), read_row_group(f, info, g, READ_COLUMNS))
+                    cached = ((fi, g), self._trim(read_row_group(f, info, g, READ_COLUMNS)))
                 a = lo + max(w0 - seg_start[si], 0)
                 e = lo + min(w1, seg_start[si + 1]) - seg_start[si]
                 parts.append({c: v[a:e] for c, v in cached[1].items()})
@@ -206,6 +206,15 @@ class ShardDataset(IterableDataset):
                 yield b, {c: v[j * B:(j + 1) * B] for c, v in win.items()}
                 b += 1
             carry = {c: v[n_full * B:] for c, v in win.items()}
+
+    def _trim(self, rows: dict) -> dict:
+        """Keep only the nearest k_hi neighbours (the largest K this dataset draws): at K = 50 of
+        K_max = 500 the shuffle then copies a tenth of the bytes."""
+        k = self.k_range[1]
+        if k == self.k_max:
+            return rows
+        return {**rows, "features": rows["features"][:, :k], "flux": rows["flux"][:, :k],
+                "distance": rows["distance"][:, :k]}
 
     def _batch(self, rows: dict, k: int) -> ShardBatch:
         t = {c: torch.from_numpy(np.ascontiguousarray(v)) for c, v in rows.items()}

@@ -43,7 +43,7 @@ def flux_transform(u: torch.Tensor, a: float = FLUX_A) -> torch.Tensor:
     """
     u = u.float().clamp_min(0.0) if u.dtype != torch.float64 else u.clamp_min(0.0)
     l = torch.log1p(u / a)
-    t = torch.where(torch.isinf(l), torch.ones_like(l), l / (l + 1.0))
+    t = torch.nan_to_num(l / (l + 1.0), nan=1.0)       # u = inf: inf / inf -> 1
     return 2.0 * t - 1.0
 
 
@@ -85,8 +85,10 @@ def valid_mask(valid: torch.Tensor, k: int) -> torch.Tensor:
 def flux_channels(flux: torch.Tensor, n_emitted: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:
     """Channels 6..8 [Q,K,3] from raw flux [Q,K,3] (W per path), N [Q] and r [Q] (m)."""
     r = radius.double().clamp_min(MIN_RADIUS)
-    scale = 1.0 / (n_emitted.double() * math.pi * r * r)           # float64: N pi r^2 spans 1e-12..1e12
-    return flux_transform(flux.double() * scale[:, None, None]).float()
+    # the per-point scale in float64 (N pi r^2 spans 1e-12..1e12), the [Q,K,3] product in float32:
+    # Phi / (N pi r^2) stays within float32 for Phi in 1e-20..1e20 (tested) and halves the cost
+    scale = (1.0 / (n_emitted.double() * math.pi * r * r)).float()
+    return flux_transform(flux.float() * scale[:, None, None])
 
 
 def photon_features(shading_position: torch.Tensor, shading_normal: torch.Tensor,

@@ -154,3 +154,38 @@ def test_retake_k_with_fewer_photons_than_k_keeps_the_search_radius():
     assert (rk == 0.5).all() and (mask.sum(1) == 5).all() and (feats[:, 5:] == 0).all() and (flux[:, 5:] == 0).all()
     rk3 = retake_k(stored, s["photon_flux"].float(), d.float(), valid, r, s["n_emitted"], 3)[3]
     np.testing.assert_allclose(rk3.numpy(), d[:, 2].float().numpy())
+
+
+def test_sample_points_weights_are_unbiased():
+    from dpm_core.nn.features import sample_points
+    g = np.random.default_rng(1)
+    valid = g.random(4000) < 0.8
+    caustic = g.random(4000) < 0.05
+    value = np.where(caustic, 50.0, 1.0) * g.random(4000)      # what a loss would average
+    idx, w = sample_points(valid, caustic, 400_000, 0.5, g)
+    share = 0.5 + 0.5 * (caustic & valid).sum() / valid.sum()   # caustic draws + uniform ones landing there
+    assert valid[idx].all() and abs(caustic[idx].mean() - share) < 0.005
+    np.testing.assert_allclose(w.mean(), 1.0, rtol=1e-5)
+    np.testing.assert_allclose((w * value[idx]).mean(), value[valid].mean(), rtol=0.01)
+    idx, w = sample_points(valid, np.zeros(4000, bool), 100, 0.5, g)   # no caustic: uniform, weight 1
+    assert (w == 1).all()
+
+
+def test_neighbourhood_rows_match_brute_force():
+    from dpm_core.nn.features import neighbourhood_rows
+    from dpm_core.photons import PhotonSet
+    g = np.random.default_rng(2)
+    P, Qn, k = 3000, 32, 20
+    pos = np.stack([g.random(P), np.zeros(P), g.random(P)], 1).astype(np.float32)
+    up = np.tile(np.float32([0, 1, 0]), (P, 1))
+    normal = np.where(g.random((P, 1)) < 0.2, -up, up)          # a fifth face the other way: never neighbours
+    photons = PhotonSet(pos, up.copy(), g.random((P, 3)).astype(np.float32), normal.astype(np.float32), n_emitted=10_000)
+    x = np.stack([g.uniform(0.2, 0.8, Qn), np.zeros(Qn), g.uniform(0.2, 0.8, Qn)], 1).astype(np.float32)
+    rows = neighbourhood_rows(x, np.tile(np.float32([0, 1, 0]), (Qn, 1)), photons, k, g.random(Qn).astype(np.float32))
+    d = np.linalg.norm(pos[None] - x[:, None], axis=-1)
+    d[:, normal[:, 1] < 0] = np.inf
+    want = np.sort(d, 1)[:, :k]
+    np.testing.assert_allclose(rows["distance"], want, rtol=1e-5)
+    np.testing.assert_allclose(rows["radius"], want[:, -1], rtol=1e-5)
+    assert (rows["valid"] == k).all() and rows["features"].dtype == np.float16
+    assert np.abs(rows["features"][..., 0:3]).max() <= 1 and np.abs(rows["features"][..., 2]).max() < 1e-3  # flat: n-component 0
