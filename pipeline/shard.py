@@ -30,6 +30,7 @@ import pyarrow as pa
 from omegaconf import DictConfig, OmegaConf
 
 from dpm_core.io import read_exr
+from dpm_core.io.atomic import TMP_MARK
 from dpm_core.io.photons import read_photons
 from dpm_core.io.shards import ShardWriter, column_type, COLUMNS
 from dpm_core.nn.features import neighbourhood_rows, sample_points
@@ -106,6 +107,9 @@ def run(cfg: DictConfig) -> None:
         finite = np.isfinite(L).all(1)
         valid, caustic = mask & finite, (L > 0).any(1) & finite
         split = split_of(scene_id, s)
+        gt_complete = bool(((read_json(d / "_manifest.json") or {}).get("gt") or {}).get("complete", True))
+        if not gt_complete:
+            log(NAME, f"{scene_id}: warning: gt stopped at its time budget; its rows carry a noisier target")
         cols: dict[str, list] = {c: [] for c in COLUMNS}
         for role, name in _photon_files(d, s.roles):
             photons = read_photons(d / name)
@@ -123,8 +127,11 @@ def run(cfg: DictConfig) -> None:
                 cols[c].append(rows[c])
         n_rows = sum(len(v) for v in cols["radius"])
         table = {c: np.concatenate(v) for c, v in cols.items()} if n_rows else {}
-        for old in shards.glob(f"*/part-{scene_id}-*.parquet"):        # a rerun with another split or size
-            if re.fullmatch(rf"part-{re.escape(scene_id)}-\d+\.parquet", old.name):
+        # this scene's files of an earlier config (other split or size) and temporaries of a killed
+        # run; only this scene's: parallel jobs (scenes.num_shards) write other scenes' files
+        mine = re.compile(rf"\.?part-{re.escape(scene_id)}-\d+\.parquet({re.escape(TMP_MARK)}.*)?")
+        for old in shards.glob(f"*/*part-{scene_id}-*"):
+            if mine.fullmatch(old.name):
                 old.unlink()
         outputs = []
         for part, lo in enumerate(range(0, n_rows, per_file)):   # no rows (no photon sets): no file
@@ -137,7 +144,7 @@ def run(cfg: DictConfig) -> None:
         log(NAME, f"{scene_id} -> {split}: {n_rows} rows, {int((~mask).sum())} masked and "
                   f"{int((mask & ~finite).sum())} non-finite pixels skipped, {int(caustic.sum())} caustic")
         return outputs, {"split": split, "rows": n_rows, "masked_pixels": int((~mask).sum()),
-                         "nonfinite_pixels": int((mask & ~finite).sum()), "caustic_pixels": int(caustic.sum())}
+                         "nonfinite_pixels": int((mask & ~finite).sum()), "caustic_pixels": int(caustic.sum()), "gt_complete": gt_complete}
 
     done, skipped = for_each_scene(stage, inputs, work)
     stage.finish(rows_written=totals)
