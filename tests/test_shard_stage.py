@@ -107,3 +107,15 @@ def test_kill_mid_stage_and_rerun_gives_identical_shards(smoke_run, tmp_path):
     assert _files(clean) == _files(killed)
     for f in _files(clean):
         assert (clean / f).read_bytes() == (killed / f).read_bytes(), f
+
+
+def test_split_is_by_scene_hash_and_hand_authored_scenes_are_test():
+    from omegaconf import OmegaConf
+    from pipeline.shard import split_of
+    s = OmegaConf.create({"split": {"train": 0.8, "val": 0.1, "test": 0.1, "seed": 0}})
+    ids = [f"p0_{i:05d}" for i in range(4000)]
+    got = [split_of(i, s) for i in ids]
+    assert abs(got.count("train") / 4000 - 0.8) < 0.03 and abs(got.count("val") / 4000 - 0.1) < 0.02
+    assert got == [split_of(i, s) for i in ids]                          # stable
+    assert got != [split_of(i, OmegaConf.merge(s, {"split": {"seed": 1}})) for i in ids]
+    assert {split_of(n, s) for n in ("glass_ball", "rings", "p0_1x", "water_pool")} == {"test"}
