@@ -51,7 +51,10 @@ from .atomic import atomic_path
 
 FORMAT = "dpm-shards"
 SCHEMA_VERSION = 1
-FEATURE_DTYPE = np.float16   # measured: see docs (shard stage); float32 channels are exact to recompute
+# float16 channels: position/direction within 2.4e-4 (half an ulp below 1). The flux channels
+# re-inverted would put 0.2% (median) / 1.2% (p99) into E at K = 50 (benchmarks/shard.py), so the
+# loader never uses them: it recomputes them in float32 from the raw float32 ``flux`` column.
+FEATURE_DTYPE = np.float16
 N_CHANNELS = 9
 CHANNELS = ("pos_t", "pos_b", "pos_n", "wi_t", "wi_b", "wi_n", "flux_r", "flux_g", "flux_b")
 FLUX_A = 0.01  # must equal dpm_core.nn.features.FLUX_A (a test checks; io does not import torch)
