@@ -10,6 +10,7 @@ defaults:
   - photons: default
   - trace: default
   - gt: default
+  - shard: default
   - _self_
   - experiment: null
   - override hydra/launcher: basic
