@@ -12,7 +12,7 @@ metadata. Each failure is one line naming the key, e.g. ``gt.log_every: must be 
 
 Groups: ``paths`` (run folder), ``scenes`` (which scenes every stage works on: one user file,
 or a shard of the run folder's scenes), ``procedural`` (the ``scenes`` stage's generator),
-``photons`` (light-path settings ``trace`` and ``gt`` share), ``trace``, ``gt``.
+``photons`` (light-path settings ``trace`` and ``gt`` share), ``trace``, ``gt``, ``shard``.
 """
 
 from __future__ import annotations
@@ -106,6 +106,32 @@ class GtConfig:
 
 
 @dataclass
+class SplitConfig:
+    """Fractions of the procedural scenes per split (by a seeded hash of the scene id)."""
+
+    train: float = field(default=0.8, metadata=_range(0, 1))
+    val: float = field(default=0.1, metadata=_range(0, 1))
+    test: float = field(default=0.1, metadata=_range(0, 1))
+    seed: int = field(default=0, metadata=_range(0))
+
+
+@dataclass
+class ShardConfig:
+    """K_max nearest photons of sampled shading points -> Parquet training shards (schema:
+    dpm_core/io/shards.py). Runs on the run's ``device``."""
+
+    points_per_scene: int = field(default=4096, metadata=_range(1, 10**8))  # per scene AND per photon set
+    k_max: int = field(default=500, metadata=_range(1, 4096))   # any K <= k_max can be taken at load time
+    caustic_fraction: float = field(default=0.5, metadata=_range(0, 1))  # share drawn where gt > 0
+    search_radius: Optional[float] = field(default=None, metadata=_range(0, lo_open=True))  # m; null: unbounded
+    roles: list[str] = field(default_factory=lambda: ["train", "eval"])  # trace photon-set roles to shard
+    split: SplitConfig = field(default_factory=SplitConfig)   # hand-authored scenes are always test
+    row_group_rows: int = field(default=2048, metadata=_range(1, 10**7))  # the loader's unit of work
+    file_target_mb: float = field(default=256.0, metadata=_range(0, lo_open=True))  # uncompressed file size
+    compression: str = "zstd"    # Parquet codec: zstd | lz4 | snappy | none
+
+
+@dataclass
 class RootConfig:
     name: str = "default"        # experiment name: the run folder is <paths.root>/<name>
     seed: int = field(default=0, metadata=_range(0, 2**63 - 1))  # base seed of every derived seed
@@ -118,6 +144,7 @@ class RootConfig:
     photons: PhotonsConfig = field(default_factory=PhotonsConfig)
     trace: TraceConfig = field(default_factory=TraceConfig)
     gt: GtConfig = field(default_factory=GtConfig)
+    shard: ShardConfig = field(default_factory=ShardConfig)
 
 
 GROUPS = {f.name: f.default_factory for f in dataclasses.fields(RootConfig) if f.default_factory is not dataclasses.MISSING

@@ -40,20 +40,17 @@ from .stage import Stage, derive_seed, entry_point, for_each_scene, log, stage_d
 
 NAME = "shard"
 SPLITS = ("train", "val", "test")
+COMPRESSIONS = ("zstd", "lz4", "snappy", "none")
 PROCEDURAL_ID = re.compile(r"p\d+_\d+")
 
 
 def _check(s: DictConfig) -> None:
-    if int(s.points_per_scene) < 1 or int(s.k_max) < 1 or int(s.row_group_rows) < 1:
-        raise UserError(f"shard.points_per_scene, k_max, row_group_rows: must be >= 1, got "
-                        f"{s.points_per_scene}, {s.k_max}, {s.row_group_rows}")
-    if not 0.0 <= float(s.caustic_fraction) <= 1.0:
-        raise UserError(f"shard.caustic_fraction: must be in [0, 1], got {s.caustic_fraction}")
+    """Cross-field checks (each field's range is checked by pipeline.config at start-up)."""
     fr = [float(s.split[k]) for k in SPLITS]
-    if min(fr) < 0 or not math.isclose(sum(fr), 1.0, abs_tol=1e-9):
-        raise UserError(f"shard.split: train + val + test must be fractions summing to 1, got {fr}")
-    if s.search_radius is not None and not float(s.search_radius) > 0:
-        raise UserError(f"shard.search_radius: must be > 0 metres or null, got {s.search_radius}")
+    if not math.isclose(sum(fr), 1.0, abs_tol=1e-9):
+        raise UserError(f"shard.split: train + val + test must sum to 1, got {fr}")
+    if str(s.compression) not in COMPRESSIONS:
+        raise UserError(f"shard.compression: expected one of {list(COMPRESSIONS)}, got {s.compression!r}")
 
 
 def split_of(scene_id: str, s: DictConfig) -> str:

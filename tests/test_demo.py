@@ -17,7 +17,7 @@ def test_smoke_experiment_end_to_end(tmp_path):
     assert len(scenes) == 3
     for d in scenes:
         rec = json.loads((d / "_manifest.json").read_text())
-        assert set(rec) == {"scenes", "trace", "gt"}
+        assert set(rec) == {"scenes", "trace", "gt", "shard"}
         for f in ("scene.yaml", "gbuffer.exr", "preview.png", "gt.exr", "gt_preview.png", "gt_convergence.csv"):
             assert (d / f).is_file(), f
         assert not (d / "gt_state.npz").exists()
@@ -27,8 +27,11 @@ def test_smoke_experiment_end_to_end(tmp_path):
         for files in rec["trace"]["photon_sets"].values():
             for f in files:
                 assert read_photons(d / f).n_emitted == 20_000
-    for stage in ("scenes", "trace", "gt"):
+    shards = sorted((tmp_path / "shards").glob("*/*.parquet"))
+    assert len(shards) == 3                                  # one file per scene at smoke size
+    for stage in ("scenes", "trace", "gt", "shard"):
         assert (tmp_path / "stages" / stage / "_manifest.json").is_file()
     # The demo is resumable: a second run does nothing.
     again = run_cli("pipeline.run", "experiment=smoke", f"paths.out={tmp_path}")
     assert "0 traced, 3 up to date" in again.stdout and "0 converged, 3 up to date" in again.stdout
+    assert "0 sharded, 3 up to date" in again.stdout

@@ -17,9 +17,9 @@ from dpm_core.io import read_exr
 from dpm_core.io.shards import open_shard, read_shard
 from dpm_core.nn.data import ShardDataset, ShardLoader
 
-SMOKE = ("experiment=smoke", "scenes.count=2", "shard.points_per_scene=64", "shard.k_max=16")
+SMOKE = ("experiment=smoke", "procedural.count=2", "shard.points_per_scene=64", "shard.k_max=16")
 # a smaller smoke run than the demo's: 2 scenes, 1 train + 1 eval photon set, 1e5 gt paths
-RUN = ("experiment=smoke", "scenes.count=2", "trace.sets.train.seeds=1", "gt.paths=100000")
+RUN = ("experiment=smoke", "procedural.count=2", "trace.sets.train.seeds=1", "gt.paths=100000")
 SETS_PER_SCENE = 2
 
 

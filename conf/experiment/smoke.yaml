@@ -2,6 +2,7 @@
 # CPU smoke run: a few tiny scenes through every stage in minutes.
 name: smoke
 device: cpu
+stages: [scenes, trace, gt, shard]
 procedural:
   count: 3
   width: 32
