@@ -17,12 +17,26 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import model as m
+from .limits import MAX_RESOLUTION, excerpt
 
 _PRIMITIVES = ("sphere", "box", "cylinder", "torus", "quad")
 
 
+# Bounds that keep every drawn scene inside the scene-file ranges (dpm_core.scene.limits): a
+# room of at least 1 m split into at most 32 x 32 grid cells still gives shapes of >= 5 mm (bump
+# frequency <= 12 / 5e-3 < 1e4 1/m); a light's channel gets at most 1.67x its drawn power.
+ROOM_RANGE = (1.0, 1000.0)        # m
+LIGHT_POWER_RANGE = (1e-3, 1e11)  # W per light
+MAX_SHAPES = 1024
+MAX_LIGHTS = 256
+
+
 @dataclass(frozen=True)
 class ProceduralConfig:
+    """Settings of the procedural scene distribution. Invalid settings (a value of the
+    wrong type, a probability outside [0, 1], an empty or inverted range) raise
+    ``ValueError("scenes.procedural.<field>: ...")`` here, before any scene is drawn."""
+
     width: int = 64                # image width in pixels
     height: int = 64               # image height in pixels
     min_shapes: int = 1
@@ -37,16 +51,51 @@ class ProceduralConfig:
     max_attempts: int = 64         # redraws allowed to get a scene with a specular shape
 
     def __post_init__(self) -> None:
-        if not 1 <= self.min_shapes <= self.max_shapes:
-            raise ValueError(f"scenes.min_shapes/max_shapes: need 1 <= min <= max, got "
-                             f"{self.min_shapes}, {self.max_shapes}")
-        if not 1 <= self.min_lights <= self.max_lights:
-            raise ValueError(f"scenes.min_lights/max_lights: need 1 <= min <= max, got "
-                             f"{self.min_lights}, {self.max_lights}")
-        if not 0.0 < self.p_specular <= 1.0:
-            raise ValueError(f"scenes.p_specular: must be in (0, 1], got {self.p_specular}")
-        if self.width <= 0 or self.height <= 0:
-            raise ValueError(f"scenes.width/height: must be > 0, got {self.width}x{self.height}")
+        for name in ("width", "height"):
+            _int(name, getattr(self, name), 1, MAX_RESOLUTION)
+        _int("min_shapes", self.min_shapes, 1, MAX_SHAPES)
+        _int("min_lights", self.min_lights, 1, MAX_LIGHTS)
+        _int("max_attempts", self.max_attempts, 1, 1_000_000)
+        _int("max_shapes", self.max_shapes, -2**63, MAX_SHAPES)
+        _int("max_lights", self.max_lights, -2**63, MAX_LIGHTS)
+        if self.min_shapes > self.max_shapes:
+            raise ValueError(f"scenes.procedural.max_shapes: must be >= min_shapes (scenes.min_shapes/max_shapes), "
+                             f"got {self.min_shapes}, {self.max_shapes}")
+        if self.min_lights > self.max_lights:
+            raise ValueError(f"scenes.procedural.max_lights: must be >= min_lights (scenes.min_lights/max_lights), "
+                             f"got {self.min_lights}, {self.max_lights}")
+        p = _float("p_specular", self.p_specular, 0.0, 1.0)
+        if p == 0.0:  # every scene needs a specular shape: p = 0 would redraw forever
+            raise ValueError("scenes.procedural.p_specular: must be in (0, 1], got 0")
+        _float("p_dielectric", self.p_dielectric, 0.0, 1.0)
+        _float("p_bump", self.p_bump, 0.0, 1.0)
+        _range("room_size", self.room_size, *ROOM_RANGE, " m")
+        _range("light_power", self.light_power, *LIGHT_POWER_RANGE, " W")
+
+
+def _int(name: str, v, lo: int, hi: int) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+        raise ValueError(f"scenes.procedural.{name}: expected an integer, got {excerpt(v)}")
+    if not lo <= v <= hi:
+        raise ValueError(f"scenes.procedural.{name}: must be in [{lo}, {hi}], got {v}")
+    return int(v)
+
+
+def _float(name: str, v, lo: float, hi: float, unit: str = "") -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+        raise ValueError(f"scenes.procedural.{name}: expected a number, got {excerpt(v)}")
+    if not (math.isfinite(v) and lo <= v <= hi):  # NaN fails both comparisons
+        raise ValueError(f"scenes.procedural.{name}: must be in [{lo:g}, {hi:g}]{unit}, got {excerpt(v)}")
+    return float(v)
+
+
+def _range(name: str, v, lo: float, hi: float, unit: str) -> None:
+    if not isinstance(v, (tuple, list)) or len(v) != 2:
+        raise ValueError(f"scenes.procedural.{name}: expected [min, max], got {excerpt(v)}")
+    a = _float(f"{name}[0]", v[0], lo, hi, unit)
+    b = _float(f"{name}[1]", v[1], lo, hi, unit)
+    if a > b:
+        raise ValueError(f"scenes.procedural.{name}: min must be <= max, got {excerpt(list(v))}")
 
 
 def _r(x) -> float:
