@@ -214,7 +214,9 @@ def _parse_dataclass(ctx: _Ctx, cls: type, v: Any, path: str) -> Any:
             ctx.fail(_join(path, L.clip(str(key))), f"unknown key (expected one of {sorted(allowed)})")
     kwargs: dict[str, Any] = {}
     for name, f in fields.items():
-        if name == "type":
+        if name == "type":  # a tagged class was chosen by it; elsewhere it must be the default
+            if name in v and v[name] != f.default:
+                ctx.fail(_join(path, name), f"expected {f.default!r}, got {excerpt(v[name])}")
             continue
         sub = _join(path, name)
         if name not in v:
@@ -225,7 +227,7 @@ def _parse_dataclass(ctx: _Ctx, cls: type, v: Any, path: str) -> Any:
             continue
         val = _parse_value(ctx, hints[name], v[name], sub)
         check = _CONSTRAINTS.get((cls, name))
-        if check is None and hints[name] is m.Vec3:
+        if check is None and typing.get_args(hints[name]) == (float, float, float):
             check = _rot3 if name == "rotation" else _coord3
         msg = check(val) if check is not None and val is not None else None
         if msg is not None:
@@ -287,11 +289,11 @@ def _check_mesh(ctx: _Ctx, kwargs: dict, path: str) -> None:
         root = ctx.root.resolve()
         target = (root / file).resolve()
         if os.path.isabs(file) or root not in target.parents:
-            ctx.fail(sub, f"must be a path inside the scene's folder {root}, got {excerpt(file)}")
+            ctx.fail(sub, f"must be a path inside the scene's folder (relative), got {excerpt(file)}")
         if target.suffix.lower() not in (".obj", ".ply"):
             ctx.fail(sub, f"expected an .obj or .ply file, got {excerpt(file)}")
         if not target.is_file():
-            ctx.fail(sub, f"mesh file not found: {target}")
+            ctx.fail(sub, f"mesh file not found: {excerpt(file)}")
     except OSError as e:  # e.g. a name too long for the file system
         ctx.fail(sub, f"cannot use mesh path {excerpt(file)} ({e.strerror})")
     try:

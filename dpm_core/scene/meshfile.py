@@ -74,7 +74,8 @@ def _validate(v: np.ndarray, counts: np.ndarray, flat: np.ndarray, base: int):
         raise _Bad("no faces")
     if nv > MAX_COUNT:
         raise _Bad(f"{nv} vertices, at most {MAX_COUNT} supported")
-    v32 = v.astype(np.float32)  # a double beyond float32 becomes inf here: check after the cast
+    with np.errstate(over="ignore"):  # a double beyond float32 becomes inf here: check after the cast
+        v32 = v.astype(np.float32)
     bad = ~np.isfinite(v32).all(axis=1)
     if bad.any():
         i = int(np.argmax(bad))
@@ -152,6 +153,7 @@ def _parse_obj(raw: bytes):
 _PLY_TYPES = {"char": "i1", "uchar": "u1", "short": "i2", "ushort": "u2", "int": "i4", "uint": "u4",
               "float": "f4", "double": "f8", "int8": "i1", "uint8": "u1", "int16": "i2",
               "uint16": "u2", "int32": "i4", "uint32": "u4", "float32": "f4", "float64": "f8"}
+_STRUCT = {"i1": "b", "u1": "B", "i2": "h", "u2": "H", "i4": "i", "u4": "I", "f4": "f", "f8": "d"}
 _FORMATS = ("ascii", "binary_little_endian", "binary_big_endian")
 
 
@@ -226,12 +228,18 @@ def _parse_ply(raw: bytes):
             want = next((x for x in ("vertex_indices", "vertex_index") if x in lists), lists[0])
         else:
             want = None
+        if want is not None and _float_items(props, want):
+            raise _Bad(f"header: element face: property {want}: list counts and indices must be integers")
         cols, lst = reader.element(name, count, props, want)
         if name == "vertex":
             v = np.stack([cols["x"], cols["y"], cols["z"]], axis=1).astype(np.float64)
         elif name == "face":
             counts, flat = lst
     return v, counts, flat, 0
+
+
+def _float_items(props, want) -> bool:
+    return next(p for p in props if p[0] == want)[2][0] == "f"
 
 
 class _PlyBinary:
@@ -290,8 +298,8 @@ class _PlyBinary:
     def _rows(self, name, count, props, want):
         """General path: walk the rows (mixed polygon sizes, several lists)."""
         bo, body, off = self.bo, self.body, self.off
-        codes = [(p[0], struct.Struct(bo + p[1]), None) if len(p) == 2 else
-                 (p[0], struct.Struct(bo + p[1]), np.dtype(bo + p[2])) for p in props]
+        codes = [(p[0], struct.Struct(bo + _STRUCT[p[1]]), None) if len(p) == 2 else
+                 (p[0], struct.Struct(bo + _STRUCT[p[1]]), np.dtype(bo + p[2])) for p in props]
         scal = {p[0]: np.empty(count) for p in props if len(p) == 2}
         counts = np.empty(count, np.int64)
         chunks = []

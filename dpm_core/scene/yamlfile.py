@@ -124,18 +124,23 @@ def read_scene_yaml(path: str | os.PathLike, label: str | None = None) -> Any:
     nul = text.find("\0")
     if nul >= 0:
         raise SceneError(f"{label}: line {text.count(chr(10), 0, nul) + 1}: NUL byte in a text file")
-    loader = _StrictLoader(text)
+    loader = None
     try:
+        loader = _StrictLoader(text)  # the reader rejects control characters here already
         return loader.get_single_data()
     except _Reject as e:
         msg = e.msg if "line" in e.msg else f"{e.msg} (line {e.line})"
         raise SceneError(f"{label}: {e.path}: {msg}") from None
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
-        where = f"line {mark.line + 1}" if mark is not None else "<file>"
+        if mark is None and isinstance(e, yaml.reader.ReaderError):
+            where = f"line {text.count(chr(10), 0, e.position) + 1}"
+        else:
+            where = f"line {mark.line + 1}" if mark is not None else "<file>"
         what = getattr(e, "problem", None) or getattr(e, "reason", None) or type(e).__name__
         raise SceneError(f"{label}: {where}: invalid YAML ({clip(str(what))})") from None
     except (ValueError, OverflowError, RecursionError) as e:  # e.g. an int of > 4300 digits
         raise SceneError(f"{label}: <file>: invalid YAML value ({clip(str(e))})") from None
     finally:
-        loader.dispose()
+        if loader is not None:
+            loader.dispose()
