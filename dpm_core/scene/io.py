@@ -34,6 +34,7 @@ is loaded and checked too (:func:`.meshfile.load_mesh`); its errors read
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import math
 import os
@@ -201,11 +202,17 @@ def _parse_tagged(ctx: _Ctx, table: dict, v: Any, path: str) -> Any:
     return _parse_dataclass(ctx, table[kind], v, path)
 
 
+@functools.lru_cache(maxsize=None)
+def _schema(cls: type) -> tuple[dict, dict]:
+    """Type hints and init fields of a model class (resolving hints is slow; scenes have many shapes)."""
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init and f.name != "root"}
+    return typing.get_type_hints(cls), fields
+
+
 def _parse_dataclass(ctx: _Ctx, cls: type, v: Any, path: str) -> Any:
     if not isinstance(v, dict):
         ctx.fail(path or "<root>", f"expected a mapping, got {excerpt(v)}")
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.init and f.name != "root"}
+    hints, fields = _schema(cls)
     allowed = set(fields)
     if cls is m.QuadLight:
         allowed.add("radiance")

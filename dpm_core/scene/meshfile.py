@@ -123,9 +123,11 @@ def _parse_obj(raw: bytes):
     counts: list[int] = []
     flat: list[int] = []
     for lineno, line in enumerate(text.splitlines(), 1):
-        if not line.startswith(("v ", "v\t", "f ", "f\t")):
-            continue  # vt, vn, o, g, s, usemtl, comments: not needed
+        if not line or line[0] not in "vf \t":
+            continue  # o, g, s, usemtl, comments: not needed
         parts = line.split()
+        if not parts or parts[0] not in ("v", "f"):
+            continue  # vt, vn, vp
         if parts[0] == "v":
             try:
                 verts.extend((float(parts[1]), float(parts[2]), float(parts[3])))
@@ -298,6 +300,9 @@ class _PlyBinary:
     def _rows(self, name, count, props, want):
         """General path: walk the rows (mixed polygon sizes, several lists)."""
         bo, body, off = self.bo, self.body, self.off
+        least = sum(np.dtype(p[1]).itemsize for p in props)  # a row of empty lists
+        if off + least * count > len(body):  # before allocating per-row arrays of a made-up count
+            self._truncated(name, count)
         codes = [(p[0], struct.Struct(bo + _STRUCT[p[1]]), None) if len(p) == 2 else
                  (p[0], struct.Struct(bo + _STRUCT[p[1]]), np.dtype(bo + p[2])) for p in props]
         scal = {p[0]: np.empty(count) for p in props if len(p) == 2}
@@ -378,9 +383,11 @@ class _PlyAscii:
 
     def _rows(self, name, count, props, want):
         """General path: rows of different lengths, walked in Python."""
+        tok, pos = self.tok, self.pos
+        if pos + count * len(props) > len(tok):  # every row has a token per property at least
+            raise _Bad(f"element {name}: file ends early (header declares {count} rows)")
         scal = {p[0]: np.empty(count) for p in props if len(p) == 2}
         counts, chunks = np.empty(count, np.int64), []
-        tok, pos = self.tok, self.pos
         for r in range(count):
             for p in props:
                 if pos >= len(tok):

@@ -35,7 +35,7 @@ class Mirror:
 @dataclass(frozen=True)
 class Dielectric:
     """Smooth dielectric (glass, water): exact Fresnel, index of refraction
-    ``ior`` > 1 relative to the outside medium (air), RGB ``transmittance`` in
+    ``ior`` in (1, 10] relative to the outside medium (air), RGB ``transmittance`` in
     [0, 1] applied once per refraction event."""
 
     ior: float = 1.5
@@ -165,8 +165,9 @@ class QuadLight:
 # ------------------------------------------------------------------- camera
 @dataclass(frozen=True)
 class Camera:
-    """Pinhole camera. ``fov`` is the vertical field of view in degrees;
-    ``width`` x ``height`` pixels, one shading point per pixel."""
+    """Pinhole camera. ``fov`` is the vertical field of view in degrees, in
+    [0.01, 179]; ``width`` x ``height`` pixels (each in [1, 16384]), one shading
+    point per pixel. The ranges of every field are in :mod:`.limits`."""
 
     eye: Vec3
     look_at: Vec3

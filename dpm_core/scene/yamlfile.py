@@ -17,8 +17,14 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+from yaml.composer import Composer
+from yaml.constructor import SafeConstructor
 from yaml.events import AliasEvent, MappingEndEvent, ScalarEvent, SequenceEndEvent
-from yaml.nodes import MappingNode, ScalarNode, SequenceNode
+from yaml.nodes import MappingNode, SequenceNode
+from yaml.parser import Parser
+from yaml.reader import Reader
+from yaml.resolver import Resolver
+from yaml.scanner import Scanner
 
 from .limits import SceneError, clip, excerpt, one_line
 
@@ -43,12 +49,13 @@ def _key(path: list) -> str:
     return out or "<root>"
 
 
-class _StrictLoader(yaml.SafeLoader):
-    """SafeLoader whose composer tracks the key path and refuses aliases, anchors,
-    merge keys, non-string and duplicate keys and deep nesting."""
+class _StrictComposer(Composer):
+    """A composer that tracks the key path and refuses aliases, anchors, merge keys,
+    non-string and duplicate keys and deep nesting (the checks need the YAML nodes,
+    which the constructor no longer sees)."""
 
-    def __init__(self, stream):
-        super().__init__(stream)
+    def __init__(self):
+        Composer.__init__(self)
         self._path: list = []
 
     def compose_node(self, parent, index):
@@ -58,7 +65,7 @@ class _StrictLoader(yaml.SafeLoader):
             raise _Reject(line, _key(self._path), "YAML anchors and aliases are not allowed in scene files")
         if len(self._path) > MAX_DEPTH:
             raise _Reject(line, _key(self._path), f"nested deeper than {MAX_DEPTH} levels")
-        return super().compose_node(parent, index)
+        return Composer.compose_node(self, parent, index)
 
     def compose_sequence_node(self, anchor):
         start = self.get_event()
@@ -99,6 +106,33 @@ class _StrictLoader(yaml.SafeLoader):
         return node
 
 
+class _StrictLoader(_StrictComposer, Reader, Scanner, Parser, SafeConstructor, Resolver):
+    """Pure-Python reader, scanner and parser (as yaml.SafeLoader)."""
+
+    def __init__(self, stream):
+        Reader.__init__(self, stream)
+        Scanner.__init__(self)
+        Parser.__init__(self)
+        _StrictComposer.__init__(self)
+        SafeConstructor.__init__(self)
+        Resolver.__init__(self)
+
+
+if getattr(yaml, "__with_libyaml__", False):
+    class _FastStrictLoader(_StrictComposer, yaml.cyaml.CParser, SafeConstructor, Resolver):
+        """libyaml's scanner and parser (about 5x faster), the same strict composer on top."""
+
+        def __init__(self, stream):
+            yaml.cyaml.CParser.__init__(self, stream)
+            _StrictComposer.__init__(self)
+            SafeConstructor.__init__(self)
+            Resolver.__init__(self)
+
+    _LOADER: type = _FastStrictLoader
+else:  # pragma: no cover - PyYAML built without libyaml
+    _LOADER = _StrictLoader
+
+
 def _line_of(data: bytes, offset: int) -> int:
     return data.count(b"\n", 0, offset) + 1
 
@@ -126,7 +160,7 @@ def read_scene_yaml(path: str | os.PathLike, label: str | None = None) -> Any:
         raise SceneError(f"{label}: line {text.count(chr(10), 0, nul) + 1}: NUL byte in a text file")
     loader = None
     try:
-        loader = _StrictLoader(text)  # the reader rejects control characters here already
+        loader = _LOADER(text)
         return loader.get_single_data()
     except _Reject as e:
         msg = e.msg if "line" in e.msg else f"{e.msg} (line {e.line})"
