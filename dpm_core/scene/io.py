@@ -24,6 +24,7 @@ albedo / reflectance / transmittance    [0, 1] per channel
 light ``power`` (also from radiance)    [0, 1e12] W per channel; total >= 1e-6 W
 ``bump``                                amplitude [0, 10], frequency (0, 1e4] 1/m,
                                         seed integer in [0, 2^31 - 1]
+``name``, mesh ``file``                 printable strings of <= 256 characters
 =====================================  ==========================================
 
 With a scene folder (``load_scene``, or ``parse_scene(root=...)``) every mesh
@@ -55,7 +56,7 @@ __all__ = ["SceneError", "parse_scene", "load_scene", "scene_to_dict", "dump_sce
 
 
 def _g(x: float) -> str:
-    return f"{x:g}"
+    return str(x) if isinstance(x, int) else f"{x:g}"
 
 
 def _in(lo: float, hi: float, unit: str = "", lo_open: bool = False):

@@ -30,6 +30,8 @@ degrees). Why these numbers:
 * Bump maps: ``amplitude`` (a slope scale) in [0, 10], ``frequency`` in
   (0, 1e4] 1/m (features down to 0.1 mm), ``seed`` in [0, 2**31 - 1] (a Warp int32).
 * Rotations are Euler angles in [-360, 360] degrees.
+* Names and mesh paths are printable strings of at most ``MAX_NAME`` characters
+  (no NUL, no newline: they end up in file names and one-line messages).
 """
 
 from __future__ import annotations

@@ -15,6 +15,7 @@ from dpm_core.scene import SceneError, dump_scene, load_mesh, load_scene
 from scene_fuzz import (check_error, data_mutations, duplicate_key_cases, magnitude_cases, rng_subset,
                         text_cases, valid_sources)
 
+_DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)  # test files only: speed, not canonical bytes
 SOURCES = valid_sources()
 DATA = {k: yaml.safe_load(v) for k, v in SOURCES.items()}
 
@@ -43,14 +44,14 @@ def test_sources_are_valid_and_canonical(tmp_path):
 @pytest.mark.parametrize("case,src,data,key_path", MUTATIONS, ids=[m[0] for m in MUTATIONS])
 def test_data_mutation(tmp_path, case, src, data, key_path):
     p = tmp_path / "scene.yaml"
-    p.write_text(yaml.safe_dump(data, sort_keys=False))
+    p.write_text(yaml.dump(data, Dumper=_DUMPER, sort_keys=False))
     check_error(lambda: load_scene(p), str(p), key_path)
 
 
 @pytest.mark.parametrize("case,src,data,key_path", MAGNITUDES, ids=[m[0] for m in MAGNITUDES])
 def test_absurd_magnitude(tmp_path, case, src, data, key_path):
     p = tmp_path / "scene.yaml"
-    p.write_text(yaml.safe_dump(data, sort_keys=False))
+    p.write_text(yaml.dump(data, Dumper=_DUMPER, sort_keys=False))
     check_error(lambda: load_scene(p), str(p), key_path)
 
 
@@ -193,7 +194,7 @@ def _mesh_scene(tmp_path, mesh_file: str, **mesh):
     data["shapes"].append({"type": "mesh", "file": mesh_file, "scale": 0.5, "translate": [0.0, 0.5, 0.0],
                            "material": {"type": "dielectric", "ior": 1.5}, **mesh})
     p = tmp_path / "scene.yaml"
-    p.write_text(yaml.safe_dump(data, sort_keys=False))
+    p.write_text(yaml.dump(data, Dumper=_DUMPER, sort_keys=False))
     return p, i
 
 
