@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import yaml
 
-from dpm_core.scene import SceneError, dump_scene, load_mesh, load_scene
+from dpm_core.scene import dump_scene, load_mesh, load_scene
 from scene_fuzz import (check_error, data_mutations, duplicate_key_cases, magnitude_cases, rng_subset,
                         text_cases, valid_sources)
 
