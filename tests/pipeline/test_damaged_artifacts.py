@@ -3,7 +3,7 @@ other content, or deleted. A rerun either fails with a one-line error naming the
 the work and ends with exactly the undamaged result -- never exit 0 with a changed result.
 
 Stages run in-process through the same compose + validate as their entry points (the CLI's
-exit 2 for these errors is tested in tests/test_*_stage.py)."""
+exit 2 for these errors is tested in tests/pipeline/test_*_stage.py)."""
 
 from __future__ import annotations
 

@@ -11,7 +11,7 @@ import pytest
 import yaml
 
 from pipeline_helpers import ROOT, run_cli
-from test_scene_io import OBJ, ROOT_SCENE
+from scene.test_scene_file import OBJ, ROOT_SCENE
 
 pytestmark = pytest.mark.integration  # runs the real CLI in subprocesses
 
