@@ -342,10 +342,25 @@ def parse_scene(data: Any, file: str = "<scene>", root: str | os.PathLike | None
     return dataclasses.replace(scene, root=str(root) if root is not None else None)
 
 
-def load_scene(path: str | os.PathLike) -> m.Scene:
-    """Load and validate a scene file and every mesh it references (strict YAML, see
-    :mod:`.yamlfile`); mesh paths resolve against the file's folder."""
+def load_scene(path: str | os.PathLike, *, params: dict | None = None, lenient: bool = False,
+               mesh_dir: str | os.PathLike | None = None) -> m.Scene:
+    """Load and validate a scene file and every mesh it references: strict YAML (see
+    :mod:`.yamlfile`; mesh paths resolve against the file's folder) or Mitsuba 3 XML (``.xml``:
+    :func:`dpm_core.scene.mitsuba.load_mitsuba` with ``params``/``lenient``). An XML scene whose
+    shapes become triangle meshes needs ``mesh_dir``: the imported scene.yaml and its PLY meshes
+    are written there and the returned scene's root points at it."""
     path = Path(path)
+    if path.suffix.lower() == ".xml":
+        from .mitsuba import load_mitsuba, write_imported  # defusedxml only when XML is read
+
+        ms = load_mitsuba(path, params=params, lenient=lenient)
+        if not ms.meshes:
+            return ms.scene
+        if mesh_dir is None:
+            raise SceneError(f"{path}: {len(ms.meshes)} shapes become triangle meshes: pass mesh_dir= "
+                             f"(or convert once with python -m pipeline.export_scene)")
+        write_imported(ms, mesh_dir)
+        return dataclasses.replace(ms.scene, root=str(mesh_dir))
     data = read_scene_yaml(path)
     return parse_scene(data, str(path), path.parent)
 

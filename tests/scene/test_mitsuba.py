@@ -29,16 +29,19 @@ SENSOR = """<sensor type="perspective"><float name="fov" value="60"/>
   <film type="hdrfilm"><integer name="width" value="8"/><integer name="height" value="8"/></film></sensor>"""
 LIGHT = """<shape type="rectangle"><transform name="to_world"><translate z="-3"/></transform>
   <emitter type="area"><rgb name="radiance" value="1"/></emitter></shape>"""
+# a scene needs at least one surface besides its lights (dpm_core.scene validation)
+FLOOR = """<shape type="rectangle"><transform name="to_world"><translate z="-9"/></transform></shape>"""
 
 
 def xml(tmp_path: Path, body: str, name: str = "s.xml", sensor: bool = True, light: bool = True) -> Path:
     p = tmp_path / name
-    p.write_text(f'<scene version="3.0.0">{SENSOR if sensor else ""}{body}{LIGHT if light else ""}</scene>')
+    p.write_text(f'<scene version="3.0.0">{SENSOR if sensor else ""}{body}{LIGHT + FLOOR if light else ""}</scene>')
     return p
 
 
 def shapes(tmp_path, body, **kw):
-    return load_mitsuba(xml(tmp_path, body), **kw).scene.shapes
+    """The shapes the body became (without the FLOOR that xml() appends)."""
+    return load_mitsuba(xml(tmp_path, body), **kw).scene.shapes[:-1]
 
 
 def one_line(e: pytest.ExceptionInfo) -> str:
@@ -94,7 +97,7 @@ def test_nonuniform_and_sheared_shapes_become_baked_meshes(tmp_path):
         <translate x="3"/></transform></shape>
       <shape type="sphere"><float name="radius" value="0.5"/><transform name="to_world">
         <scale value="3"/><translate y="1"/></transform></shape>"""))
-    ell, cube, sph = ms.scene.shapes
+    ell, cube, sph = ms.scene.shapes[:-1]
     assert isinstance(ell, Mesh) and isinstance(cube, Mesh)
     assert sph == Sphere(center=(0.0, 1.0, 0.0), radius=1.5, material=Diffuse((0.5,) * 3))
     v, f = ms.meshes[ell.file]
@@ -113,7 +116,7 @@ def test_disk_and_open_cylinder(tmp_path):
       <shape type="cylinder"><point name="p0" x="0" y="0" z="0"/><point name="p1" x="0" y="2" z="0"/>
         <float name="radius" value="0.25"/></shape>
       <shape type="disk"><boolean name="flip_normals" value="true"/></shape>"""))
-    disk, cyl, flipped = ms.scene.shapes
+    disk, cyl, flipped = ms.scene.shapes[:-1]
     v, f = ms.meshes[disk.file][0].astype(float), ms.meshes[disk.file][1]
     assert np.abs(v[:, 1]).max() < 1e-6 and np.linalg.norm(v, axis=1).max() == pytest.approx(0.5, abs=1e-6)
     n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
@@ -140,7 +143,7 @@ def test_sensor_fov_axis_converted_to_vertical(tmp_path, axis, tan_v):
       <string name="fov_axis" value="{axis}"/><transform name="to_world">
       <lookat origin="1, 2, 3" target="1, 2, 0" up="0, 1, 0"/></transform>
       <film type="hdrfilm"><integer name="width" value="200"/><integer name="height" value="100"/></film>
-      </sensor>{LIGHT}</scene>""")
+      </sensor>{LIGHT}{FLOOR}</scene>""")
     cam = load_mitsuba(p).scene.camera
     assert cam.fov == pytest.approx(math.degrees(2 * math.atan(tan_v)), rel=1e-12)
     assert (cam.width, cam.height, cam.eye) == (200, 100, (1.0, 2.0, 3.0))
@@ -152,7 +155,7 @@ def test_focal_length_uses_the_35mm_diagonal(tmp_path):
     p = tmp_path / "c.xml"
     p.write_text(f"""<scene version="3.0.0"><sensor type="perspective">
       <string name="focal_length" value="50mm"/><film type="hdrfilm"><integer name="width" value="400"/>
-      <integer name="height" value="200"/></film></sensor>{LIGHT}</scene>""")
+      <integer name="height" value="200"/></film></sensor>{LIGHT}{FLOOR}</scene>""")
     cam = load_mitsuba(p).scene.camera
     tan_d = math.hypot(36, 24) / 100
     assert cam.fov == pytest.approx(math.degrees(2 * math.atan(tan_d * 200 / math.hypot(400, 200))))
@@ -186,13 +189,13 @@ def test_air_bubble_in_water_inverts_mesh_winding_and_is_refused_on_a_sphere(tmp
                 <string name="ext_ior" value="water"/></bsdf>"""
     ms = load_mitsuba(xml(tmp_path, f'<shape type="obj"><string name="filename" value="tri.obj"/>{bubble}</shape>',
                           ) if (tmp_path / "tri.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n") else None)
-    (mesh,) = ms.scene.shapes
+    (mesh,) = ms.scene.shapes[:-1]
     assert mesh.material == Dielectric(ior=1.3330 / 1.000277)
     np.testing.assert_array_equal(ms.meshes[mesh.file][1], [[0, 2, 1]])  # reversed: the outside is the denser side
     assert any("ext_ior 1.333 is not air" in w for w in ms.warnings)
     # An analytic sphere cannot be inside out: it becomes a tessellated mesh, with a warning.
     ms = load_mitsuba(xml(tmp_path, f'<shape type="sphere">{bubble}</shape>'))
-    (mesh,) = ms.scene.shapes
+    (mesh,) = ms.scene.shapes[:-1]
     v, f = ms.meshes[mesh.file][0].astype(float), ms.meshes[mesh.file][1]
     assert isinstance(mesh, Mesh) and any("scene/shape[0]" in w and "tessellated" in w for w in ms.warnings)
     n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
@@ -262,7 +265,7 @@ def test_area_light_power_and_side(tmp_path):
         <translate y="2"/></transform><emitter type="area"><rgb name="radiance" value="1 2 3"/></emitter>
         <bsdf type="diffuse"/></shape>
       <shape type="rectangle"><boolean name="flip_normals" value="true"/>
-        <emitter type="area"><rgb name="radiance" value="1"/></emitter></shape></scene>""")
+        <emitter type="area"><rgb name="radiance" value="1"/></emitter></shape>{FLOOR}</scene>""")
     down, flipped = load_mitsuba(p).scene.lights
     area = 1.0 * 0.5  # (2 * 0.5) x (2 * 0.25)
     np.testing.assert_allclose(down.power, np.array([1, 2, 3]) * math.pi * area)
@@ -337,7 +340,7 @@ def test_serialized_shape_index_and_to_world(tmp_path, version):
       <shape type="serialized"><string name="filename" value="m.serialized"/></shape>
       <shape type="serialized"><string name="filename" value="m.serialized"/><integer name="shape_index" value="1"/>
         <transform name="to_world"><translate x="10"/></transform></shape>"""))
-    a, b = ms.scene.shapes
+    a, b = ms.scene.shapes[:-1]
     np.testing.assert_array_equal(ms.meshes[a.file][0], TRI[0])
     np.testing.assert_array_equal(ms.meshes[b.file][0], np.array(QUAD[0]) + [10, 0, 0])
     np.testing.assert_array_equal(ms.meshes[b.file][1], QUAD[1])
