@@ -102,7 +102,7 @@ class Trainer:
             x = x.detach().clone()
             dist.all_reduce(x)
             x /= _world()
-        return float(x)
+        return float(x.detach())
 
     def _bad(self, msg: str) -> None:
         if self.cfg.on_bad_batch == "error":

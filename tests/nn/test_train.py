@@ -1,0 +1,210 @@
+"""Training: the loss falls on a physical toy problem, resume continues the same loss curve, bad
+batches are reported, and DDP over 2 gloo processes equals one process on the same global batch."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import socket
+
+import numpy as np
+import pytest
+import torch
+
+from dpm_core.nn.checkpoint import load_training_state, save_checkpoint
+from dpm_core.nn.models import build_model, preset
+from dpm_core.nn.train import BadBatchError, Trainer, TrainConfig
+
+
+@dataclasses.dataclass
+class Batch:
+    """The ShardBatch CONTRACT fields (dpm_core.nn.data builds the real one from shards)."""
+
+    features: torch.Tensor
+    flux: torch.Tensor
+    mask: torch.Tensor
+    radius: torch.Tensor
+    n_emitted: torch.Tensor
+    n_photons: torch.Tensor
+    albedo: torch.Tensor
+    gt: torch.Tensor
+    weight: torch.Tensor
+    k: int
+
+    def to(self, device):
+        return dataclasses.replace(self, **{f.name: getattr(self, f.name).to(device)
+                                            for f in dataclasses.fields(self) if f.name != "k"})
+
+    def rows(self, sl):
+        return dataclasses.replace(self, **{f.name: getattr(self, f.name)[sl]
+                                            for f in dataclasses.fields(self) if f.name != "k"})
+
+
+def flux_map(u, a=0.01):
+    """The CONTRACT's flux channel: t(u) = (log(u+a) - log a) / (log(u+a) - log a + 1), to [-1, 1]."""
+    t = (np.log(u + a) - np.log(a)) / (np.log(u + a) - np.log(a) + 1)
+    return 2 * t - 1
+
+
+def caustic_batch(rng, B=64, K=16, M=400, n_emitted=1e5):
+    """Shading points at the origin of their tangent plane under a Gaussian caustic
+    E(p) = E0 (c + exp(-|p - p0|^2 / 2 s^2)) (W/m^2). M photons per point are drawn with density
+    proportional to E on the unit disk, each with flux I N / M (I = integral of E over the disk),
+    so that 1/(N pi r^2) sum_{|p_i| <= r} Phi_i is the mean of E over the disk of radius r: the
+    uniform-kernel PM estimate, biased by the caustic's curvature. Ground truth: E(0)."""
+    feats, flux, radius, gt, albedo = [], [], [], [], []
+    for _ in range(B):
+        E0, c, s = 10 ** rng.uniform(-1, 1), rng.uniform(0.02, 0.5), rng.uniform(0.05, 0.4)
+        p0 = rng.uniform(-0.3, 0.3, 2)
+        colour = rng.uniform(0.3, 1.0, 3)
+
+        def E(p):
+            return E0 * (c + np.exp(-((p - p0) ** 2).sum(-1) / (2 * s * s)))
+
+        q = rng.uniform(-1, 1, (40000, 2))
+        q = q[(q**2).sum(1) <= 1]
+        I = math.pi * E(q).mean()
+        keep = rng.uniform(0, E0 * (c + 1), len(q)) < E(q)  # rejection sampling of the density
+        p = q[keep][:M]
+        d = np.sqrt((p**2).sum(1))
+        near = np.argsort(d)[:K]
+        r = d[near[-1]]
+        wi = rng.normal(size=(K, 3))
+        wi[:, 2] = np.abs(wi[:, 2])
+        wi /= np.linalg.norm(wi, axis=1, keepdims=True)
+        phi = np.outer(np.full(K, I * n_emitted / len(p)), colour)
+        pos = np.concatenate([p[near] / r, np.zeros((K, 1))], 1)
+        feats.append(np.concatenate([pos, wi, flux_map(phi)], 1))
+        flux.append(phi)
+        radius.append(r)
+        a = rng.uniform(0.2, 0.9, 3)
+        albedo.append(a)
+        gt.append(a / math.pi * E(np.zeros(2)) * colour)
+    t = lambda x, dt=torch.float32: torch.tensor(np.array(x), dtype=dt)  # noqa: E731
+    return Batch(t(feats), t(flux), torch.ones(B, K, dtype=torch.bool), t(radius),
+                 torch.full((B,), n_emitted, dtype=torch.float64), torch.full((B,), float(M), dtype=torch.float64),
+                 t(albedo), t(gt), torch.ones(B), K)
+
+
+@pytest.fixture(scope="module")
+def batches():
+    rng = np.random.default_rng(0)
+    return [caustic_batch(rng) for _ in range(6)]
+
+
+class ListLoader:
+    """A loader with a position (what ShardDataset.state_dict() records): batch i of a list."""
+
+    def __init__(self, batches):
+        self.batches, self.pos = batches, 0
+
+    def next(self):
+        b = self.batches[self.pos % len(self.batches)]
+        self.pos += 1
+        return b
+
+    def state_dict(self):
+        return {"pos": self.pos}
+
+    def load_state_dict(self, s):
+        self.pos = int(s["pos"])
+
+
+def new_trainer(arch="dpm", lr=1e-3, seed=0, **kw):
+    torch.manual_seed(seed)
+    return Trainer(build_model(preset(arch, preprocessing="test")), TrainConfig(lr=lr, **kw))
+
+
+@pytest.mark.parametrize("arch,lr", [("dpm", 1e-3), ("direct", 3e-3)])
+def test_loss_decreases_on_a_physical_caustic(arch, lr):
+    """The untrained DPM is the uniform-kernel PM estimate (w = 1), so ``before`` is PM's loss
+    and DPM must learn a kernel that beats it; the direct baseline starts far worse."""
+    rng = np.random.default_rng(0)
+    small = [caustic_batch(rng, B=32) for _ in range(4)]
+    tr = new_trainer(arch, lr=lr)
+    before = tr.evaluate(small)
+    for epoch in range(40):
+        for b in small:
+            tr.train_step(b)
+    after = tr.evaluate(small)
+    assert after < 0.9 * before, (before, after)
+
+
+def test_resume_continues_the_same_loss_curve(batches, tmp_path):
+    full, loader = new_trainer(), ListLoader(batches)
+    ref = [full.train_step(loader.next()) for _ in range(8)]
+
+    first, loader = new_trainer(), ListLoader(batches)
+    head = [first.train_step(loader.next()) for _ in range(4)]
+    path = save_checkpoint(tmp_path / "ckpt.safetensors", first.model, first.model.cfg, first.step,
+                           train_state={**first.state_dict(), "loader": loader.state_dict()})
+    del first
+    resumed, loader = new_trainer(seed=123), ListLoader(batches)  # other init: all must come from the file
+    state = load_training_state(path, resumed.model)
+    resumed.load_state_dict(state)
+    loader.load_state_dict(state["loader"])
+    tail = [resumed.train_step(loader.next()) for _ in range(4)]
+    assert resumed.step == 8
+    assert head + tail == ref  # bitwise on the CPU
+
+
+def test_nan_in_a_batch_is_reported_not_trained_on(batches):
+    tr = new_trainer()
+    before = [p.detach().clone() for p in tr.model.parameters()]
+    bad = dataclasses.replace(batches[0], flux=batches[0].flux.clone())
+    bad.flux[3, 5, 1] = float("nan")
+    with pytest.raises(BadBatchError, match=r"shard part-7 row 64: step 1: flux: NaN or inf"):
+        tr.train_step(bad, where="shard part-7 row 64")
+    bad = dataclasses.replace(batches[0], gt=batches[0].gt.clone())
+    bad.gt[0, 0] = float("inf")
+    skip = new_trainer(on_bad_batch="skip")
+    assert skip.train_step(bad) is None and skip.skipped == 1 and skip.step == 0
+    for tr_ in (tr, skip):
+        assert all(torch.equal(a, b) for a, b in zip(before, tr_.model.parameters()))
+    # NaN in a padded photon row is not an error: it never reaches the network or the sum
+    pad = dataclasses.replace(batches[0], mask=batches[0].mask.clone(), features=batches[0].features.clone())
+    pad.mask[:, -1] = False
+    pad.features[:, -1] = float("nan")
+    assert math.isfinite(tr.train_step(pad))
+
+
+# ------------------------------------------------------------------------------------ DDP
+
+
+def _ddp_worker(rank, world, port, batches, steps, out):
+    import torch.distributed as dist
+
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world)
+    try:
+        torch.set_num_threads(1)
+        tr = new_trainer()
+        tr.model = torch.nn.parallel.DistributedDataParallel(tr.model)
+        tr.opt = torch.optim.Adam(tr.model.parameters(), lr=tr.cfg.lr)
+        losses = []
+        for i in range(steps):
+            b = batches[i % len(batches)]
+            n = b.gt.shape[0] // world
+            losses.append(tr.train_step(b.rows(slice(rank * n, (rank + 1) * n))))
+        losses.append(tr.evaluate([b.rows(slice(rank, None, world)) for b in batches]))
+        if rank == 0:
+            out.put(losses)
+        dist.barrier()  # no rank leaves (or hangs) before the others finish the epoch
+    finally:
+        dist.destroy_process_group()
+
+
+def test_ddp_two_processes_match_one(batches):
+    import torch.multiprocessing as mp
+
+    steps = 6
+    torch.set_num_threads(1)
+    single = new_trainer()
+    ref = [single.train_step(batches[i % len(batches)]) for i in range(steps)] + [single.evaluate(batches)]
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ctx = mp.get_context("spawn")
+    q = ctx.SimpleQueue()
+    mp.start_processes(_ddp_worker, args=(2, port, batches, steps, q), nprocs=2, join=True, start_method="spawn")
+    got = q.get()
+    np.testing.assert_allclose(got, ref, rtol=2e-5)
