@@ -208,3 +208,94 @@ def test_ddp_two_processes_match_one(batches):
     mp.start_processes(_ddp_worker, args=(2, port, batches, steps, q), nprocs=2, join=True, start_method="spawn")
     got = q.get()
     np.testing.assert_allclose(got, ref, rtol=2e-5)
+
+
+# ------------------------------------------------------------------------------- the stage
+
+
+def _stage_cfg(out, *overrides):
+    """The composed config of ``python -m pipeline.train`` (model/train groups merged in when the
+    root config does not list them yet)."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf, open_dict
+
+    from pipeline.stage import CONF_DIR
+
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose("config", overrides=[f"paths.out={out}", "device=cpu"])
+    with open_dict(cfg):
+        for group, option in (("model", "dpm"), ("train", "default")):
+            if group not in cfg:
+                cfg[group] = OmegaConf.load(f"{CONF_DIR}/{group}/{option}.yaml")
+        cfg.setdefault("k", 50)
+        for o in overrides:
+            key, value = o.split("=", 1)
+            if key == "model":
+                cfg.model = OmegaConf.load(f"{CONF_DIR}/model/{value}.yaml")
+            else:
+                OmegaConf.update(cfg, key, yaml_value(value), force_add=True)
+    return cfg
+
+
+def yaml_value(v):
+    import yaml
+
+    return yaml.safe_load(v)
+
+
+def _write_shards(root, K=16):
+    shards = pytest.importorskip("dpm_core.io.shards")
+    rng = np.random.default_rng(5)
+    for split, files in (("train", 2), ("val", 1)):
+        for i in range(files):
+            b = caustic_batch(rng, B=48, K=K)
+            n = len(b.radius)
+            dist = np.linalg.norm(b.features[:, :, :3].numpy(), axis=-1) * b.radius.numpy()[:, None]
+            with shards.ShardWriter(root / "shards" / split / f"part-{i}.parquet", k_max=K, row_group_rows=16) as w:
+                w.write({"scene_id": np.array([f"s{i}"] * n), "pixel": np.zeros((n, 2), np.int32),
+                         "photon_set": np.array(["p.parquet"] * n), "role": np.array([split] * n),
+                         "n_emitted": b.n_emitted.numpy().astype(np.int64),
+                         "n_photons": b.n_photons.numpy().astype(np.int64), "radius": b.radius.numpy(),
+                         "valid": np.full(n, K, np.int32), "distance": dist.astype(np.float32),
+                         "features": b.features.numpy().astype(np.float16), "flux": b.flux.numpy(),
+                         "albedo": b.albedo.numpy(), "normal": np.tile([0, 0, 1.0], (n, 1)),
+                         "position": np.zeros((n, 3)), "gt": b.gt.numpy(), "weight": np.ones(n, np.float32),
+                         "angle": np.zeros(n, np.float32)})
+
+
+def _log(d):
+    import csv
+
+    with open(d / "train_log.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def test_stage_trains_resumes_and_refuses_another_architecture(tmp_path):
+    pytest.importorskip("dpm_core.nn.data")
+    from dpm_core.errors import ArtifactError
+    from dpm_core.nn.checkpoint import load_model
+    from pipeline import train as stage
+
+    _write_shards(tmp_path)
+    common = ["k=16", "train.batch_size=32", "train.log_every=1", "train.checkpoint_every=2", "train.lr=1e-3"]
+    stage.run(_stage_cfg(tmp_path, *common, "train.epochs=2"))
+    d = tmp_path / "models" / "dpm_k16"
+    for f in ("model.safetensors", "checkpoint.state.pt", "train_log.csv", "loss_curve.png", "_manifest.json"):
+        assert (d / f).is_file(), f
+    rows = _log(d)
+    assert [r["val_loss"] != "" for r in rows].count(True) == 2  # one validation per epoch
+    model, header = load_model(d / "model.safetensors")
+    assert header["step"] == int(rows[-1]["step"]) and header["preprocessing"].startswith("dpm-shards/v")
+
+    # "killed" after 2 epochs, resumed to 3: the same curve as a run of 3 epochs from scratch
+    stage.run(_stage_cfg(tmp_path, *common, "train.epochs=3"))
+    other = tmp_path / "fresh"
+    other.mkdir()
+    (other / "shards").symlink_to(tmp_path / "shards")
+    stage.run(_stage_cfg(other, *common, "train.epochs=3"))
+    a, b = _log(d), _log(other / "models" / "dpm_k16")
+    assert [r["train_loss"] for r in a] == [r["train_loss"] for r in b]
+    assert [r["val_loss"] for r in a] == [r["val_loss"] for r in b]
+
+    with pytest.raises(ArtifactError, match=r"checkpoint\.state\.pt: model\.arch: checkpoint has 'dpm'"):
+        stage.run(_stage_cfg(tmp_path, *common, "model=dpm_l", "train.name=dpm_k16", "train.epochs=4"))

@@ -1,0 +1,266 @@
+"""Stage ``train``: fit a DPM network (or the direct baseline) on the training shards.
+
+Reads ``<out>/shards/train/*.parquet`` and ``<out>/shards/val/*.parquet`` (stage ``shard``)
+through ``dpm_core.nn.data.ShardDataset``; trains with Adam on the mu-law tone-mapped radiance
+loss (``dpm_core.nn.train``), validates on the held-out scenes after every epoch and writes
+``<out>/models/<name>/``:
+
+    model.safetensors          final weights + JSON header (arch config, preprocessing, step)
+    checkpoint.safetensors     latest checkpoint (every train.checkpoint_every steps) and its
+    checkpoint.state.pt        optimizer state, loader position and loss history (resume)
+    train_log.csv              step, epoch, train_loss, val_loss, points_per_s, wall_s
+    loss_curve.png             train and validation loss against steps
+    _manifest.json             written last
+
+A killed run restarts from ``checkpoint.state.pt`` and continues the same loss curve (the loader
+resumes at the next batch); ``force=true`` starts over. Usage::
+
+    python -m pipeline.train model=dpm k=50
+    python -m pipeline.train -m model=dpm,dpm_l,direct k=50           # a sweep
+    torchrun --standalone --nproc_per_node=8 -m pipeline.train model=dpm_l k=500   # DDP
+
+Under torchrun every rank reads its own slice of each global batch (``train.batch_size`` is the
+global batch) and rank 0 writes the files.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tqdm import tqdm
+
+from dpm_core.nn.checkpoint import load_training_state, save_checkpoint, state_path
+from dpm_core.nn.models import ModelConfig, build_model
+from dpm_core.nn.train import Trainer, TrainConfig
+from .artifacts import read_json, write_text_atomic
+from .errors import UserError
+from .stage import Stage, derive_seed, entry_point, log, stage_device
+
+NAME = "train"
+LOG_COLUMNS = ("step", "epoch", "train_loss", "val_loss", "points_per_s", "wall_s")
+# Not in the hash: they do not change the loss curve (epochs/max_steps only say where it stops, so a
+# run with more epochs resumes the checkpoint of a shorter one).
+_UNHASHED = ("checkpoint_every", "log_every", "progress", "name", "num_workers", "epochs", "max_steps")
+
+
+class ModelStage(Stage):
+    """A Stage whose manifest lives in the model's folder (a sweep trains several models)."""
+
+    model_dir: Path = None
+
+    @property
+    def stage_dir(self) -> Path:
+        return self.model_dir
+
+
+def _k(cfg: DictConfig):
+    """The K of training: the model's k_range (any-K networks) or the top-level ``k``."""
+    k = cfg.model.get("k_range") or cfg.get("k")
+    if k is None:
+        raise UserError("k: missing (pass k=50, or a model with k_range)")
+    if OmegaConf.is_list(k) or isinstance(k, (list, tuple)):
+        return (int(k[0]), int(k[1]))
+    return int(k)
+
+
+def model_config(cfg: DictConfig, preprocessing: str) -> ModelConfig:
+    m = OmegaConf.to_container(cfg.model, resolve=True)
+    m.pop("k_range", None)  # a training setting kept beside the model it belongs to
+    try:
+        return ModelConfig(**{**m, "preprocessing": preprocessing})
+    except (TypeError, ValueError) as e:
+        raise UserError(f"model: {e}") from None
+
+
+def preprocessing_version(info) -> str:
+    """What the network's input depends on, from a shard's metadata (dpm_core.io.shards)."""
+    m = info.metadata
+    return f"{m.get('format')}/v{m.get('schema_version')}/flux_a={m.get('flux_a')}/{m.get('channels')}"
+
+
+def _distributed(device: str) -> tuple[int, int, str]:
+    """(rank, world size, device) under torchrun (WORLD_SIZE > 1), else (0, 1, device)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world == 1:
+        return 0, 1, device
+    import torch.distributed as dist
+
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    if device.startswith("cuda"):
+        torch.cuda.set_device(local)
+        device = f"cuda:{local}"
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    return dist.get_rank(), world, device
+
+
+def _datasets(cfg, shards: Path, k, world: int, rank: int):
+    from dpm_core.nn.data import ShardDataset
+
+    t = cfg.train
+    if int(t.batch_size) % world:
+        raise UserError(f"train.batch_size: {t.batch_size} must be divisible by the {world} DDP ranks")
+    per_rank = int(t.batch_size) // world
+    out = []
+    for split, shuffle in (("train", True), ("val", False)):
+        d = shards / split
+        if not d.is_dir() or not any(d.glob("*.parquet")):
+            raise UserError(f"{d}: no shard files (run the shard stage first)")
+        ds = ShardDataset(d, per_rank, k, seed=derive_seed(cfg.seed, NAME, split), shuffle=shuffle,
+                          rank=rank, world_size=world, num_workers=int(t.num_workers))
+        if len(ds) == 0 and split == "val":  # few held-out rows: smaller batches, all of them used
+            ds = ShardDataset(d, max(1, ds.rows // world), k, seed=ds.seed, shuffle=False, rank=rank,
+                              world_size=world, num_workers=0)
+        if len(ds) == 0:
+            raise UserError(f"train.batch_size: {t.batch_size} is more than the {ds.rows} rows of {d}")
+        out.append(ds)
+    return out
+
+
+def run(cfg: DictConfig) -> None:
+    from dpm_core.nn.data import ShardLoader
+
+    device = stage_device(cfg)
+    rank, world, device = _distributed(device)
+    t, k = cfg.train, _k(cfg)
+    arch = cfg.model.arch
+    name = t.name or (f"{arch}_k{k}" if isinstance(k, int) else f"{arch}_k{k[0]}-{k[1]}")
+    out = Path(str(cfg.paths.out)).expanduser().resolve()
+    train_ds, val_ds = _datasets(cfg, out / "shards", k, world, rank)
+    mcfg = model_config(cfg, preprocessing_version(train_ds.infos[0]))
+    tcfg = TrainConfig(lr=float(t.lr), loss=str(t.loss), mu=float(t.mu), grad_clip=t.grad_clip,
+                       amp=_auto(t.amp, device), on_bad_batch=str(t.on_bad_batch))
+    hashed = {"model": mcfg.to_dict(), "k": k, "seed": int(cfg.seed), "world_size": world,
+              "train": {key: v for key, v in OmegaConf.to_container(t, resolve=True).items() if key not in _UNHASHED},
+              "shards": [[str(f.relative_to(out)), f.stat().st_size] for f in train_ds.files + val_ds.files]}
+    stage = ModelStage(NAME, cfg, hashed, device=device)
+    stage.model_dir = out / "models" / name
+    final = stage.model_dir / "model.safetensors"
+    done = read_json(stage.model_dir / "_manifest.json") or {}
+    target = {"epochs": int(t.epochs), "max_steps": t.max_steps}
+    if not stage.force and done.get("config_hash") == stage.config_hash and done.get("target") == target \
+            and final.is_file():
+        log(NAME, f"{name}: up to date -> {final}")
+        return
+
+    torch.manual_seed(derive_seed(cfg.seed, NAME, name))  # the same initial weights on every rank
+    model = build_model(mcfg).to(device)
+    trainer = Trainer(model, tcfg, device)
+    loader = ShardLoader(train_ds)
+    val_loader = ShardLoader(val_ds)
+    history: list[list[float]] = []
+    ckpt = stage.model_dir / "checkpoint.safetensors"
+    if state_path(ckpt).is_file() and not stage.force:
+        state = load_training_state(ckpt, model, mcfg, map_location=device)  # refuses another arch
+        if state["header"].get("config_hash") == stage.config_hash:
+            trainer.load_state_dict(state)
+            loader.load_state_dict(state["loader"])
+            history = [list(r) for r in state["history"]]
+            log(NAME, f"{name}: resuming at step {trainer.step} (epoch {loader.state_dict()['epoch']})")
+        else:
+            log(NAME, f"{name}: {state_path(ckpt).name} is from another config; starting over")
+            torch.manual_seed(derive_seed(cfg.seed, NAME, name))
+            model = build_model(mcfg).to(device)
+            trainer = Trainer(model, tcfg, device)
+    if _auto(t.compile, device):
+        trainer.model = torch.compile(trainer.model)
+    if world > 1:
+        trainer.model = torch.nn.parallel.DistributedDataParallel(trainer.model)  # Adam keeps the same tensors
+
+    def checkpoint(path: Path, **extra) -> None:
+        if rank == 0:
+            save_checkpoint(path, trainer.model, mcfg, trainer.step, config_hash=stage.config_hash,
+                            train_state={**trainer.state_dict(), "loader": loader.state_dict(), "history": history},
+                            **extra)
+
+    _train_loop(cfg, stage, trainer, loader, val_loader, history, checkpoint, rank, name)
+    val = next((r[3] for r in reversed(history) if not math.isnan(r[3])), math.nan)
+    checkpoint(final, val_loss=val)
+    if rank == 0:
+        _write_log(stage.model_dir, history)
+        stage.finish(name=name, target=target, steps=trainer.step, val_loss=val, skipped_batches=trainer.skipped,
+                     model=mcfg.to_dict(), world_size=world)
+        log(NAME, f"{name}: {trainer.step} steps, val loss {val:.5g} -> {final}")
+    if world > 1:
+        torch.distributed.destroy_process_group()
+
+
+def _train_loop(cfg, stage, trainer, loader, val_loader, history, checkpoint, rank, name) -> None:
+    """Epochs until train.epochs (or train.max_steps): a CSV row every train.log_every steps,
+    validation and a checkpoint at each epoch end, a checkpoint every train.checkpoint_every."""
+    t = cfg.train
+    max_steps = int(t.max_steps) if t.max_steps else None
+    tty = sys.stderr.isatty() and bool(t.progress) and rank == 0
+    wall0 = history[-1][5] if history else 0.0
+    t0, points, losses = time.time(), 0, []
+    bar = tqdm(total=max_steps or int(t.epochs) * len(loader), initial=trainer.step, desc=f"train {name}",
+               unit="step", file=sys.stderr, disable=not tty, dynamic_ncols=True)
+    while loader.state_dict()["epoch"] < int(t.epochs) and not (max_steps and trainer.step >= max_steps):
+        epoch = loader.state_dict()["epoch"]
+        for batch in loader:
+            where = f"{stage.out / 'shards/train'}: epoch {epoch} batch {loader.state_dict()['position']}"
+            loss = trainer.train_step(batch, where=where)
+            points += len(batch.radius) * int(os.environ.get("WORLD_SIZE", "1"))
+            if loss is not None:
+                losses.append(loss)
+                bar.update(1)
+            if trainer.step % int(t.log_every) == 0 and losses:
+                el = time.time() - t0
+                history.append([trainer.step, epoch, sum(losses) / len(losses), math.nan, points / el, wall0 + el])
+                bar.set_postfix_str(f"loss {history[-1][2]:.4g}, {points / el:.3g} points/s")
+                losses = []
+            if int(t.checkpoint_every) and trainer.step % int(t.checkpoint_every) == 0:
+                checkpoint(stage.model_dir / "checkpoint.safetensors")
+            if max_steps and trainer.step >= max_steps:
+                break
+        val = trainer.evaluate(val_loader)
+        el = time.time() - t0
+        history.append([trainer.step, epoch, math.nan, val, points / max(el, 1e-9), wall0 + el])
+        if not tty and rank == 0:
+            log(NAME, f"{name}: epoch {epoch} step {trainer.step} val loss {val:.5g}")
+        checkpoint(stage.model_dir / "checkpoint.safetensors")
+    bar.close()
+
+
+def _auto(flag, device: str) -> bool:
+    """train.amp / train.compile: true, false, or auto (on for CUDA, off on the CPU)."""
+    return device.startswith("cuda") if str(flag) == "auto" else bool(flag)
+
+
+def _write_log(d: Path, history: list) -> None:
+    fmt = lambda v: "" if isinstance(v, float) and math.isnan(v) else f"{v:.8g}"  # noqa: E731
+    write_text_atomic(d / "train_log.csv", ",".join(LOG_COLUMNS) + "\n" + "".join(
+        f"{int(r[0])},{int(r[1])},{fmt(r[2])},{fmt(r[3])},{r[4]:.6g},{r[5]:.3f}\n" for r in history))
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .artifacts import atomic_path
+
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    for col, label in ((2, "train"), (3, "validation")):
+        pts = [(r[0], r[col]) for r in history if not math.isnan(r[col])]
+        if pts:
+            ax.plot(*zip(*pts), label=label, marker="o" if col == 3 else None, markersize=3)
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss (mu-law radiance)")
+    ax.set_yscale("log")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    with atomic_path(d / "loss_curve.png") as tmp:
+        fig.savefig(tmp)
+    plt.close(fig)
+
+
+main = entry_point(run)
+
+if __name__ == "__main__":
+    main()
