@@ -1,0 +1,140 @@
+"""Training and inference speed of DPM and DPM-L beside the classical PM estimate.
+
+Training: steps/s and points/s (one Adam step on the mu-law loss, batch ``--batch``) for DPM and
+DPM-L at each K. Inference: time to predict ``--points`` shading points (network weights + the
+Eqn. 2 sum, no grad) at each K, eager and ``torch.compile``d, beside the uniform-kernel PM
+estimate on the same K photons (the same tensors, w = 1). Synthetic inputs of the ShardBatch
+shapes (speed does not depend on the values). Reports the compiled-vs-eager max relative
+difference of the radiance (the tolerance a compiled inference must meet: float32 rounding).
+
+    python benchmarks/train.py --device cpu --batch 256 --points 4096 --k 50 500
+    python benchmarks/train.py --device cuda --batch 2000 --points 262144 --k 50 500 --amp
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run from a checkout without install
+
+from dpm_core.nn.models import build_model, estimate_irradiance, preset  # noqa: E402
+from dpm_core.nn.train import Trainer, TrainConfig, predict  # noqa: E402
+
+
+class Batch:
+    """ShardBatch-shaped random tensors (the fields dpm_core.nn.train reads)."""
+
+    def __init__(self, B, K, device, seed=0):
+        g = torch.Generator().manual_seed(seed)
+        self.k = K
+        self.features = (torch.rand(B, K, 9, generator=g) * 2 - 1).to(device)
+        self.flux = (torch.rand(B, K, 3, generator=g) * 1e-3).to(device)
+        self.mask = torch.ones(B, K, dtype=torch.bool, device=device)
+        self.radius = (torch.rand(B, generator=g) * 0.01 + 1e-3).to(device)
+        self.n_emitted = torch.full((B,), 1e6, dtype=torch.float64, device=device)
+        self.n_photons = torch.full((B,), 1e5, dtype=torch.float64, device=device)
+        self.albedo = torch.rand(B, 3, generator=g).to(device)
+        self.gt = torch.rand(B, 3, generator=g).to(device)
+        self.weight = torch.ones(B, device=device)
+
+    def to(self, device):
+        return self
+
+
+def sync(device):
+    if str(device).startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def timed(fn, device, repeat):
+    fn()
+    sync(device)  # warm-up (and compilation)
+    best = math.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        sync(device)
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def bench_train(arch, K, args):
+    torch.manual_seed(0)
+    tr = Trainer(build_model(preset(arch)).to(args.device), TrainConfig(amp=args.amp), args.device)
+    b = Batch(args.batch, K, args.device)
+    steps = args.train_steps
+    dt = timed(lambda: [tr.train_step(b) for _ in range(steps)], args.device, 1) / steps
+    return {"what": "train", "arch": arch, "k": K, "batch": args.batch, "steps_per_s": 1 / dt,
+            "points_per_s": args.batch / dt}
+
+
+def bench_infer(arch, K, args):
+    torch.manual_seed(0)
+    model = build_model(preset(arch)).to(args.device).eval()
+    b = Batch(args.points, K, args.device, seed=1)
+    ctx = torch.autocast("cuda", dtype=torch.bfloat16) if args.amp and args.device.startswith("cuda") else None
+
+    def run(m):
+        with torch.no_grad():
+            if ctx is None:
+                return predict(m, b)[0]
+            with ctx:
+                return predict(m, b)[0]
+
+    rows = []
+    eager = run(model)
+    rows.append({"what": "infer", "arch": arch, "k": K, "mode": "eager", "points": args.points,
+                 "ms": 1e3 * timed(lambda: run(model), args.device, args.repeat)})
+    if args.compile:
+        cm = torch.compile(model)
+        cm.cfg = model.cfg
+        out = run(cm)
+        rel = float(((out - eager).abs() / eager.abs().clamp_min(1e-30)).max())
+        rows.append({"what": "infer", "arch": arch, "k": K, "mode": "compiled", "points": args.points,
+                     "ms": 1e3 * timed(lambda: run(cm), args.device, args.repeat), "max_rel_diff_vs_eager": rel})
+    return rows
+
+
+def bench_pm(K, args):
+    b = Batch(args.points, K, args.device, seed=1)
+    ones = torch.ones(args.points, K, device=args.device)
+
+    def pm():
+        with torch.no_grad():
+            return b.albedo / math.pi * estimate_irradiance(ones, b.flux, b.mask, b.radius, b.n_emitted)
+
+    return {"what": "infer", "arch": "pm_uniform", "k": K, "mode": "eager", "points": args.points,
+            "ms": 1e3 * timed(pm, args.device, args.repeat)}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--batch", type=int, default=2000)
+    p.add_argument("--points", type=int, default=512 * 512)
+    p.add_argument("--k", type=int, nargs="+", default=[50, 500])
+    p.add_argument("--arch", nargs="+", default=["dpm", "dpm_l"])
+    p.add_argument("--train-steps", type=int, default=5)
+    p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--amp", action="store_true", help="bfloat16 autocast (CUDA)")
+    p.add_argument("--no-compile", dest="compile", action="store_false")
+    args = p.parse_args(argv)
+    print(f"# device {args.device}, torch {torch.__version__}, threads {torch.get_num_threads()}", flush=True)
+    for K in args.k:
+        rows = [bench_pm(K, args)]
+        for arch in args.arch:
+            rows.append(bench_train(arch, K, args))
+            rows += bench_infer(arch, K, args)
+        for r in rows:
+            print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}), flush=True)
+
+
+if __name__ == "__main__":
+    main()
