@@ -173,15 +173,15 @@ def run(cfg: DictConfig) -> None:
     if world > 1:
         trainer.model = torch.nn.parallel.DistributedDataParallel(trainer.model)  # Adam keeps the same tensors
 
-    def checkpoint(path: Path, **extra) -> None:
+    def checkpoint(path: Path, with_state: bool = True, **extra) -> None:
         if rank == 0:
+            state = {**trainer.state_dict(), "loader": loader.state_dict(), "history": history} if with_state else None
             save_checkpoint(path, trainer.model, mcfg, trainer.step, config_hash=stage.config_hash,
-                            train_state={**trainer.state_dict(), "loader": loader.state_dict(), "history": history},
-                            **extra)
+                            train_state=state, **extra)
 
     _train_loop(cfg, stage, trainer, loader, val_loader, history, checkpoint, rank, name)
     val = next((r[3] for r in reversed(history) if not math.isnan(r[3])), math.nan)
-    checkpoint(final, val_loss=val)
+    checkpoint(final, with_state=False, val_loss=val)  # weights only: small, for inference and data/models/
     if rank == 0:
         _write_log(stage.model_dir, history)
         stage.finish(name=name, target=target, steps=trainer.step, val_loss=val, skipped_batches=trainer.skipped,

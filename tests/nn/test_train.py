@@ -296,6 +296,14 @@ def test_stage_trains_resumes_and_refuses_another_architecture(tmp_path):
     a, b = _log(d), _log(other / "models" / "dpm_k16")
     assert [r["train_loss"] for r in a] == [r["train_loss"] for r in b]
     assert [r["val_loss"] for r in a] == [r["val_loss"] for r in b]
+    # stopped mid-epoch (step 4 of 3-step epochs), resumed: the same training losses
+    mid = tmp_path / "mid"
+    mid.mkdir()
+    (mid / "shards").symlink_to(tmp_path / "shards")
+    stage.run(_stage_cfg(mid, *common, "train.epochs=3", "train.max_steps=4"))
+    stage.run(_stage_cfg(mid, *common, "train.epochs=3"))
+    c = _log(mid / "models" / "dpm_k16")
+    assert [r["train_loss"] for r in c if r["train_loss"]] == [r["train_loss"] for r in b if r["train_loss"]]
 
     with pytest.raises(ArtifactError, match=r"checkpoint\.state\.pt: model\.arch: checkpoint has 'dpm'"):
         stage.run(_stage_cfg(tmp_path, *common, "model=dpm_l", "train.name=dpm_k16", "train.epochs=4"))
