@@ -4,7 +4,7 @@ PY := .venv/bin/python
 STAMP := .venv/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 ARGS ?=
 
-.PHONY: setup demo test test-all bench scenes trace gt shard run clean
+.PHONY: setup demo test test-all bench scenes trace gt shard train run clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || python3 -m venv .venv
@@ -24,7 +24,7 @@ test: setup
 test-all: setup
 	$(PY) -m pytest -q $(ARGS)
 
-scenes trace gt shard: setup
+scenes trace gt shard train: setup
 	$(PY) -m pipeline.$@ $(ARGS)
 
 run: setup
@@ -37,6 +37,7 @@ bench: setup
 	$(PY) benchmarks/density.py --device cpu --queries 4096 --photons 100000
 	$(PY) benchmarks/gt.py --device cpu --paths 1e6 --per-pass 50000 --width 64 --height 64
 	$(PY) benchmarks/shard.py --device cpu --photons 100000 --queries 2048 --rows 8192
+	$(PY) benchmarks/train.py --device cpu --batch 128 --points 1024 --k 50 500
 	$(PY) benchmarks/estimators.py --device cpu --size 48 --reference 4e6 --scene data/scenes/glass_ball.yaml data/scenes/rings.yaml data/scenes/water_pool.yaml
 
 clean:

@@ -11,6 +11,8 @@ defaults:
   - trace: default
   - gt: default
   - shard: default
+  - model: dpm
+  - train: default
   - _self_
   - experiment: null
   - override hydra/launcher: basic
@@ -20,6 +22,7 @@ seed: 0                # base seed; each stage derives per-scene/per-pass seeds 
 device: auto           # auto | cpu | cuda[:N]
 force: false           # redo work whose manifest says it is up to date
 stages: [scenes, trace, gt]   # what `python -m pipeline.run` runs, in order
+k: 50                  # K nearest photons per shading point (train; a model with k_range overrides it)
 
 hydra:
   job:

@@ -26,6 +26,7 @@ from typing import Any, Optional
 from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from dpm_core.nn.config import ModelConfig, TrainConfig, preset
 from dpm_core.scene import ProceduralConfig
 from .errors import UserError
 
@@ -131,6 +132,52 @@ class ShardConfig:
     compression: str = "zstd"    # Parquet codec: zstd | lz4 | snappy | none
 
 
+def _library_fields(cls: type, skip: tuple = (), types: dict | None = None) -> list:
+    """(name, type, field) of a library dataclass, defaults included, for a config group."""
+    hints = typing.get_type_hints(cls)
+    out = []
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        tp = (types or {}).get(f.name, hints[f.name])
+        default = list(f.default) if isinstance(f.default, tuple) else f.default
+        out.append((f.name, tp, field(default_factory=lambda d=default: d) if isinstance(default, list)
+                    else field(default=default)))
+    return out
+
+
+# ``model``: the library's ModelConfig (the preprocessing version comes from the shards) plus
+# ``k_range``, the K range of a one-network-for-every-K model (null: the top-level ``k``).
+# Options: model=dpm | dpm_l | direct | dpm_any_k (see MODEL_PRESETS).
+ModelGroup = dataclasses.make_dataclass("ModelGroup", [
+    *_library_fields(ModelConfig, skip=("preprocessing",),
+                     types={"extractor": list[int], "predictor": list[int]}),
+    ("k_range", Optional[list[int]], field(default=None)),
+])
+MODEL_PRESETS = {
+    "dpm": {},
+    "dpm_l": {},
+    "direct": {},
+    "dpm_any_k": {"any_k": True, "k_range": [8, 500]},
+}
+
+# ``train``: the library's TrainConfig plus what only the stage needs. ``amp`` / ``compile``:
+# true | false | auto (on for CUDA, off on the CPU).
+TrainGroup = dataclasses.make_dataclass("TrainGroup", [
+    ("name", Optional[str], field(default=None)),   # folder under <out>/models/; null = <arch>_k<K>
+    *_library_fields(TrainConfig, skip=("amp",)),
+    ("amp", str, field(default="auto")),     # bfloat16 autocast of the network
+    ("batch_size", int, field(default=2000, metadata=_range(1, 10**7))),  # global, split over DDP ranks
+    ("epochs", int, field(default=100, metadata=_range(1))),     # paper: 6000 (500 scenes x 512^2 points)
+    ("max_steps", Optional[int], field(default=None, metadata=_range(1))),  # stop earlier (null: all epochs)
+    ("compile", str, field(default="false")),
+    ("checkpoint_every", int, field(default=1000, metadata=_range(1))),   # steps (and one every epoch end)
+    ("log_every", int, field(default=50, metadata=_range(1))),   # steps per CSV row
+    ("num_workers", int, field(default=0, metadata=_range(0, 256))),  # DataLoader workers per rank
+    ("progress", bool, field(default=True)),  # tqdm bar on a terminal
+])
+
+
 @dataclass
 class RootConfig:
     name: str = "default"        # experiment name: the run folder is <paths.root>/<name>
@@ -145,6 +192,9 @@ class RootConfig:
     trace: TraceConfig = field(default_factory=TraceConfig)
     gt: GtConfig = field(default_factory=GtConfig)
     shard: ShardConfig = field(default_factory=ShardConfig)
+    k: int = field(default=50, metadata=_range(1, 4096))   # K nearest photons per shading point (train)
+    model: ModelGroup = field(default_factory=ModelGroup)
+    train: TrainGroup = field(default_factory=TrainGroup)
 
 
 GROUPS = {f.name: f.default_factory for f in dataclasses.fields(RootConfig) if f.default_factory is not dataclasses.MISSING
@@ -158,7 +208,14 @@ def register() -> None:
 
     cs = ConfigStore.instance()
     for name, cls in GROUPS.items():
-        cs.store(group=name, name="default", node=OmegaConf.to_container(OmegaConf.structured(cls)))
+        if name != "model":
+            cs.store(group=name, name="default", node=OmegaConf.to_container(OmegaConf.structured(cls)))
+    for name, extra in MODEL_PRESETS.items():
+        arch = "dpm" if name == "dpm_any_k" else name
+        node = {**OmegaConf.to_container(OmegaConf.structured(ModelGroup)),
+                **{k: (list(v) if isinstance(v, tuple) else v)
+                   for k, v in dataclasses.asdict(preset(arch)).items() if k != "preprocessing"}, **extra}
+        cs.store(group="model", name=name, node=node)
 
 
 def validate(cfg: DictConfig) -> DictConfig:

@@ -14,7 +14,7 @@ from .errors import UserError
 from .stage import entry_point
 
 # Known stages, in pipeline order; later issues append to this list.
-STAGES = ("scenes", "trace", "gt", "shard")
+STAGES = ("scenes", "trace", "gt", "shard", "train")
 
 
 def run(cfg: DictConfig) -> None:

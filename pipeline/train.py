@@ -230,7 +230,10 @@ def _train_loop(cfg, stage, trainer, loader, val_loader, history, checkpoint, ra
 
 def _auto(flag, device: str) -> bool:
     """train.amp / train.compile: true, false, or auto (on for CUDA, off on the CPU)."""
-    return device.startswith("cuda") if str(flag) == "auto" else bool(flag)
+    flag = str(flag).lower()
+    if flag not in ("auto", "true", "false"):
+        raise UserError(f"train.amp/compile: expected true, false or auto, got {flag!r}")
+    return device.startswith("cuda") if flag == "auto" else flag == "true"
 
 
 def _write_log(d: Path, history: list) -> None:

@@ -2,7 +2,8 @@
 # CPU smoke run: a few tiny scenes through every stage in minutes.
 name: smoke
 device: cpu
-stages: [scenes, trace, gt, shard]
+stages: [scenes, trace, gt, shard, train]
+k: 16
 procedural:
   count: 3
   width: 32
@@ -21,3 +22,8 @@ shard:
   points_per_scene: 128
   k_max: 32
   row_group_rows: 256
+  split: {train: 0.6, val: 0.4, test: 0.0, seed: 0}   # with seed 0: 2 train scenes, 1 val scene
+train:
+  batch_size: 64
+  epochs: 2
+  log_every: 1

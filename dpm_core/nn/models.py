@@ -34,52 +34,18 @@ missing information.
 
 from __future__ import annotations
 
-import dataclasses
 import math
-from dataclasses import dataclass
 
 import torch
 from torch import nn
 from torch.nn import functional as F
 
 from dpm_core.density.kernels import DEFAULT_MIN_RADIUS
+from dpm_core.nn.config import ARCHS, ModelConfig, preset  # noqa: F401  (re-exported)
 
-ARCHS = ("dpm", "dpm_l", "direct")
 N_FEATURES = 9
 _LOG_N0, _LOG_K0 = math.log(1e5), math.log(50.0)  # centres of the scalar inputs
 _SOFTPLUS_INV_1 = math.log(math.e - 1.0)  # softplus(this) = 1: the uniform kernel
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    """Everything that fixes a network's parameter shapes and meaning (stored in checkpoints)."""
-
-    arch: str = "dpm"  # dpm | dpm_l | direct
-    extractor: tuple[int, ...] = (64, 64, 32)  # per-photon widths; the last is the feature size
-    predictor: tuple[int, ...] = (64, 32)  # hidden widths of the head (its output layer adds 1)
-    any_k: bool = False  # log K is an input (one network for every K)
-    preprocessing: str = "unknown"  # dpm_core.nn.features version the inputs were made with
-    mu: float = 5000.0  # mu-law constant (the direct head predicts tone-mapped radiance)
-
-    def __post_init__(self) -> None:
-        if self.arch not in ARCHS:
-            raise ValueError(f"model.arch: expected one of {list(ARCHS)}, got {self.arch!r}")
-        object.__setattr__(self, "extractor", tuple(int(w) for w in self.extractor))
-        object.__setattr__(self, "predictor", tuple(int(w) for w in self.predictor))
-        if len(self.extractor) != 3 or len(self.predictor) != 2 or min(self.extractor + self.predictor) < 1:
-            raise ValueError(f"model: extractor needs 3 and predictor 2 positive widths (six layers), "
-                             f"got {self.extractor}, {self.predictor}")
-
-    @property
-    def n_scalars(self) -> int:
-        return 2 if self.any_k else 1
-
-    def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "ModelConfig":
-        return cls(**{f.name: d[f.name] for f in dataclasses.fields(cls) if f.name in d})
 
 
 def mlp(widths: list[int], last_relu: bool) -> nn.Sequential:
@@ -163,14 +129,6 @@ def build_model(cfg: ModelConfig | dict) -> nn.Module:
     """The network ``cfg`` describes (a ``ModelConfig`` or its dict form)."""
     cfg = cfg if isinstance(cfg, ModelConfig) else ModelConfig.from_dict(dict(cfg))
     return Direct(cfg) if cfg.arch == "direct" else DPM(cfg)
-
-
-def preset(arch: str, **kw) -> ModelConfig:
-    """The default widths of ``dpm``, ``dpm_l`` (4x every hidden width) and ``direct``."""
-    scale = 4 if arch == "dpm_l" else 1
-    base = ModelConfig()
-    return ModelConfig(arch=arch, extractor=tuple(scale * w for w in base.extractor),
-                       predictor=tuple(scale * w for w in base.predictor), **kw)
 
 
 # ------------------------------------------------------------------------- the estimator

@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import contextlib
 import math
-from dataclasses import dataclass
 
 import torch
 import torch.distributed as dist
 
 from dpm_core.errors import InputError
 from dpm_core.nn.checkpoint import unwrap
+from dpm_core.nn.config import TrainConfig  # noqa: F401  (re-exported)
 from dpm_core.nn.loss import inverse_mulaw, mulaw, tonemapped_loss
 from dpm_core.nn.models import direct_log_scale, estimate_irradiance
 
@@ -31,20 +31,6 @@ _CHECKED = ("features", "flux", "radius", "n_emitted", "n_photons", "albedo", "g
 
 class BadBatchError(InputError):
     """A batch with NaN/inf in a field, or a non-finite loss; the message names where and which."""
-
-
-@dataclass
-class TrainConfig:
-    lr: float = 1e-4
-    loss: str = "l1"  # l1 | l2 on mu-law tone-mapped radiance
-    mu: float = 5000.0
-    amp: bool = False  # bfloat16 autocast of the network (CUDA); the estimator stays float32
-    grad_clip: float | None = None  # max gradient norm, None = off
-    on_bad_batch: str = "error"  # error: raise BadBatchError | skip: count it and go on
-
-    def __post_init__(self) -> None:
-        if self.on_bad_batch not in ("error", "skip"):
-            raise ValueError(f"train.on_bad_batch: expected error or skip, got {self.on_bad_batch!r}")
 
 
 def first_bad_field(batch) -> str | None:

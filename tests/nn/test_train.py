@@ -214,33 +214,16 @@ def test_ddp_two_processes_match_one(batches):
 
 
 def _stage_cfg(out, *overrides):
-    """The composed config of ``python -m pipeline.train`` (model/train groups merged in when the
-    root config does not list them yet)."""
+    """The composed, validated config of ``python -m pipeline.train <overrides>``."""
     from hydra import compose, initialize_config_dir
-    from omegaconf import OmegaConf, open_dict
 
-    from pipeline.stage import CONF_DIR
+    from pipeline import config
+    from pipeline.stage import CONF_DIR, register_configs
 
+    register_configs()
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose("config", overrides=[f"paths.out={out}", "device=cpu"])
-    with open_dict(cfg):
-        for group, option in (("model", "dpm"), ("train", "default")):
-            if group not in cfg:
-                cfg[group] = OmegaConf.load(f"{CONF_DIR}/{group}/{option}.yaml")
-        cfg.setdefault("k", 50)
-        for o in overrides:
-            key, value = o.split("=", 1)
-            if key == "model":
-                cfg.model = OmegaConf.load(f"{CONF_DIR}/model/{value}.yaml")
-            else:
-                OmegaConf.update(cfg, key, yaml_value(value), force_add=True)
-    return cfg
-
-
-def yaml_value(v):
-    import yaml
-
-    return yaml.safe_load(v)
+        cfg = compose("config", overrides=[f"paths.out={out}", "device=cpu", *overrides])
+    return config.validate(cfg)
 
 
 def _write_shards(root, K=16):

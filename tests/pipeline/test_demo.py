@@ -29,6 +29,9 @@ def test_smoke_experiment_end_to_end(tmp_path):
                 assert read_photons(d / f).n_emitted == 20_000
     shards = sorted((tmp_path / "shards").glob("*/*.parquet"))
     assert len(shards) == 3                                  # one file per scene at smoke size
+    model = tmp_path / "models" / "dpm_k16"
+    for f in ("model.safetensors", "train_log.csv", "loss_curve.png", "_manifest.json"):
+        assert (model / f).is_file(), f
     for stage in ("scenes", "trace", "gt", "shard"):
         assert (tmp_path / "stages" / stage / "_manifest.json").is_file()
     # The demo is resumable: a second run does nothing.

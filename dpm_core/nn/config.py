@@ -1,0 +1,63 @@
+"""The settings of the networks and of training, as plain dataclasses (no torch import), so that
+configs (``pipeline/config.py``) and checkpoint headers can use them without loading torch."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+ARCHS = ("dpm", "dpm_l", "direct")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Everything that fixes a network's parameter shapes and meaning (stored in checkpoints)."""
+
+    arch: str = "dpm"  # dpm | dpm_l | direct
+    extractor: tuple[int, ...] = (64, 64, 32)  # per-photon widths; the last is the feature size
+    predictor: tuple[int, ...] = (64, 32)  # hidden widths of the head (its output layer adds 1)
+    any_k: bool = False  # log K is an input (one network for every K)
+    preprocessing: str = "unknown"  # dpm_core.nn.features version the inputs were made with
+    mu: float = 5000.0  # mu-law constant (the direct head predicts tone-mapped radiance)
+
+    def __post_init__(self) -> None:
+        if self.arch not in ARCHS:
+            raise ValueError(f"model.arch: expected one of {list(ARCHS)}, got {self.arch!r}")
+        object.__setattr__(self, "extractor", tuple(int(w) for w in self.extractor))
+        object.__setattr__(self, "predictor", tuple(int(w) for w in self.predictor))
+        if len(self.extractor) != 3 or len(self.predictor) != 2 or min(self.extractor + self.predictor) < 1:
+            raise ValueError(f"model: extractor needs 3 and predictor 2 positive widths (six layers), "
+                             f"got {self.extractor}, {self.predictor}")
+
+    @property
+    def n_scalars(self) -> int:
+        return 2 if self.any_k else 1
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        return cls(**{f.name: d[f.name] for f in dataclasses.fields(cls) if f.name in d})
+
+
+def preset(arch: str, **kw) -> ModelConfig:
+    """The default widths of ``dpm``, ``dpm_l`` (4x every hidden width) and ``direct``."""
+    scale = 4 if arch == "dpm_l" else 1
+    base = ModelConfig()
+    return ModelConfig(arch=arch, extractor=tuple(scale * w for w in base.extractor),
+                       predictor=tuple(scale * w for w in base.predictor), **kw)
+
+
+@dataclass
+class TrainConfig:
+    lr: float = 1e-4
+    loss: str = "l1"  # l1 | l2 on mu-law tone-mapped radiance
+    mu: float = 5000.0
+    amp: bool = False  # bfloat16 autocast of the network (CUDA); the estimator stays float32
+    grad_clip: float | None = None  # max gradient norm, None = off
+    on_bad_batch: str = "error"  # error: raise BadBatchError | skip: count it and go on
+
+    def __post_init__(self) -> None:
+        if self.on_bad_batch not in ("error", "skip"):
+            raise ValueError(f"train.on_bad_batch: expected error or skip, got {self.on_bad_batch!r}")
