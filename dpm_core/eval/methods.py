@@ -1,0 +1,338 @@
+"""A registry of radiance estimators for the evaluation, each timed in three parts.
+
+A method turns one photon budget (``n_paths`` emitted light paths of run ``seed``) into caustic
+radiance at the shading points, ``[Q, 3]`` float64 W m^-2 sr^-1, and reports its wall time split
+into **tracing** (photon tracing), **search** (neighbour search) and **estimation** (kernel sums,
+networks, radiance). All work stays on the device; each part ends with a device synchronisation.
+
+* ``pm_<kernel>_k<K>``: one photon map of the whole budget, the K nearest same-side photons,
+  the uniform / cone / Epanechnikov kernel (kNN bandwidth). Methods of one budget share the map
+  and the kNN of a K: each reports the shared costs as its own, since it would pay them alone.
+* ``ppm``, ``sppm``, ``appm``: the same light paths (same seed, consecutive path offsets) split
+  into ``passes`` passes of fresh photons (at least 1, at most ``max_passes``, about
+  ``pass_paths`` paths each: the radius shrinks with passes, not with paths per pass). Their
+  gather fuses search and estimate and is timed as **search**; estimation is the final radiance.
+  ``sppm`` gathers at the G-buffer's fixed points each pass (the renderer has no jittered camera
+  pass yet), so it equals ``ppm`` up to float rounding.
+* learned methods (DPM networks) through :func:`register_learned`: kNN as for PM, features per
+  the training contract, ``predict_weights(features, mask, **info) -> weights [Q, K]``, and the
+  estimator ``E = 1/(N pi r^2) sum_i w_i Phi_i`` (:func:`dpm_core.density.learned_estimate`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import warp as wp
+
+from dpm_core.density import appm_pass, gather_neighbours, kernel_estimate, knn, learned_estimate, ppm_pass, radiance, sppm_pass
+from dpm_core.groundtruth import init_state
+from dpm_core.render import PhotonBuffers, trace_photons_device
+
+KERNELS = ("uniform", "cone", "epanechnikov")
+PROGRESSIVE = ("ppm", "sppm", "appm")
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Method parameters shared by every budget (units: paths, pixel footprints)."""
+
+    ks: tuple[int, ...] = (50,)
+    pass_paths: int = 100_000      # target emitted paths per progressive pass
+    max_passes: int = 256
+    radius_px: float = 4.0         # PPM/SPPM/APPM initial radius, pixel footprints
+    alpha: float = 2.0 / 3.0
+    chunk_paths: int = 1 << 22     # paths per tracing launch (a budget may span many)
+    trace_kw: dict = field(default_factory=dict)   # max_depth, max_stored, rr_depth
+
+
+@dataclass
+class Points:
+    """The shading points ([Q, 3] float32 world position m, unit normal, albedo x throughput)."""
+
+    position: np.ndarray
+    normal: np.ndarray
+    albedo: np.ndarray
+    camera: object
+    device: str
+
+    def __post_init__(self) -> None:
+        self.wp_position = wp.array(np.ascontiguousarray(self.position, np.float32), dtype=wp.vec3, device=self.device)
+        self.wp_normal = wp.array(np.ascontiguousarray(self.normal, np.float32), dtype=wp.vec3, device=self.device)
+
+
+@dataclass
+class PhotonMap:
+    position: wp.array
+    wi: wp.array
+    flux: wp.array
+    normal: wp.array
+    n_photons: int
+    n_emitted: int
+
+
+@dataclass
+class Result:
+    """One method's estimate at one budget: radiance [Q, 3] (W m^-2 sr^-1), the stored photons it
+    used, and the time split (seconds)."""
+
+    radiance: np.ndarray
+    photons: int
+    paths: int
+    t_trace: float
+    t_search: float
+    t_estimate: float
+    info: dict = field(default_factory=dict)
+
+    @property
+    def t_total(self) -> float:
+        return self.t_trace + self.t_search + self.t_estimate
+
+
+def _sync(device: str) -> float:
+    wp.synchronize_device(device)
+    return time.perf_counter()
+
+
+def trace_map(dscene, n_paths: int, seed: int, chunk_paths: int, path_offset: int = 0, **trace_kw) -> PhotonMap:
+    """All photons of paths ``path_offset ..`` + ``n_paths`` of run ``seed``, in device memory,
+    traced in launches of at most ``chunk_paths`` (the concatenation equals one launch)."""
+    dev = dscene.device
+    buffers = PhotonBuffers(dev)
+    parts = []
+    for start in range(0, n_paths, chunk_paths):
+        m = min(chunk_paths, n_paths - start)
+        dp = trace_photons_device(dscene, m, seed, path_offset=path_offset + start, buffers=buffers, **trace_kw)
+        arrays = [dp.position, dp.wi, dp.flux, dp.normal]
+        parts.append(arrays if n_paths <= chunk_paths else [wp.clone(a) for a in arrays])
+    if len(parts) == 1:
+        return PhotonMap(*parts[0], n_photons=parts[0][0].shape[0], n_emitted=n_paths)
+    n = sum(p[0].shape[0] for p in parts)
+    out = [wp.empty(n, dtype=wp.vec3, device=dev) for _ in range(4)]
+    off = 0
+    for p in parts:
+        for dst, src in zip(out, p):
+            if src.shape[0]:
+                wp.copy(dst, src, dest_offset=off, src_offset=0, count=src.shape[0])
+        off += p[0].shape[0]
+    return PhotonMap(*out, n_photons=n, n_emitted=n_paths)
+
+
+class Budget:
+    """One photon budget at one scene's shading points: traces the shared photon map and the
+    shared kNN of each K on first use, and remembers their times."""
+
+    def __init__(self, dscene, points: Points, n_paths: int, seed: int, settings: Settings):
+        self.dscene, self.points, self.n_paths, self.seed, self.settings = dscene, points, int(n_paths), int(seed), settings
+        self._map: tuple[PhotonMap, float] | None = None
+        self._knn: dict[int, tuple] = {}
+
+    def photon_map(self) -> tuple[PhotonMap, float]:
+        if self._map is None:
+            t0 = _sync(self.points.device)
+            pm = trace_map(self.dscene, self.n_paths, self.seed, self.settings.chunk_paths, **self.settings.trace_kw)
+            self._map = (pm, _sync(self.points.device) - t0)
+        return self._map
+
+    def neighbours(self, k: int):
+        """(KnnResult, neighbour flux [Q, K, 3], search seconds) for this budget's map."""
+        if k not in self._knn:
+            pm, _ = self.photon_map()
+            p = self.points
+            t0 = _sync(p.device)
+            nb = knn(p.wp_position, p.wp_normal, pm.position, pm.normal, k)
+            flux = gather_neighbours(nb.index, pm.flux)
+            self._knn[k] = (nb, flux, _sync(p.device) - t0)
+        return self._knn[k]
+
+    def passes(self) -> list[int]:
+        """Emitted paths of each progressive pass (sums to the budget)."""
+        s = self.settings
+        n = max(1, min(s.max_passes, math.ceil(self.n_paths / s.pass_paths), self.n_paths))
+        q, r = divmod(self.n_paths, n)
+        return [q + (i < r) for i in range(n)]
+
+
+@dataclass(frozen=True)
+class Method:
+    name: str
+    family: str                       # pm | progressive | learned
+    run: Callable[[Budget], Result]
+    params: dict = field(default_factory=dict)
+
+
+def _pm(kernel: str, k: int) -> Callable[[Budget], Result]:
+    def run(b: Budget) -> Result:
+        pm, t_trace = b.photon_map()
+        nb, flux, t_search = b.neighbours(k)
+        t0 = _sync(b.points.device)
+        E = kernel_estimate(flux, nb.dist2, b.n_paths, kernel=kernel)
+        L = np.asarray(b.points.albedo, np.float64) / math.pi * E.numpy()
+        return Result(L, pm.n_photons, b.n_paths, t_trace, t_search, _sync(b.points.device) - t0, {"k": k})
+    return run
+
+
+def _progressive(kind: str) -> Callable[[Budget], Result]:
+    def run(b: Budget) -> Result:
+        p, s = b.points, b.settings
+        state = init_state(p.camera, p.position, p.normal, s.radius_px, s.alpha, p.device)
+        t_trace = t_search = 0.0
+        photons = offset = 0
+        sizes = b.passes()
+        for m in sizes:
+            t0 = _sync(p.device)
+            pm = trace_map(b.dscene, m, b.seed, s.chunk_paths, path_offset=offset, **s.trace_kw)
+            t1 = _sync(p.device)
+            if kind == "appm":
+                appm_pass(state, pm.position, pm.flux, pm.normal, n_emitted=m)
+            elif kind == "sppm":
+                sppm_pass(state, p.wp_position, p.wp_normal, pm.position, pm.flux, pm.normal, n_emitted=m)
+            else:
+                ppm_pass(state, pm.position, pm.flux, pm.normal, n_emitted=m)
+            t2 = _sync(p.device)
+            t_trace, t_search = t_trace + t1 - t0, t_search + t2 - t1
+            photons, offset = photons + pm.n_photons, offset + m
+        t0 = _sync(p.device)
+        L = radiance(state, p.albedo)
+        return Result(L, photons, b.n_paths, t_trace, t_search, _sync(p.device) - t0, {"passes": len(sizes)})
+    return run
+
+
+def classical_methods(settings: Settings) -> dict[str, Method]:
+    out = {}
+    for k in settings.ks:
+        for kern in KERNELS:
+            out[f"pm_{kern}_k{k}"] = Method(f"pm_{kern}_k{k}", "pm", _pm(kern, k), {"kernel": kern, "k": k})
+    for kind in PROGRESSIVE:
+        out[kind] = Method(kind, "progressive", _progressive(kind))
+    return out
+
+
+# ------------------------------------------------------------------------- learned methods
+
+_LEARNED: dict[str, tuple[Callable, int, Callable | None]] = {}
+
+
+def register_learned(name: str, predict_weights: Callable, k: int, features: Callable | None = None) -> None:
+    """Register a learned estimator under ``name``: ``predict_weights(features, mask, *, radius,
+    n_emitted, n_photons, k) -> [Q, K]`` kernel weights (numpy or torch), given ``features``
+    [Q, K, 9] float32 and ``mask`` [Q, K] bool (numpy). ``features(points, photon_map, knn)``
+    builds the features; default :func:`contract_features` (the training batch's layout)."""
+    if not name or name in KERNELS or name in PROGRESSIVE or name.startswith("pm_"):
+        raise ValueError(f"register_learned: name {name!r} is empty or taken by a classical method")
+    if int(k) < 1:
+        raise ValueError(f"register_learned: k must be >= 1, got {k}")
+    _LEARNED[name] = (predict_weights, int(k), features)
+
+
+def unregister_learned(name: str) -> None:
+    _LEARNED.pop(name, None)
+
+
+def _learned(predict: Callable, k: int, features: Callable | None) -> Callable[[Budget], Result]:
+    def run(b: Budget) -> Result:
+        pm, t_trace = b.photon_map()
+        nb, flux, t_search = b.neighbours(k)
+        t0 = _sync(b.points.device)
+        feats, mask, r = (features or contract_features)(b.points, pm, nb)
+        w = predict(feats, mask, radius=r, n_emitted=float(b.n_paths), n_photons=float(pm.n_photons), k=k)
+        w = np.where(mask, np.asarray(w.detach().cpu().numpy() if hasattr(w, "detach") else w, np.float32), 0.0)
+        E = learned_estimate(w.astype(np.float32), flux.numpy(), nb.dist2.numpy(), b.n_paths)
+        L = np.asarray(b.points.albedo, np.float64) / math.pi * np.asarray(E, np.float64)
+        return Result(L, pm.n_photons, b.n_paths, t_trace, t_search, _sync(b.points.device) - t0, {"k": k})
+    return run
+
+
+def _frame(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Tangent t and bitangent b of unit normals n [Q, 3] (Duff et al. 2017: continuous, branch-free)."""
+    sign = np.where(n[:, 2] >= 0, 1.0, -1.0)
+    a = -1.0 / (sign + n[:, 2])
+    bb = n[:, 0] * n[:, 1] * a
+    t = np.stack([1 + sign * n[:, 0] ** 2 * a, sign * bb, -sign * n[:, 0]], 1)
+    b = np.stack([bb, sign + n[:, 1] ** 2 * a, -n[:, 1]], 1)
+    return t, b
+
+
+def contract_features(points: Points, pm: PhotonMap, nb) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(features [Q, K, 9], mask [Q, K], radius [Q])`` as the training batch defines them:
+    neighbour offset in the shading point's frame (t, b, n) / r, incoming direction in that frame,
+    flux mapped by t(u) = (log(u+a) - log a) / (log(u+a) - log a + 1), a = 0.01, then 2t - 1;
+    padding 0. To be replaced by ``dpm_core.nn.features`` when it lands (same layout)."""
+    idx = nb.index.numpy()
+    mask = idx >= 0
+    safe = np.where(mask, idx, 0)
+    pos, wi, flux = (a.numpy().reshape(-1, 3)[safe] for a in (pm.position, pm.wi, pm.flux))
+    d2 = np.where(mask, nb.dist2.numpy(), 0.0)
+    r = np.maximum(np.sqrt(d2.max(1)), 1e-6).astype(np.float32)
+    n = points.normal.astype(np.float64)
+    t, b = _frame(n)
+    frame = np.stack([t, b, n], 1)                                   # [Q, 3, 3] rows t, b, n
+    rel = np.einsum("qij,qkj->qki", frame, pos - points.position[:, None, :]) / r[:, None, None]
+    loc_wi = np.einsum("qij,qkj->qki", frame, wi)
+    a = 0.01
+    lu = np.log(np.maximum(flux, 0.0) + a) - math.log(a)
+    f = np.concatenate([rel, loc_wi, 2 * lu / (lu + 1) - 1], 2)
+    return np.where(mask[..., None], f, 0.0).astype(np.float32), mask, r
+
+
+def available(settings: Settings) -> dict[str, Method]:
+    out = classical_methods(settings)
+    for name, (predict, k, feats) in _LEARNED.items():
+        out[name] = Method(name, "learned", _learned(predict, k, feats), {"k": k})
+    return out
+
+
+def select(names, settings: Settings) -> list[Method]:
+    """The methods named (``pm_uniform`` means that kernel at every K of ``settings.ks``), in the
+    order given; an unknown name is a ValueError listing the known ones."""
+    have = available(settings)
+    out: list[Method] = []
+    for name in names:
+        hits = [have[name]] if name in have else [m for n, m in have.items() if n.startswith(f"{name}_k")]
+        if not hits:
+            raise ValueError(f"unknown method {name!r} (known: {sorted(have)} and pm_<kernel> for every K)")
+        out += [m for m in hits if m not in out]
+    return out
+
+
+# ------------------------------------------------------------------------- budgets, running
+
+
+def warm_up(dscene, points: Points, methods: list[Method], settings: Settings, paths: int = 2048) -> None:
+    """Run every method once on a tiny budget, untimed: Warp compiles its kernels on first use
+    (seconds), which must not land in any method's measured time."""
+    b = Budget(dscene, points, paths, 0x7EA, settings)
+    for m in methods:
+        m.run(b)
+
+
+def calibrate(dscene, n_paths: int, seed: int, settings: Settings) -> tuple[float, float]:
+    """``(paths per second, stored photons per path)`` of this scene on this device, from one
+    timed trace of ``n_paths`` (after :func:`warm_up`): converts time and photon budgets to paths."""
+    t0 = _sync(dscene.device)
+    pm = trace_map(dscene, n_paths, seed, settings.chunk_paths, **settings.trace_kw)
+    dt = max(_sync(dscene.device) - t0, 1e-9)
+    return n_paths / dt, pm.n_photons / n_paths
+
+
+def budget_paths(kind: str, value: float, paths_per_s: float, photons_per_path: float, max_paths: int) -> int:
+    """Emitted paths of a budget: ``time`` (seconds of tracing at the calibrated rate) or
+    ``photons`` (stored photons at the calibrated photons per path), in ``[1, max_paths]``."""
+    if kind == "time":
+        n = value * paths_per_s
+    elif kind == "photons":
+        n = value / photons_per_path if photons_per_path > 0 else max_paths
+    else:
+        raise ValueError(f"budget kind: expected 'time' or 'photons', got {kind!r}")
+    return int(min(max(1, math.ceil(n)), max_paths))
+
+
+def scatter(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """[Q, 3] values at the shading points -> [H, W, 3] float32 image, 0 elsewhere."""
+    img = np.zeros(mask.shape + (3,), np.float32)
+    img[mask] = values
+    return img
