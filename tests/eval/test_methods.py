@@ -1,0 +1,115 @@
+"""The method registry on real Warp kernels (CPU): every classical method converges to the
+closed-form planar-mirror caustic as photons grow; the learned-method hook with unit weights is
+exactly uniform PM; chunked tracing equals one launch; budget conversions."""
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from mirror import analytic_floor_radiance, mirror_scene  # noqa: E402
+
+from dpm_core.eval import methods as M  # noqa: E402
+from dpm_core.render import build_device_scene, render_gbuffer  # noqa: E402
+from dpm_core.scene import parse_scene  # noqa: E402
+
+BUDGETS = (20_000, 80_000, 320_000)   # emitted paths; x4 per step
+
+
+@pytest.fixture(scope="module")
+def mirror():
+    scene = parse_scene(mirror_scene(16))
+    ds = build_device_scene(scene, "cpu")
+    gb = render_gbuffer(ds)
+    m = gb.mask > 0.5
+    assert m.all()
+    pts = M.Points(gb.position[m], gb.normal[m], gb.albedo[m], scene.camera, "cpu")
+    want = analytic_floor_radiance(pts.position[:, 0].astype(np.float64), pts.position[:, 2].astype(np.float64))
+    return ds, pts, want
+
+
+def test_every_classical_method_converges_to_the_mirror_caustic(mirror):
+    """Mean squared relative error against the closed form at 20k, 80k, 320k paths (~0.93 stored
+    photons a path, ~1.8% of them in view).
+
+    PM is consistent only if K grows with N while K/N -> 0, so K doubles as N quadruples (K ~
+    sqrt N): the variance ~1/K halves and the squared bias ~(K/N)^2 falls 4x, so the error should
+    fall to <= 0.5x per step. (At a fixed K the error stalls at the ~1/K variance floor: that is
+    the estimator, not a failure.) The progressive methods run passes of 20k paths (1, 4, 16
+    passes): PPM's MSE ~ passes^(-2/3), 0.4x per step (APPM = PPM during its 4 warm-up passes).
+    Noise margin: 256 points with overlapping neighbourhoods (~100 independent ones) give the MSE
+    a ~15% relative sampling error, so an expected 0.4-0.5x step can measure up to ~0.65x; we
+    require < 0.75x per step, and the largest budget at least 4x better than the smallest."""
+    ds, pts, want = mirror
+    errs: dict[str, list[float]] = {}
+    for i, n in enumerate(BUDGETS):
+        settings = M.Settings(ks=(8 * 2 ** i,), pass_paths=20_000)
+        b = M.Budget(ds, pts, n, seed=7, settings=settings)
+        for m in M.classical_methods(settings).values():
+            r = m.run(b)
+            assert r.paths == n and r.photons > 0.8 * n and min(r.t_trace, r.t_search, r.t_estimate) >= 0
+            np.testing.assert_allclose(r.radiance[:, 0], r.radiance[:, 2], rtol=1e-6)   # grey scene
+            name = m.name.rsplit("_k", 1)[0] if m.family == "pm" else m.name
+            errs.setdefault(name, []).append(float(np.mean((r.radiance[:, 0] - want) ** 2 / want ** 2)))
+    assert set(errs) == {"pm_uniform", "pm_cone", "pm_epanechnikov", "ppm", "sppm", "appm"}
+    for name, e in errs.items():
+        assert e[1] < 0.75 * e[0] and e[2] < 0.75 * e[1], (name, e)
+        assert e[2] < 0.25 * e[0], (name, e)
+    np.testing.assert_allclose(errs["sppm"], errs["ppm"], rtol=1e-6)   # fixed points: SPPM == PPM
+
+
+def test_learned_hook_with_unit_weights_is_uniform_pm(mirror):
+    ds, pts, _ = mirror
+    seen = {}
+
+    def predict(features, mask, *, radius, n_emitted, n_photons, k):
+        seen.update(features=features, mask=mask, radius=radius, n_photons=n_photons, k=k)
+        return np.ones(mask.shape, np.float32)
+
+    M.register_learned("unit", predict, k=16)
+    try:
+        settings = M.Settings(ks=(16,))
+        b = M.Budget(ds, pts, 40_000, seed=3, settings=settings)
+        methods = {m.name: m for m in M.select(["pm_uniform", "unit"], settings)}
+        assert list(methods) == ["pm_uniform_k16", "unit"] and methods["unit"].family == "learned"
+        ref, got = methods["pm_uniform_k16"].run(b), methods["unit"].run(b)
+    finally:
+        M.unregister_learned("unit")
+    np.testing.assert_allclose(got.radiance, ref.radiance, rtol=1e-6)
+    f, mask = seen["features"], seen["mask"]
+    assert f.shape == (len(pts.position), 16, 9) and f.dtype == np.float32 and mask.all()
+    assert np.abs(f).max() <= 1.0 + 1e-5                 # the contract: every feature in [-1, 1]
+    assert np.abs(f[..., 2]).max() < 1e-4                 # photons lie on the floor: no normal offset
+    np.testing.assert_allclose(np.linalg.norm(f[..., 3:6], axis=-1), 1.0, atol=1e-5)   # unit wi
+    assert np.max(np.linalg.norm(f[..., 0:2], axis=-1)) == pytest.approx(1.0, abs=1e-5)  # K-th on the rim
+    assert seen["n_photons"] == got.photons and seen["k"] == 16
+    with pytest.raises(ValueError, match="taken"):
+        M.register_learned("ppm", predict, k=16)
+
+
+def test_chunked_tracing_equals_one_launch(mirror):
+    ds = mirror[0]
+    one = M.trace_map(ds, 5000, 11, chunk_paths=1 << 20)
+    many = M.trace_map(ds, 5000, 11, chunk_paths=700)
+    assert one.n_photons == many.n_photons > 0 and one.n_emitted == many.n_emitted == 5000
+    for a, b in ((one.position, many.position), (one.flux, many.flux), (one.wi, many.wi)):
+        np.testing.assert_array_equal(a.numpy(), b.numpy())
+
+
+def test_budgets_and_passes():
+    assert M.budget_paths("time", 0.5, 2e6, 0.1, 10**9) == 1_000_000
+    assert M.budget_paths("photons", 15_000, 2e6, 0.1, 10**9) == 150_000
+    assert M.budget_paths("photons", 15_000, 2e6, 0.1, 1000) == 1000      # clipped at max_paths
+    with pytest.raises(ValueError, match="kind"):
+        M.budget_paths("paths", 1, 1, 1, 1)
+    b = M.Budget(None, None, 1_000_003, 0, M.Settings(pass_paths=100_000, max_passes=8))
+    sizes = b.passes()
+    assert len(sizes) == 8 and sum(sizes) == 1_000_003 and max(sizes) - min(sizes) <= 1
+    assert M.Budget(None, None, 3, 0, M.Settings(pass_paths=1)).passes() == [1, 1, 1]
+    with pytest.raises(ValueError, match="unknown method"):
+        M.select(["pm_gauss"], M.Settings())
+    names = [m.name for m in M.select(["pm_cone", "appm", "pm_cone_k50"], M.Settings(ks=(50, 500)))]
+    assert names == ["pm_cone_k50", "pm_cone_k500", "appm"]

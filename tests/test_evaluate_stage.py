@@ -1,0 +1,171 @@
+"""Stages evaluate + report on a tiny real run folder: the glass-ball scene at 24x24 through the
+real trace and gt stages (in-process, the same compose + validate as the entry points), every
+classical method plus a learned one registered through the plugin hook, two time and two photon
+budgets; then the report built from it."""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pyarrow.csv as pacsv
+import pyarrow.parquet as pq
+import pytest
+import yaml
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from dpm_core.errors import InputError
+from dpm_core.eval import methods as M
+from dpm_core.eval import summary
+from dpm_core.io import read_exr
+from pipeline import config
+from pipeline.stage import CONF_DIR, register_configs
+
+ROOT = Path(__file__).resolve().parent.parent
+EVAL = {"methods": ["pm_uniform", "pm_cone", "pm_epanechnikov", "ppm", "sppm", "appm", "unit"], "k": [8],
+        "time_budgets_s": [0.01, 0.04], "photon_budgets": [2000, 8000], "calibration_paths": 20000,
+        "pass_paths": 4000, "max_passes": 8, "plugins": ["test_evaluate_stage:register_unit"]}
+
+
+def register_unit(evaluate_cfg) -> None:
+    """A learned method with unit weights (exactly uniform PM at its K): the plugin hook's test."""
+    M.register_learned("unit", lambda f, mask, **kw: np.ones(mask.shape, np.float32), k=int(evaluate_cfg.k[0]))
+
+
+def make_cfg(out: Path, scene: Path, evaluate: dict | None = None, report: dict | None = None):
+    register_configs()
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose("config", overrides=["device=cpu", f"paths.out={out}", f"scenes.file={scene}",
+                                           "trace.sets.train.seeds=0", "trace.sets.eval.seeds=0",
+                                           "gt.paths=400000", "gt.paths_per_pass=20000"])
+    cfg = config.validate(cfg)
+    # The groups evaluate/report, as a command line's evaluate.k=[8] would set them once they are
+    # registered in pipeline.config (pipeline.eval_config.group reads either).
+    OmegaConf.set_struct(cfg, False)
+    cfg.evaluate = OmegaConf.merge(cfg.get("evaluate") or {}, evaluate if evaluate is not None else EVAL)
+    cfg.report = OmegaConf.merge(cfg.get("report") or {}, report or {"inset_px": 8})
+    return cfg
+
+
+def run(cfg, *stages: str) -> None:
+    import importlib
+
+    for s in stages:
+        importlib.import_module(f"pipeline.{s}").run(cfg)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("eval")
+    src = yaml.safe_load((ROOT / "data" / "scenes" / "glass_ball.yaml").read_text())
+    src["camera"]["width"] = src["camera"]["height"] = 24
+    scene = root / "glass_ball.yaml"
+    scene.write_text(yaml.safe_dump(src))
+    out = root / "run"
+    cfg = make_cfg(out, scene)
+    try:
+        run(cfg, "trace", "gt", "evaluate", "report")
+    finally:
+        M.unregister_learned("unit")
+    return out, scene
+
+
+def test_metrics_table(tiny):
+    out, _ = tiny
+    rows = pq.read_table(out / "eval" / "metrics.parquet").to_pylist()
+    csv = pacsv.read_csv(out / "eval" / "metrics.csv").to_pylist()
+    assert len(rows) == len(csv) == 7 * 4                     # methods x budgets, one scene
+    assert {r["method"] for r in rows} == {"pm_uniform_k8", "pm_cone_k8", "pm_epanechnikov_k8", "ppm", "sppm",
+                                          "appm", "unit"}
+    for r in rows:
+        assert r["relmse"] >= 0 and 0 < r["flip"] <= 1 and r["ssim"] <= 1 and math.isfinite(r["psnr"])
+        assert r["t_total"] == pytest.approx(r["t_trace"] + r["t_search"] + r["t_estimate"])
+        assert min(r["t_trace"], r["t_search"], r["t_estimate"]) >= 0
+        if r["budget_kind"] == "photons" and r["family"] != "progressive":
+            # paths from the calibration's photons per path (20k-path trace: ~2% noise)
+            assert abs(r["photons"] / r["budget"] - 1) < 0.15, r
+    by = {(r["method"], r["budget_kind"], r["budget"]): r for r in rows}
+    for (m, kind, b), r in by.items():
+        if m == "unit":   # w = 1 is exactly the uniform kernel at the same K and photons
+            assert r["relmse"] == pytest.approx(by[("pm_uniform_k8", kind, b)]["relmse"], rel=1e-5)
+    # The images: radiance EXR matches the metrics' input (relMSE recomputed from the files).
+    d = out / "scenes" / "glass_ball"
+    gt = read_exr(d / "gt.exr", ["RGB"])[0]["RGB"]
+    mask = read_exr(d / "gbuffer.exr", ["mask.Y"])[0]["mask.Y"] > 0.5
+    r = rows[0]
+    img = read_exr(out / "eval" / "glass_ball" / f"{r['image']}.exr", ["RGB"])[0]["RGB"]
+    from dpm_core.eval.metrics import relmse
+
+    assert relmse(img, gt, mask) == pytest.approx(r["relmse"], rel=1e-5)
+    for r in rows:
+        for suffix in (".exr", ".png", "_err.png"):
+            assert (out / "eval" / "glass_ball" / f"{r['image']}{suffix}").is_file()
+
+
+def test_report_builds_and_links_resolve(tiny):
+    out, _ = tiny
+    md = (out / "eval" / "report.md").read_text()
+    for heading in ("## Scene glass_ball", "### Ground truth convergence", "### Equal photons",
+                    "### Equal time (measured", "### Equal time (interpolated", "### Equal quality", "### Images",
+                    "## Hardware and packages"):
+        assert heading in md
+    assert "Reference method: **unit**, the best learned method" in md
+    assert "flip-evaluator" in md and "scikit-image" in md
+    links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md)
+    assert {"glass_ball/curves.png", "glass_ball/grid.png"} <= set(links)
+    for link in links:
+        assert (out / "eval" / link).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    html = (out / "eval" / "report.html").read_text()
+    assert html.count("<table>") == md.count("\n|---")       # same tables
+    assert "<b>unit</b>" in html
+
+
+def test_rerun_skips_and_keeps_the_table(tiny, capsys):
+    out, scene = tiny
+    before = (out / "eval" / "metrics.csv").read_bytes()
+    cfg = make_cfg(out, scene)
+    try:
+        run(cfg, "evaluate")
+    finally:
+        M.unregister_learned("unit")
+    assert "0 evaluated, 1 up to date" in capsys.readouterr().out
+    assert (out / "eval" / "metrics.csv").read_bytes() == before
+
+
+def test_bad_config_and_missing_inputs(tiny, tmp_path):
+    out, scene = tiny
+    cases = [({**EVAL, "methods": ["pm_gauss"]}, "evaluate.methods: unknown method 'pm_gauss'"),
+             ({**EVAL, "k": [0]}, "evaluate.k: every entry"),
+             ({**EVAL, "metrics": ["mse"]}, "evaluate.metrics: unknown"),
+             ({**EVAL, "plugins": ["no_such_module:f"]}, "evaluate.plugins: cannot load"),
+             ({**EVAL, "radius_px": -1.0}, "evaluate.radius_px: must be in (0, 1e+06], got -1.0"),
+             ({**EVAL, "max_pases": 3}, "evaluate.max_pases")]
+    try:
+        for ev, msg in cases:
+            with pytest.raises(InputError, match=re.escape(msg)):
+                run(make_cfg(out, scene, ev), "evaluate")
+    finally:
+        M.unregister_learned("unit")
+    with pytest.raises(InputError, match=re.escape("report.metric: expected one of")):
+        run(make_cfg(out, scene, report={"metric": "mse"}), "report")
+    with pytest.raises(InputError, match="report.reference: reference method 'dpm'"):
+        run(make_cfg(out, scene, report={"reference": "dpm"}), "report")
+    fresh = tmp_path / "fresh"
+    with pytest.raises(InputError, match="metrics.parquet: missing"):
+        run(make_cfg(fresh, scene), "report")
+    with pytest.raises(InputError, match="no scene has gt.exr"):
+        run(make_cfg(fresh, scene, {**EVAL, "plugins": [], "methods": ["ppm"]}), "trace", "evaluate")
+
+
+def test_reference_falls_back_to_the_best_classical_method():
+    rows = [{"method": m, "family": f, "budget_kind": "photons", "budget": b, "photons": b, "t_total": b / 1e4,
+             "relmse": e * (b / 1e3) ** -0.5} for m, f, e in (("pm_a", "pm", 2.0), ("ppm", "progressive", 1.0))
+            for b in (1e3, 4e3, 16e3)]
+    ref, why = summary.pick_reference(rows, "relmse")
+    assert ref == "ppm" and "no learned method" in why
+    q = summary.equal_quality(rows, "ppm", "relmse")
+    # pm_a = 2x ppm's error on a slope -1/2 law: it needs 4x the photons for the same error.
+    assert q[-1]["photons"]["pm_a"][0] == ">" and q[0]["photons"]["pm_a"][2] == pytest.approx(4.0)
