@@ -14,8 +14,13 @@ from typing import Optional
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from .config import _check_ranges, _integral_floats, _range
 from .errors import UserError
+
+
+def _range(lo=None, hi=None, *, lo_open=False, hi_open=False) -> dict:
+    """Range metadata in :mod:`pipeline.config`'s format (that module imports this one, so the
+    helper is repeated here rather than imported)."""
+    return {"range": (lo, hi, lo_open, hi_open)}
 
 
 @dataclass
@@ -54,6 +59,7 @@ class ReportConfig:
 def group(cfg: DictConfig, name: str, cls: type):
     """The typed group ``name`` of ``cfg`` (defaults where absent), ranges checked; a bad value
     is a :class:`UserError` naming ``<name>.<key>``."""
+    from .config import _check_ranges, _integral_floats   # late: pipeline.config imports this module
     raw = cfg.get(name) if isinstance(cfg, DictConfig) else None
     node = OmegaConf.to_container(raw, resolve=True) if raw is not None else {}
     try:

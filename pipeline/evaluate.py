@@ -160,6 +160,7 @@ def run(cfg: DictConfig) -> None:
     except ValueError as err:
         raise UserError(f"evaluate.methods: {err}") from None
     hashed = {NAME: OmegaConf.to_container(e, resolve=True), "photons": settings.trace_kw,
+              "methods": {m.name: m.params for m in methods},   # learned methods' tags (weights)
               "seed": int(cfg.seed), "device": device}
     stage = Stage(NAME, cfg, hashed, device=device)
     ids = select_scenes(stage)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import datetime
 import html
+import math
 from pathlib import Path
 
 import numpy as np
@@ -88,8 +89,8 @@ def _equal_quality(rows: list[dict], ref: str, metric: str) -> list:
     for q in summary.equal_quality(rows, ref, metric):
         for n in names:
             (bp, vp, xp), (bs, vs, xs) = q["photons"][n], q["seconds"][n]
-            body.append([summary.fmt(q["target"]), n, _bound(bp, vp), summary.fmt(xp, "x"), _bound(bs, vs, " s"),
-                         summary.fmt(xs, "x")])
+            body.append([summary.fmt(q["target"]), n, _bound(bp, vp), _bound(bp, xp, "x"), _bound(bs, vs, " s"),
+                         _bound(bs, xs, "x")])
     return [("p", f"Photons and seconds each method needs to reach each {metric} error the reference reached "
                   f"(x = times the reference's need; '<=' reached already at the cheapest measured point, "
                   f"'>' not reached within the measured range)."),
@@ -97,7 +98,9 @@ def _equal_quality(rows: list[dict], ref: str, metric: str) -> list:
 
 
 def _bound(b: str, v: float, unit: str = "") -> str:
-    return {"=": "", "<": "<= ", ">": "> "}.get(b, "") + summary.fmt(v, unit) if b != "?" else "n/a"
+    if b == "?" or not math.isfinite(v):
+        return "n/a"
+    return {"=": "", "<": "<= ", ">": "> "}[b] + summary.fmt(v, unit)
 
 
 def _grid(out: Path, sid: str, rows: list[dict], inset: int) -> list:

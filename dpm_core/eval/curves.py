@@ -112,7 +112,8 @@ def speedups(curves: dict[str, tuple[Iterable, Iterable]], reference: str,
              targets: Iterable[float]) -> dict[str, list[tuple[str, float, float]]]:
     """Equal quality: for each method and each target error, ``(bound, cost, cost / reference
     cost)`` -- the cost it needs to reach the target (see :func:`cost_to_reach_bound`) and how many
-    times the reference's cost that is (NaN where either is outside its measured range)."""
+    times the reference's cost that is, bounded the same way as the cost (NaN where the reference
+    itself does not reach the target within its measured range)."""
     targets = list(targets)
     rc, re_ = curves[reference]
     ref_cost = [cost_to_reach(rc, re_, t) for t in targets]
@@ -121,6 +122,7 @@ def speedups(curves: dict[str, tuple[Iterable, Iterable]], reference: str,
         rows = []
         for t, r in zip(targets, ref_cost):
             bound, v = cost_to_reach_bound(c, e, t)
-            rows.append((bound, v, v / r if bound == "=" and r > 0 else math.nan))
+            # A bounded need gives an equally bounded ratio (<= or >); NaN without a reference.
+            rows.append((bound, v, v / r if bound in "=<>" and r > 0 else math.nan))
         out[name] = rows
     return out

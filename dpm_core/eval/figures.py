@@ -57,11 +57,13 @@ def image_grid(columns: list[tuple[str, np.ndarray, np.ndarray | None]], window:
         a0.add_patch(_box(r0, c0, s))
         a0.set_title(label, fontsize=7)
         a1.imshow(img[r0:r0 + s, c0:c0 + s], interpolation="nearest")
-        if err is not None:
-            a2.imshow(err, interpolation="nearest")
         for a in (a0, a1, a2):
             a.set_xticks([])
             a.set_yticks([])
+        if err is not None:
+            a2.imshow(err, interpolation="nearest")
+        else:
+            a2.set_frame_on(False)   # the reference has no error map
     axes[0, 0].set_ylabel("image", fontsize=7)
     axes[1, 0].set_ylabel("brightest caustic (zoom)", fontsize=7)
     axes[2, 0].set_ylabel("relMSE, log 1e-4..1", fontsize=7)

@@ -214,19 +214,22 @@ def classical_methods(settings: Settings) -> dict[str, Method]:
 
 # ------------------------------------------------------------------------- learned methods
 
-_LEARNED: dict[str, tuple[Callable, int, Callable | None]] = {}
+_LEARNED: dict[str, tuple[Callable, int, Callable | None, str]] = {}
 
 
-def register_learned(name: str, predict_weights: Callable, k: int, features: Callable | None = None) -> None:
+def register_learned(name: str, predict_weights: Callable, k: int, features: Callable | None = None,
+                     tag: str = "") -> None:
     """Register a learned estimator under ``name``: ``predict_weights(features, mask, *, radius,
     n_emitted, n_photons, k) -> [Q, K]`` kernel weights (numpy or torch), given ``features``
     [Q, K, 9] float32 and ``mask`` [Q, K] bool (numpy). ``features(points, photon_map, knn)``
-    builds the features; default :func:`contract_features` (the training batch's layout)."""
+    builds the features; default :func:`contract_features` (the training batch's layout).
+    ``tag`` (e.g. the checkpoint's sha256) is recorded with the method, so an evaluation whose
+    weights changed is not skipped as up to date."""
     if not name or name in KERNELS or name in PROGRESSIVE or name.startswith("pm_"):
         raise ValueError(f"register_learned: name {name!r} is empty or taken by a classical method")
     if int(k) < 1:
         raise ValueError(f"register_learned: k must be >= 1, got {k}")
-    _LEARNED[name] = (predict_weights, int(k), features)
+    _LEARNED[name] = (predict_weights, int(k), features, str(tag))
 
 
 def unregister_learned(name: str) -> None:
@@ -281,8 +284,8 @@ def contract_features(points: Points, pm: PhotonMap, nb) -> tuple[np.ndarray, np
 
 def available(settings: Settings) -> dict[str, Method]:
     out = classical_methods(settings)
-    for name, (predict, k, feats) in _LEARNED.items():
-        out[name] = Method(name, "learned", _learned(predict, k, feats), {"k": k})
+    for name, (predict, k, feats, tag) in _LEARNED.items():
+        out[name] = Method(name, "learned", _learned(predict, k, feats), {"k": k, "tag": tag})
     return out
 
 

@@ -70,5 +70,6 @@ def test_speedups_of_two_power_laws():
     assert bound == "=" and need == pytest.approx(16e4) and ratio == pytest.approx(16.0)
     assert out["A"][1][:2] == ("=", pytest.approx(1e8))   # at A's last measured point
     assert out["B"][1][0] == ">"                 # 1e-4 needs 1.6e9 > 1e8 for B: not measured
+    assert out["B"][1][2] == pytest.approx(1.0)   # so more than 1x A's need (a bound, not 16x)
     a, slope = C.power_law_fit(costs, _law(4.0, 0.5, costs))
     assert a == pytest.approx(4.0) and slope == pytest.approx(-0.5)
