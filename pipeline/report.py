@@ -57,7 +57,8 @@ def _gt_section(out: Path, sid: str) -> list:
     c = summary.gt_convergence(gt["radius.Y"][m], pixel_footprint(scene.camera, gb["position.XYZ"][m]),
                                log_rows[:, 1] if log_rows.size else [], log_rows[:, 4] if log_rows.size else [])
     return [("table", ["emitted paths", "passes", "final radius (px, median)", "final radius (px, p90)",
-                       "rel. L1 change, last doubling (bound: sum of logged changes)", "rel. L1 change, last logged step"],
+                       "rel. L1 change, last doubling (bound: sum of logged changes)",
+                       "rel. L1 change, last logged step"],
              [[meta.get("n_emitted", "?"), meta.get("passes", "?"), summary.fmt(c["radius_px_median"]),
                summary.fmt(c["radius_px_p90"]), summary.fmt(c["change_last_doubling"]),
                summary.fmt(c["change_last_pass"])]])]

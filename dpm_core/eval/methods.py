@@ -29,7 +29,8 @@ from typing import Callable
 import numpy as np
 import warp as wp
 
-from dpm_core.density import appm_pass, gather_neighbours, kernel_estimate, knn, learned_estimate, ppm_pass, radiance, sppm_pass
+from dpm_core.density import (appm_pass, gather_neighbours, kernel_estimate, knn, learned_estimate, ppm_pass,
+                              radiance, sppm_pass)
 from dpm_core.groundtruth import init_state
 from dpm_core.render import PhotonBuffers, trace_photons_device
 
@@ -98,11 +99,14 @@ def _sync(device: str) -> float:
     return time.perf_counter()
 
 
-def trace_map(dscene, n_paths: int, seed: int, chunk_paths: int, path_offset: int = 0, **trace_kw) -> PhotonMap:
+def trace_map(dscene, n_paths: int, seed: int, chunk_paths: int, path_offset: int = 0,
+              buffers: PhotonBuffers | None = None, **trace_kw) -> PhotonMap:
     """All photons of paths ``path_offset ..`` + ``n_paths`` of run ``seed``, in device memory,
-    traced in launches of at most ``chunk_paths`` (the concatenation equals one launch)."""
+    traced in launches of at most ``chunk_paths`` (the concatenation equals one launch). With
+    caller-owned ``buffers`` (reused pass after pass), a one-launch map is a view into them that
+    the next call overwrites."""
     dev = dscene.device
-    buffers = PhotonBuffers(dev)
+    buffers = buffers if buffers is not None else PhotonBuffers(dev)
     parts = []
     for start in range(0, n_paths, chunk_paths):
         m = min(chunk_paths, n_paths - start)
@@ -127,7 +131,8 @@ class Budget:
     shared kNN of each K on first use, and remembers their times."""
 
     def __init__(self, dscene, points: Points, n_paths: int, seed: int, settings: Settings):
-        self.dscene, self.points, self.n_paths, self.seed, self.settings = dscene, points, int(n_paths), int(seed), settings
+        self.dscene, self.points, self.settings = dscene, points, settings
+        self.n_paths, self.seed = int(n_paths), int(seed)
         self._map: tuple[PhotonMap, float] | None = None
         self._knn: dict[int, tuple] = {}
 
@@ -183,9 +188,10 @@ def _progressive(kind: str) -> Callable[[Budget], Result]:
         t_trace = t_search = 0.0
         photons = offset = 0
         sizes = b.passes()
+        buffers = PhotonBuffers(p.device)   # device memory reused by every pass, as the gt stage does
         for m in sizes:
             t0 = _sync(p.device)
-            pm = trace_map(b.dscene, m, b.seed, s.chunk_paths, path_offset=offset, **s.trace_kw)
+            pm = trace_map(b.dscene, m, b.seed, s.chunk_paths, path_offset=offset, buffers=buffers, **s.trace_kw)
             t1 = _sync(p.device)
             if kind == "appm":
                 appm_pass(state, pm.position, pm.flux, pm.normal, n_emitted=m)

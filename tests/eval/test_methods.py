@@ -2,7 +2,6 @@
 closed-form planar-mirror caustic as photons grow; the learned-method hook with unit weights is
 exactly uniform PM; chunked tracing equals one launch; budget conversions."""
 
-import math
 import sys
 from pathlib import Path
 
