@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from mirror import analytic_floor_radiance, mirror_scene  # noqa: E402
+from eval_mirror import analytic_floor_radiance, mirror_scene  # noqa: E402
 
 from dpm_core.eval import methods as M  # noqa: E402
 from dpm_core.render import build_device_scene, render_gbuffer  # noqa: E402
