@@ -23,6 +23,7 @@ set; pixels outside the mask are ignored, whatever they hold.
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 
@@ -122,6 +123,10 @@ def flip_exposures(y, mask) -> dict:
 def flip_hdr(x, y, mask=None) -> float:
     """Mean HDR-FLIP error over the shading points (0 = identical; in [0, 1]); exposure range
     from :func:`flip_exposures`."""
+    # flip-evaluator ships its own libgomp; next to torch's (loaded by then) the two runtimes'
+    # threads spin against each other and a call took 200x longer (0.6 s instead of 3 ms at
+    # 24x24, measured). Passive waiting, read when flip's runtime loads on first import, fixes it.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     import flip_evaluator
 
     x, y, m = _prepare(x, y, mask)
