@@ -35,8 +35,11 @@ class EvaluateConfig:
     k: list[int] = field(default_factory=lambda: [50, 500])        # PM's K (the networks' K)
     time_budgets_s: list[float] = field(default_factory=lambda: [0.1, 1.0, 10.0])
     photon_budgets: list[int] = field(default_factory=lambda: [15_000, 150_000, 1_500_000])
-    calibration_paths: int = field(default=1 << 20, metadata=_range(1, 2**31))
-    max_paths: int = field(default=1 << 31, metadata=_range(1, 2**40))   # a budget is clipped here
+    calibration_paths: int = field(default=1 << 20, metadata=_range(1, 2**31))  # first calibration trace
+    calibration_s: float = field(default=0.05, metadata=_range(0))    # x4 paths until a trace lasts this
+    # A budget is clipped here (and flagged): our tracer does ~3e9 paths/s on an H100, so the
+    # paper's 10 s would be ~3e10 paths, far beyond device memory for the photons.
+    max_paths: int = field(default=1 << 30, metadata=_range(1, 2**40))
     chunk_paths: int = field(default=1 << 22, metadata=_range(1, 2**28))  # paths per tracing launch
     pass_paths: int = field(default=1_000_000, metadata=_range(1))  # progressive: paths per pass
     max_passes: int = field(default=256, metadata=_range(1, 10**6))

@@ -111,13 +111,15 @@ def evaluate_scene(stage: Stage, sid: str, e, settings: M.Settings, methods: lis
     dscene = build_device_scene(scene, stage.device)
     pts = M.Points(gb["position.XYZ"][mask], gb["normal.XYZ"][mask], gb["albedo.RGB"][mask], scene.camera, stage.device)
     M.warm_up(dscene, pts, methods, settings)
-    rate, ppp = M.calibrate(dscene, int(e.calibration_paths), derive_seed(stage.cfg.seed, sid, NAME, "cal"), settings)
+    rate, ppp, cal_paths = M.calibrate(dscene, int(e.calibration_paths), derive_seed(stage.cfg.seed, sid, NAME, "cal"),
+                                       settings, float(e.calibration_s), int(e.max_paths))
     budgets = [("time", float(t)) for t in e.time_budgets_s] + [("photons", float(p)) for p in e.photon_budgets]
     scale = exposure(gt, mask)
     write_png(out / "gt.png", tonemap(gt, scale, mask))
     files, rows = ["gt.png"], []
     for kind, value in budgets:
         paths = M.budget_paths(kind, value, rate, ppp, int(e.max_paths))
+        clipped = paths >= int(e.max_paths)   # more paths than evaluate.max_paths allows
         b = M.Budget(dscene, pts, paths, derive_seed(stage.cfg.seed, sid, NAME, kind, value), settings)
         tag = f"{kind}{value:g}"
         for m in methods:
@@ -128,7 +130,7 @@ def evaluate_scene(stage: Stage, sid: str, e, settings: M.Settings, methods: lis
             scores = compute_metrics(img, gt, mask, tuple(e.metrics))
             rows.append({"scene": sid, "method": m.name, "family": m.family, "k": r.info.get("k", 0),
                          "passes": r.info.get("passes", 0), "budget_kind": kind, "budget": value,
-                         "paths": paths, "photons": r.photons, "t_trace": r.t_trace, "t_search": r.t_search,
+                         "paths": paths, "clipped": clipped, "photons": r.photons, "t_trace": r.t_trace, "t_search": r.t_search,
                          "t_estimate": r.t_estimate, "t_total": r.t_total, **scores,
                          "image": f"{m.name}__{tag}" if e.images else ""})
             if e.images:
@@ -136,10 +138,11 @@ def evaluate_scene(stage: Stage, sid: str, e, settings: M.Settings, methods: lis
                 write_png(out / f"{m.name}__{tag}.png", tonemap(img, scale, mask))
                 write_png(out / f"{m.name}__{tag}_err.png", _error_png(relmse_map(img, gt, mask), mask))
                 files += [f"{m.name}__{tag}{s}" for s in (".exr", ".png", "_err.png")]
-        log(NAME, f"{sid}: {tag}: {paths} paths, {rows[-1]['photons']} photons (last method), "
+        log(NAME, f"{sid}: {tag}: {paths} paths{' (clipped at evaluate.max_paths)' if clipped else ''}, {rows[-1]['photons']} photons (last method), "
                   + ", ".join(f"{x['method']} {x['relmse']:.3g}" for x in rows[-len(methods):]))
     _write_table(out / "metrics.parquet", rows)
-    return rows, files + ["metrics.parquet"], {"paths_per_s": rate, "photons_per_path": ppp}
+    return rows, files + ["metrics.parquet"], {"paths_per_s": rate, "photons_per_path": ppp,
+                                               "calibration_paths": cal_paths}
 
 
 def _write_table(path: Path, rows: list[dict], csv: Path | None = None) -> None:

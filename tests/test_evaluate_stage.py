@@ -83,7 +83,7 @@ def test_metrics_table(tiny):
     for r in rows:
         assert r["relmse"] >= 0 and 0 < r["flip"] <= 1 and r["ssim"] <= 1 and math.isfinite(r["psnr"])
         assert r["t_total"] == pytest.approx(r["t_trace"] + r["t_search"] + r["t_estimate"])
-        assert min(r["t_trace"], r["t_search"], r["t_estimate"]) >= 0
+        assert min(r["t_trace"], r["t_search"], r["t_estimate"]) >= 0 and not r["clipped"]
         if r["budget_kind"] == "photons" and r["family"] != "progressive":
             # paths from the calibration's photons per path (20k-path trace: ~2% noise)
             assert abs(r["photons"] / r["budget"] - 1) < 0.15, r

@@ -319,18 +319,26 @@ def warm_up(dscene, points: Points, methods: list[Method], settings: Settings, p
         m.run(b)
 
 
-def calibrate(dscene, n_paths: int, seed: int, settings: Settings) -> tuple[float, float]:
-    """``(paths per second, stored photons per path)`` of this scene on this device, from one
-    timed trace of ``n_paths`` (after :func:`warm_up`): converts time and photon budgets to paths."""
-    t0 = _sync(dscene.device)
-    pm = trace_map(dscene, n_paths, seed, settings.chunk_paths, **settings.trace_kw)
-    dt = max(_sync(dscene.device) - t0, 1e-9)
-    return n_paths / dt, pm.n_photons / n_paths
+def calibrate(dscene, n_paths: int, seed: int, settings: Settings, min_seconds: float = 0.0,
+              max_paths: int = 1 << 30) -> tuple[float, float, int]:
+    """``(paths per second, stored photons per path, paths traced)`` of this scene on this device
+    (after :func:`warm_up`): converts time and photon budgets to paths. Starts with ``n_paths``
+    and quadruples until one timed trace lasts ``min_seconds`` (launch overhead would otherwise
+    dominate on a GPU, where 1M paths take ~0.3 ms) or reaches ``max_paths``."""
+    n = max(1, int(n_paths))
+    while True:
+        t0 = _sync(dscene.device)
+        pm = trace_map(dscene, n, seed, settings.chunk_paths, **settings.trace_kw)
+        dt = max(_sync(dscene.device) - t0, 1e-9)
+        if dt >= min_seconds or n >= max_paths:
+            return n / dt, pm.n_photons / n, n
+        n = int(min(max_paths, 4 * n))
 
 
 def budget_paths(kind: str, value: float, paths_per_s: float, photons_per_path: float, max_paths: int) -> int:
     """Emitted paths of a budget: ``time`` (seconds of tracing at the calibrated rate) or
-    ``photons`` (stored photons at the calibrated photons per path), in ``[1, max_paths]``."""
+    ``photons`` (stored photons at the calibrated photons per path), in ``[1, max_paths]`` (the
+    caller compares with ``max_paths`` to tell a clipped budget)."""
     if kind == "time":
         n = value * paths_per_s
     elif kind == "photons":

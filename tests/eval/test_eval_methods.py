@@ -98,6 +98,15 @@ def test_chunked_tracing_equals_one_launch(mirror):
         np.testing.assert_array_equal(a.numpy(), b.numpy())
 
 
+def test_calibration_grows_until_it_is_timed(mirror):
+    ds = mirror[0]
+    s = M.Settings()
+    rate, ppp, n = M.calibrate(ds, 1000, 5, s, min_seconds=0.0)
+    assert n == 1000 and rate > 0 and 0.8 < ppp <= 1.0 + 1e-9     # ~0.93 stored photons a path here
+    _, _, n = M.calibrate(ds, 1000, 5, s, min_seconds=1e6, max_paths=16_000)
+    assert n == 16_000                                            # 1000 -> 4000 -> 16000, then capped
+
+
 def test_budgets_and_passes():
     assert M.budget_paths("time", 0.5, 2e6, 0.1, 10**9) == 1_000_000
     assert M.budget_paths("photons", 15_000, 2e6, 0.1, 10**9) == 150_000
