@@ -16,7 +16,10 @@ networks, radiance). All work stays on the device; each part ends with a device 
   pass yet), so it equals ``ppm`` up to float rounding.
 * learned methods (DPM networks) through :func:`register_learned`: kNN as for PM, features per
   the training contract, ``predict_weights(features, mask, **info) -> weights [Q, K]``, and the
-  estimator ``E = 1/(N pi r^2) sum_i w_i Phi_i`` (:func:`dpm_core.density.learned_estimate`).
+  estimator ``E = 1/(N pi r^2) sum_i w_i Phi_i`` (:func:`dpm_core.density.learned_estimate`);
+  or, ``direct=True``, the callable's irradiance as is (the paper's direct baseline). Their
+  **estimation** time includes building the features (host numpy by default: pass the device
+  ``features`` builder of ``dpm_core.nn.features`` once it exists, or DPM pays transfers).
 """
 
 from __future__ import annotations
@@ -220,37 +223,45 @@ def classical_methods(settings: Settings) -> dict[str, Method]:
 
 # ------------------------------------------------------------------------- learned methods
 
-_LEARNED: dict[str, tuple[Callable, int, Callable | None, str]] = {}
+_LEARNED: dict[str, tuple[Callable, int, Callable | None, str, bool]] = {}
 
 
 def register_learned(name: str, predict_weights: Callable, k: int, features: Callable | None = None,
-                     tag: str = "") -> None:
+                     tag: str = "", direct: bool = False) -> None:
     """Register a learned estimator under ``name``: ``predict_weights(features, mask, *, radius,
     n_emitted, n_photons, k) -> [Q, K]`` kernel weights (numpy or torch), given ``features``
     [Q, K, 9] float32 and ``mask`` [Q, K] bool (numpy). ``features(points, photon_map, knn)``
     builds the features; default :func:`contract_features` (the training batch's layout).
     ``tag`` (e.g. the checkpoint's sha256) is recorded with the method, so an evaluation whose
-    weights changed is not skipped as up to date."""
+    weights changed is not skipped as up to date. ``direct=True``: the callable returns the
+    irradiance itself, [Q, 3] W/m^2 (the paper's direct-prediction baseline), not kernel weights."""
     if not name or name in KERNELS or name in PROGRESSIVE or name.startswith("pm_"):
         raise ValueError(f"register_learned: name {name!r} is empty or taken by a classical method")
     if int(k) < 1:
         raise ValueError(f"register_learned: k must be >= 1, got {k}")
-    _LEARNED[name] = (predict_weights, int(k), features, str(tag))
+    _LEARNED[name] = (predict_weights, int(k), features, str(tag), bool(direct))
 
 
 def unregister_learned(name: str) -> None:
     _LEARNED.pop(name, None)
 
 
-def _learned(predict: Callable, k: int, features: Callable | None) -> Callable[[Budget], Result]:
+def _host(a) -> np.ndarray:
+    return a.detach().cpu().numpy() if hasattr(a, "detach") else np.asarray(a)
+
+
+def _learned(predict: Callable, k: int, features: Callable | None, direct: bool) -> Callable[[Budget], Result]:
     def run(b: Budget) -> Result:
         pm, t_trace = b.photon_map()
         nb, flux, t_search = b.neighbours(k)
         t0 = _sync(b.points.device)
         feats, mask, r = (features or contract_features)(b.points, pm, nb)
-        w = predict(feats, mask, radius=r, n_emitted=float(b.n_paths), n_photons=float(pm.n_photons), k=k)
-        w = np.where(mask, np.asarray(w.detach().cpu().numpy() if hasattr(w, "detach") else w, np.float32), 0.0)
-        E = learned_estimate(w.astype(np.float32), flux.numpy(), nb.dist2.numpy(), b.n_paths)
+        out = predict(feats, mask, radius=r, n_emitted=float(b.n_paths), n_photons=float(pm.n_photons), k=k)
+        if direct:
+            E = _host(out).astype(np.float64).reshape(-1, 3)
+        else:
+            w = np.where(mask, _host(out).astype(np.float32), 0.0).astype(np.float32)
+            E = learned_estimate(w, flux.numpy(), nb.dist2.numpy(), b.n_paths)
         L = np.asarray(b.points.albedo, np.float64) / math.pi * np.asarray(E, np.float64)
         return Result(L, pm.n_photons, b.n_paths, t_trace, t_search, _sync(b.points.device) - t0, {"k": k})
     return run
@@ -290,8 +301,8 @@ def contract_features(points: Points, pm: PhotonMap, nb) -> tuple[np.ndarray, np
 
 def available(settings: Settings) -> dict[str, Method]:
     out = classical_methods(settings)
-    for name, (predict, k, feats, tag) in _LEARNED.items():
-        out[name] = Method(name, "learned", _learned(predict, k, feats), {"k": k, "tag": tag})
+    for name, (predict, k, feats, tag, direct) in _LEARNED.items():
+        out[name] = Method(name, "learned", _learned(predict, k, feats, direct), {"k": k, "tag": tag, "direct": direct})
     return out
 
 

@@ -89,6 +89,19 @@ def test_learned_hook_with_unit_weights_is_uniform_pm(mirror):
         M.register_learned("ppm", predict, k=16)
 
 
+def test_direct_learned_method_returns_its_irradiance(mirror):
+    ds, pts, _ = mirror
+    E0 = 0.85   # W/m^2, any constant
+
+    M.register_learned("direct", lambda f, mask, **kw: np.full((mask.shape[0], 3), E0), k=4, direct=True)
+    try:
+        (m,) = M.select(["direct"], M.Settings(ks=(4,)))
+        r = m.run(M.Budget(ds, pts, 5000, seed=1, settings=M.Settings(ks=(4,))))
+    finally:
+        M.unregister_learned("direct")
+    np.testing.assert_allclose(r.radiance, pts.albedo / np.pi * E0, rtol=1e-6)   # L = albedo / pi * E
+
+
 def test_chunked_tracing_equals_one_launch(mirror):
     ds = mirror[0]
     one = M.trace_map(ds, 5000, 11, chunk_paths=1 << 20)
