@@ -148,9 +148,16 @@ def build(out: Path, rc) -> list:
                      f"{hw.get('device', '?')}: {hw.get('device_name', '?')})."),
                ("p", "Metrics over shading points only: relMSE = mean((x - y)^2 / (y^2 + 0.01)) over pixels and "
                      "RGB channels; PSNR and SSIM (scikit-image) on linear radiance with data_range = the ground "
-                     "truth's maximum RGB value; FLIP = mean HDR-FLIP (flip-evaluator). Times: tracing + neighbour "
-                     "search + estimation on the same device, after an untimed warm-up."),
+                     "truth's maximum RGB value; FLIP = mean HDR-FLIP (flip-evaluator; FLIP's exposure-range formula "
+                     "on the ground truth's lit shading points). Times: tracing + neighbour search + estimation "
+                     "on the same device, after an untimed warm-up; methods of one budget share the photon map "
+                     "and kNN and each reports those shared times as its own. SPPM gathers at the G-buffer's "
+                     "fixed points (no jittered camera pass yet), so it equals PPM up to rounding."),
                ("p", f"Reference method: **{ref}**, {why}. Curves and tables use {metric}.")]
+    methods, head = summary.headline(rows, metric)
+    b += [("h2", "Summary"), ("p", f"{metric} at each scene's largest budget (lower is better for relmse/flip, "
+                                   f"higher for psnr/ssim)."),
+          ("table", ["scene", "budget", *methods, "best"], head)]
     for sid in sorted({r["scene"] for r in rows}):
         rs = [r for r in rows if r["scene"] == sid]
         b += [("h2", f"Scene {sid}"), ("h3", "Ground truth convergence"), *_gt_section(out, sid),

@@ -108,7 +108,7 @@ def test_metrics_table(tiny):
 def test_report_builds_and_links_resolve(tiny):
     out, _ = tiny
     md = (out / "eval" / "report.md").read_text()
-    for heading in ("## Scene glass_ball", "### Ground truth convergence", "### Equal photons",
+    for heading in ("## Summary", "## Scene glass_ball", "### Ground truth convergence", "### Equal photons",
                     "### Equal time (measured", "### Equal time (interpolated", "### Equal quality", "### Images",
                     "## Hardware and packages"):
         assert heading in md

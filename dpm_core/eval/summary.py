@@ -174,3 +174,19 @@ def gt_convergence(radius_m: np.ndarray, footprint_m: np.ndarray, emitted: np.nd
             "radius_px_p90": float(np.percentile(px, 90)) if px.size else math.nan,
             "change_last_doubling": float(change[late].sum()) if emitted.size > 1 and late.any() else math.nan,
             "change_last_pass": float(change[-1]) if change.size and math.isfinite(change[-1]) else math.nan}
+
+
+def headline(rows: list[dict], metric: str) -> tuple[list[str], list[list]]:
+    """``(methods, table)``: per scene, every method's ``metric`` at the scene's largest photon
+    budget (the largest time budget when there is none) and the best method there."""
+    methods = sorted({r["method"] for r in rows})
+    table = []
+    for sid in sorted({r["scene"] for r in rows}):
+        rs = [r for r in rows if r["scene"] == sid]
+        kind = "photons" if any(r["budget_kind"] == "photons" for r in rs) else "time"
+        big = max(r["budget"] for r in rs if r["budget_kind"] == kind)
+        at = {r["method"]: r for r in rs if r["budget_kind"] == kind and r["budget"] == big}
+        best = min(at.values(), key=lambda r: error_value(r, metric))["method"]
+        table.append([sid, f"{big:g} {kind}"] + [fmt(float(at[m][metric])) if m in at else "-" for m in methods]
+                     + [best])
+    return methods, table
