@@ -47,10 +47,10 @@ EXTRA_PACKAGES = ("scipy", "matplotlib", "scikit-image", "flip-evaluator")
 
 
 def _settings(cfg: DictConfig, e) -> M.Settings:
-    for key, lo in (("k", 1), ("time_budgets_s", 0), ("photon_budgets", 0)):
+    for key in ("k", "time_budgets_s", "photon_budgets"):   # lists: config.validate checks scalars only
         for v in e[key]:
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > lo - (key == "k")):
-                raise UserError(f"evaluate.{key}: every entry must be a finite number > {lo - (key == 'k')}, got {v}")
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise UserError(f"evaluate.{key}: every entry must be a finite number > 0, got {v}")
     bad = sorted(set(e.metrics) - set(METRICS))
     if bad:
         raise UserError(f"evaluate.metrics: unknown {bad} (known: {list(METRICS)})")
