@@ -41,13 +41,13 @@ def make_cfg(out: Path, scene: Path, evaluate: dict | None = None, report: dict 
         cfg = compose("config", overrides=["device=cpu", f"paths.out={out}", f"scenes.file={scene}",
                                            "trace.sets.train.seeds=0", "trace.sets.eval.seeds=0",
                                            "gt.paths=400000", "gt.paths_per_pass=20000"])
-    cfg = config.validate(cfg)
-    # The groups evaluate/report, as a command line's evaluate.k=[8] would set them once they are
-    # registered in pipeline.config (pipeline.eval_config.group reads either).
-    OmegaConf.set_struct(cfg, False)
-    cfg.evaluate = OmegaConf.merge(cfg.get("evaluate") or {}, evaluate if evaluate is not None else EVAL)
-    cfg.report = OmegaConf.merge(cfg.get("report") or {}, report or {"inset_px": 8})
-    return cfg
+    # The groups evaluate/report set as plain data on an untyped copy of the validated config,
+    # whether or not pipeline.config registers them yet: the stages type and check them
+    # (pipeline.eval_config.group), so a bad key still fails in the stage, naming it.
+    cfg = OmegaConf.to_container(config.validate(cfg))
+    cfg["evaluate"] = {**cfg.get("evaluate", {}), **(evaluate if evaluate is not None else EVAL)}
+    cfg["report"] = {**cfg.get("report", {}), **(report or {"inset_px": 8})}
+    return OmegaConf.create(cfg)
 
 
 def run(cfg, *stages: str) -> None:
@@ -169,3 +169,20 @@ def test_reference_falls_back_to_the_best_classical_method():
     q = summary.equal_quality(rows, "ppm", "relmse")
     # pm_a = 2x ppm's error on a slope -1/2 law: it needs 4x the photons for the same error.
     assert q[-1]["photons"]["pm_a"][0] == ">" and q[0]["photons"]["pm_a"][2] == pytest.approx(4.0)
+
+
+@pytest.mark.integration
+@pytest.mark.skipif("evaluate" not in config.GROUPS, reason="evaluate/report not registered in pipeline.config yet")
+def test_cli_bad_values_exit_2_with_one_line(tiny):
+    import subprocess
+    import sys
+
+    out, scene = tiny
+    for override, msg in (("evaluate.k=[0]", "error: evaluate.k: every entry must be a finite number > 0, got 0"),
+                          ("+evaluate.bogus=1", "error: evaluate.bogus: unknown key"),
+                          ("report.metric=mse", "error: report.metric: expected one of")):
+        stage = "report" if override.startswith("report") else "evaluate"
+        p = subprocess.run([sys.executable, "-m", f"pipeline.{stage}", "device=cpu", f"paths.out={out}",
+                            f"scenes.file={scene}", override], cwd=ROOT, capture_output=True, text=True, timeout=300)
+        assert p.returncode == 2, (override, p.stderr[-2000:])
+        assert p.stderr.strip().splitlines()[-1].startswith(msg), (override, p.stderr[-2000:])
