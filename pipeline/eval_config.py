@@ -45,7 +45,7 @@ class EvaluateConfig:
     max_passes: int = field(default=256, metadata=_range(1, 10**6))
     radius_px: float = field(default=4.0, metadata=_range(0, 1e6, lo_open=True))  # PPM/SPPM/APPM R0
     alpha: float = field(default=2.0 / 3.0, metadata=_range(0, 1, lo_open=True))
-    # flip costs ~1-4 s a 512x512 image on one CPU core (flip-evaluator has no GPU path)
+    # flip: ~1.4 s a 512x512 image with 6 exposures on the 2-core dev box (CPU only, no GPU path)
     metrics: list[str] = field(default_factory=lambda: ["relmse", "psnr", "ssim", "flip"])
     images: bool = True            # per-method EXR + PNG + error map for every budget
     plugins: list[str] = field(default_factory=list)  # "module:function" called to register learned methods

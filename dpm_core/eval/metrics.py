@@ -142,7 +142,7 @@ def flip_hdr(x, y, mask=None) -> float:
 
 def compute_metrics(x, y, mask=None, metrics=METRICS) -> dict[str, float]:
     """The ``metrics`` (default all of :data:`METRICS`) of one test image against its reference;
-    a metric not asked for is NaN (FLIP costs ~1 s per 512x512 image on one CPU core)."""
+    a metric not asked for is NaN (FLIP costs ~1.4 s per 512x512 image on the 2-core dev box)."""
     r = data_range(y, mask)
     fns = {"relmse": lambda: relmse(x, y, mask), "psnr": lambda: psnr(x, y, mask, r),
            "ssim": lambda: ssim(x, y, mask, r), "flip": lambda: flip_hdr(x, y, mask)}
