@@ -4,7 +4,7 @@ PY := .venv/bin/python
 STAMP := .venv/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 ARGS ?=
 
-.PHONY: setup demo test test-all bench scenes trace gt shard train run clean
+.PHONY: setup demo test test-all bench scenes trace gt shard train evaluate report run clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || python3 -m venv .venv
@@ -24,7 +24,7 @@ test: setup
 test-all: setup
 	$(PY) -m pytest -q $(ARGS)
 
-scenes trace gt shard train: setup
+scenes trace gt shard train evaluate report: setup
 	$(PY) -m pipeline.$@ $(ARGS)
 
 run: setup

@@ -13,6 +13,8 @@ defaults:
   - shard: default
   - model: dpm
   - train: default
+  - evaluate: default
+  - report: default
   - _self_
   - experiment: null
   - override hydra/launcher: basic

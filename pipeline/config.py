@@ -12,7 +12,8 @@ metadata. Each failure is one line naming the key, e.g. ``gt.log_every: must be 
 
 Groups: ``paths`` (run folder), ``scenes`` (which scenes every stage works on: one user file,
 or a shard of the run folder's scenes), ``procedural`` (the ``scenes`` stage's generator),
-``photons`` (light-path settings ``trace`` and ``gt`` share), ``trace``, ``gt``, ``shard``.
+``photons`` (light-path settings ``trace`` and ``gt`` share), ``trace``, ``gt``, ``shard``,
+``model`` + ``train``, ``evaluate``, ``report``.
 """
 
 from __future__ import annotations
@@ -100,7 +101,9 @@ class GtConfig:
     paths: int = field(default=100_000_000, metadata=_range(1, MAX_GT_PATHS))  # paper: ~1e9
     paths_per_pass: int = field(default=1 << 20, metadata=_range(1))
     time_budget_s: Optional[float] = field(default=None, metadata=_range(0, lo_open=True))
-    alpha: float = field(default=2.0 / 3.0, metadata=_range(0, 1, lo_open=True))
+    # PPM's alpha: 2/3 as the YAML default always spelled it (10 digits), so that ground truths
+    # stay byte-identical to those made before the typed configs
+    alpha: float = field(default=0.6666666667, metadata=_range(0, 1, lo_open=True))
     initial_radius_px: float = field(default=2.0, metadata=_range(0, 1e6, lo_open=True))  # pixel footprints
     checkpoint_every_s: float = field(default=60.0, metadata=_range(0))
     log_every: int = field(default=1, metadata=_range(1))   # passes between convergence-log rows
@@ -179,6 +182,43 @@ TrainGroup = dataclasses.make_dataclass("TrainGroup", [
 
 
 @dataclass
+class EvaluateConfig:
+    """Methods x photon budgets per scene with ground truth. A budget is either traced for a time
+    (``time_budgets_s``: seconds of this device's photon tracing, converted to emitted paths by a
+    calibration trace; the paper's protocol is 0.1 / 1 / 10 s of an H100) or a count of stored
+    photons (``photon_budgets``, converted to paths with the calibration's photons per path)."""
+
+    methods: list[str] = field(default_factory=lambda: ["pm_uniform", "pm_cone", "pm_epanechnikov",
+                                                        "ppm", "sppm", "appm"])
+    k: list[int] = field(default_factory=lambda: [50, 500])        # PM's K (the networks' K)
+    time_budgets_s: list[float] = field(default_factory=lambda: [0.1, 1.0, 10.0])
+    photon_budgets: list[int] = field(default_factory=lambda: [15_000, 150_000, 1_500_000])
+    calibration_paths: int = field(default=1 << 20, metadata=_range(1, 2**31))  # first calibration trace
+    calibration_s: float = field(default=0.05, metadata=_range(0))    # x4 paths until a trace lasts this
+    # A budget is clipped here (and flagged): our tracer does ~3e9 paths/s on an H100, so the
+    # paper's 10 s would be ~3e10 paths, far beyond device memory for the photons.
+    max_paths: int = field(default=1 << 30, metadata=_range(1, 2**40))
+    chunk_paths: int = field(default=1 << 22, metadata=_range(1, 2**28))  # paths per tracing launch
+    pass_paths: int = field(default=1_000_000, metadata=_range(1))  # progressive: paths per pass
+    max_passes: int = field(default=256, metadata=_range(1, 10**6))
+    radius_px: float = field(default=4.0, metadata=_range(0, 1e6, lo_open=True))  # PPM/SPPM/APPM R0
+    alpha: float = field(default=2.0 / 3.0, metadata=_range(0, 1, lo_open=True))
+    # flip: ~1.4 s a 512x512 image with 6 exposures on the 2-core dev box (CPU only, no GPU path)
+    metrics: list[str] = field(default_factory=lambda: ["relmse", "psnr", "ssim", "flip"])
+    images: bool = True            # per-method EXR + PNG + error map for every budget
+    plugins: list[str] = field(default_factory=list)  # "module:function" called to register learned methods
+
+
+@dataclass
+class ReportConfig:
+    reference: Optional[str] = None   # the method others are compared with; None: best learned,
+    #                                   else best classical (said so in the report)
+    metric: str = "relmse"            # error of the curves and tables: relmse | flip | psnr | ssim
+    inset_px: int = field(default=64, metadata=_range(4, 4096))   # zoomed inset size (clipped to image)
+    html: bool = True                 # report.html beside report.md
+
+
+@dataclass
 class RootConfig:
     name: str = "default"        # experiment name: the run folder is <paths.root>/<name>
     seed: int = field(default=0, metadata=_range(0, 2**63 - 1))  # base seed of every derived seed
@@ -195,6 +235,8 @@ class RootConfig:
     k: int = field(default=50, metadata=_range(1, 4096))   # K nearest photons per shading point (train)
     model: ModelGroup = field(default_factory=ModelGroup)
     train: TrainGroup = field(default_factory=TrainGroup)
+    evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
+    report: ReportConfig = field(default_factory=ReportConfig)
 
 
 GROUPS = {f.name: f.default_factory for f in dataclasses.fields(RootConfig) if f.default_factory is not dataclasses.MISSING

@@ -38,7 +38,6 @@ from dpm_core.scene import load_scene
 from .artifacts import atomic_path, package_versions
 from .config import path_settings
 from .errors import UserError
-from .eval_config import EvaluateConfig, group
 from .images import write_png
 from .stage import Stage, derive_seed, entry_point, log, select_scenes, stage_device, verify_inputs
 
@@ -156,7 +155,7 @@ def _write_table(path: Path, rows: list[dict], csv: Path | None = None) -> None:
 
 def run(cfg: DictConfig) -> None:
     device = stage_device(cfg)
-    e = group(cfg, NAME, EvaluateConfig)
+    e = cfg.evaluate
     settings = _settings(cfg, e)
     try:
         methods = M.select(list(e.methods), settings)

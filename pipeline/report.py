@@ -32,7 +32,6 @@ from dpm_core.io import read_exr
 from dpm_core.scene import load_scene
 from .artifacts import atomic_path, read_json, write_text_atomic
 from .errors import UserError
-from .eval_config import ReportConfig, group
 from .stage import Stage, entry_point, log
 
 NAME = "report"
@@ -216,7 +215,7 @@ def to_html(blocks: list, title: str) -> str:
 
 
 def run(cfg: DictConfig) -> None:
-    rc = group(cfg, NAME, ReportConfig)
+    rc = cfg.report
     stage = Stage(NAME, cfg, {NAME: OmegaConf.to_container(rc, resolve=True)})
     blocks = build(stage.out, rc)
     ev = stage.out / "eval"

@@ -13,8 +13,8 @@ from omegaconf import DictConfig
 from .errors import UserError
 from .stage import entry_point
 
-# Known stages, in pipeline order; later issues append to this list.
-STAGES = ("scenes", "trace", "gt", "shard", "train")
+# Known stages, in pipeline order.
+STAGES = ("scenes", "trace", "gt", "shard", "train", "evaluate", "report")
 
 
 def run(cfg: DictConfig) -> None:

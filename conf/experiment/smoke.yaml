@@ -2,7 +2,7 @@
 # CPU smoke run: a few tiny scenes through every stage in minutes.
 name: smoke
 device: cpu
-stages: [scenes, trace, gt, shard, train]
+stages: [scenes, trace, gt, shard, train, evaluate, report]
 k: 16
 procedural:
   count: 3
@@ -27,3 +27,10 @@ train:
   batch_size: 64
   epochs: 2
   log_every: 1
+evaluate:
+  k: [16]
+  time_budgets_s: [0.02, 0.08]
+  photon_budgets: [2000, 8000]
+  calibration_paths: 20000
+  pass_paths: 5000
+  max_passes: 8

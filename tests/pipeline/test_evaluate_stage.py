@@ -43,7 +43,7 @@ def make_cfg(out: Path, scene: Path, evaluate: dict | None = None, report: dict 
                                            "gt.paths=400000", "gt.paths_per_pass=20000"])
     # The groups evaluate/report set as plain data on an untyped copy of the validated config,
     # whether or not pipeline.config registers them yet: the stages type and check them
-    # (pipeline.eval_config.group), so a bad key still fails in the stage, naming it.
+    # (pipeline.config.validate), so a bad key fails at start-up, naming it.
     cfg = OmegaConf.to_container(config.validate(cfg))
     cfg["evaluate"] = {**cfg.get("evaluate", {}), **(evaluate if evaluate is not None else EVAL)}
     cfg["report"] = {**cfg.get("report", {}), **(report or {"inset_px": 8})}
