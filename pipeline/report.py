@@ -27,7 +27,7 @@ from PIL import Image
 
 from dpm_core.eval import figures, summary
 from dpm_core.eval.metrics import METRICS, brightest_window
-from dpm_core.groundtruth import pixel_footprint
+from dpm_core.density import pixel_footprint
 from dpm_core.io import read_exr
 from dpm_core.scene import load_scene
 from .artifacts import atomic_path, read_json, write_text_atomic

@@ -29,7 +29,7 @@ def run(args: list[str]) -> None:
 
 def main() -> None:
     out = Path(tempfile.mkdtemp(prefix="dpm-digests-"))
-    run(["experiment=smoke", f"paths.out={out}/smoke"])
+    run(["experiment=smoke", "stages=[scenes,trace,gt]", f"paths.out={out}/smoke"])
     for f in sorted((ROOT / "data" / "scenes").glob("*.yaml")):
         run(["experiment=smoke", "stages=[trace,gt]", f"scenes.file={f}", f"paths.out={out}/user"])
     digests = {}

@@ -32,9 +32,8 @@ from typing import Callable
 import numpy as np
 import warp as wp
 
-from dpm_core.density import (appm_pass, gather_neighbours, kernel_estimate, knn, learned_estimate, ppm_pass,
-                              radiance, sppm_pass)
-from dpm_core.groundtruth import init_state
+from dpm_core.density import (appm_pass, gather_neighbours, initial_radius, kernel_estimate, knn,
+                              learned_estimate, ppm_pass, progressive_init, radiance, sppm_pass)
 from dpm_core.render import PhotonBuffers, trace_photons_device
 
 KERNELS = ("uniform", "cone", "epanechnikov")
@@ -187,7 +186,8 @@ def _pm(kernel: str, k: int) -> Callable[[Budget], Result]:
 def _progressive(kind: str) -> Callable[[Budget], Result]:
     def run(b: Budget) -> Result:
         p, s = b.points, b.settings
-        state = init_state(p.camera, p.position, p.normal, s.radius_px, s.alpha, p.device)
+        state = progressive_init(p.position, p.normal, initial_radius(p.camera, p.position, s.radius_px),
+                                 alpha=s.alpha, device=p.device)
         t_trace = t_search = 0.0
         photons = offset = 0
         sizes = b.passes()

@@ -24,7 +24,7 @@ from dpm_core.io import read_exr
 from pipeline import config
 from pipeline.stage import CONF_DIR, register_configs
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 EVAL = {"methods": ["pm_uniform", "pm_cone", "pm_epanechnikov", "ppm", "sppm", "appm", "unit"], "k": [8],
         "time_budgets_s": [0.01, 0.04], "photon_budgets": [2000, 8000], "calibration_paths": 20000,
         "pass_paths": 4000, "max_passes": 8, "plugins": ["test_evaluate_stage:register_unit"]}
@@ -41,13 +41,11 @@ def make_cfg(out: Path, scene: Path, evaluate: dict | None = None, report: dict 
         cfg = compose("config", overrides=["device=cpu", f"paths.out={out}", f"scenes.file={scene}",
                                            "trace.sets.train.seeds=0", "trace.sets.eval.seeds=0",
                                            "gt.paths=400000", "gt.paths_per_pass=20000"])
-    # The groups evaluate/report set as plain data on an untyped copy of the validated config,
-    # whether or not pipeline.config registers them yet: the stages type and check them
-    # (pipeline.config.validate), so a bad key fails at start-up, naming it.
+    # The evaluate/report settings of the test merged in, then typed and range-checked as at start-up
     cfg = OmegaConf.to_container(config.validate(cfg))
     cfg["evaluate"] = {**cfg.get("evaluate", {}), **(evaluate if evaluate is not None else EVAL)}
     cfg["report"] = {**cfg.get("report", {}), **(report or {"inset_px": 8})}
-    return OmegaConf.create(cfg)
+    return config.validate(OmegaConf.create(cfg))
 
 
 def run(cfg, *stages: str) -> None:
