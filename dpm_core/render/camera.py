@@ -8,7 +8,8 @@ a diffuse surface -- the pixel's shading point -- or escapes, or runs out of
 Albedo-throughput convention: the G-buffer ``albedo`` is the diffuse albedo of
 the shading point times the throughput of the camera path that reached it
 (mirror reflectance; at a dielectric the Fresnel factor of the branch taken, F
-or 1 - F, times the transmittance on refraction). A dielectric takes the more
+or 1 - F, times the transmittance on refraction; ``exp(-sigma t)`` per segment inside an
+absorbing dielectric). A dielectric takes the more
 probable branch (reflect iff F >= 1/2; total internal reflection reflects), so
 the G-buffer is deterministic. The pixel's caustic radiance is then
 ``L = albedo / pi * E(position)`` with E the photon irradiance estimate.
@@ -22,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from .materials import dielectric_event, mirror_direction
+from .materials import beer_lambert, interface_event, medium_after, mirror_direction
 from .records import MAT_DIELECTRIC, MAT_DIFFUSE, MAT_MIRROR, SceneData
 from .scene import DeviceScene
 from .surface import intersect_scene, spawn_origin
@@ -88,6 +89,7 @@ def gbuffer_kernel(scene: SceneData, cam: PinholeCamera, max_depth: int,
     o = cam.eye
     d = camera_ray(cam, row, col)
     beta = wp.vec3(1.0, 1.0, 1.0)
+    medium = int(-1)  # absorbing dielectric the ray is in (material index), -1: none
     position[i] = wp.vec3(0.0, 0.0, 0.0)
     normal[i] = wp.vec3(0.0, 0.0, 0.0)
     albedo[i] = wp.vec3(0.0, 0.0, 0.0)
@@ -98,6 +100,8 @@ def gbuffer_kernel(scene: SceneData, cam: PinholeCamera, max_depth: int,
             return
         prim = scene.prims[hit.prim]
         mat = scene.materials[prim.material]
+        if medium >= 0:
+            beta = beer_lambert(beta, scene.materials[medium].sigma, hit.t)
         if mat.kind == MAT_DIFFUSE:
             ns = hit.ns
             if wp.dot(ns, d) > 0.0:
@@ -112,13 +116,14 @@ def gbuffer_kernel(scene: SceneData, cam: PinholeCamera, max_depth: int,
             wi = mirror_direction(d, hit.ng, hit.ns)
             beta = wp.cw_mul(beta, mat.color)
         elif mat.kind == MAT_DIELECTRIC:
-            F, wr, wt = dielectric_event(d, hit.ng, hit.ns, mat.ior, prim.thin)
+            F, wr, wt = interface_event(d, hit.ng, hit.ns, mat.ior, mat.ext_ior, prim.thin)
             if F >= 0.5:
                 wi = wr
                 beta = beta * F
             else:
                 wi = wt
                 beta = wp.cw_mul(beta, mat.color) * (1.0 - F)
+            medium = medium_after(medium, prim.material, mat.absorbing, prim.thin, d, wi, hit.ng)
         o = spawn_origin(scene, hit.p, hit.ng, wi)
         d = wi
 

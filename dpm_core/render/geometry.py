@@ -52,6 +52,20 @@ def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     return float(np.einsum("ij,ij->i", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]])).sum() / 6.0)
 
 
+def is_closed(vertices: np.ndarray, faces: np.ndarray) -> bool:
+    """True when every edge of the mesh is shared by exactly two faces. Vertices are welded by
+    position to 1e-7 of the bounding box (a generator may duplicate a seam or a crease vertex,
+    e.g. a UV sphere's seam at 0 and 2 pi), and faces that weld to a line are dropped."""
+    v = np.asarray(vertices, np.float64)
+    cell = 1e-7 * max(float(np.linalg.norm(v.max(0) - v.min(0))), 1e-30)
+    _, weld = np.unique(np.round(v / cell), axis=0, return_inverse=True)
+    f = weld.reshape(-1)[np.asarray(faces, np.int64)]
+    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])]
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(e, axis=0, return_counts=True)
+    return bool(len(f) and np.all(counts == 2))
+
+
 def torus_segments(major_radius: float, minor_radius: float, n_minor: int = 48) -> tuple[int, int]:
     """Segment counts ``(n_major, n_minor)`` giving about the same chord length around
     the tube and around the ring's outer equator. With ``n_minor`` segments the

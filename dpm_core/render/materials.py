@@ -60,24 +60,26 @@ def mirror_direction(d: wp.vec3, ng: wp.vec3, ns: wp.vec3):
 
 
 @wp.func
-def dielectric_event(d: wp.vec3, ng: wp.vec3, ns: wp.vec3, ior: float, thin: int):
-    """Both branches of a smooth dielectric interface.
+def interface_event(d: wp.vec3, ng: wp.vec3, ns: wp.vec3, ior: float, ext_ior: float, thin: int):
+    """Both branches of a smooth dielectric interface between the medium of index ``ior`` (the
+    inside) and that of index ``ext_ior`` (the side ``ng`` points to).
 
     Returns ``(F, wr, wt)``: the probability of reflection and the reflected and
     transmitted directions of travel. ``entering`` is decided by the geometric
-    normal: ``dot(d, ng) < 0`` means the ray enters the medium of index ``ior``.
-    A ``thin`` surface (a quad) is a zero-thickness pane: ``wt = d`` and
-    ``F = 2R / (1 + R)``, the reflectance of a non-absorbing slab summed over its
-    internal reflections. At total internal reflection ``F = 1``.
+    normal: ``dot(d, ng) < 0`` means the ray enters the inside, ``eta = ior / ext_ior``;
+    otherwise it leaves, ``eta = ext_ior / ior``. A ``thin`` surface (a quad) is a
+    zero-thickness pane of ``ior`` in ``ext_ior``: ``wt = d`` and ``F = 2R / (1 + R)``,
+    the reflectance of a non-absorbing slab summed over its internal reflections. At total
+    internal reflection ``F = 1``.
     """
     entering = wp.dot(d, ng) < 0.0
     ng_f = ng
     ns_f = ns
-    eta = ior
+    eta = ior / ext_ior  # ext_ior = 1: exactly ior (the photons of air-only scenes keep their bytes)
     if not entering:
         ng_f = -ng
         ns_f = -ns
-        eta = 1.0 / ior
+        eta = ext_ior / ior
     cos_i = -wp.dot(d, ns_f)
     if cos_i <= 0.0:
         ns_f = ng_f
@@ -86,7 +88,7 @@ def dielectric_event(d: wp.vec3, ng: wp.vec3, ns: wp.vec3, ior: float, thin: int
     if wp.dot(wr, ng_f) <= 0.0:
         wr = reflect(d, ng_f)
     if thin == 1:
-        R = fresnel_dielectric(cos_i, ior)
+        R = fresnel_dielectric(cos_i, ior / ext_ior)
         return 2.0 * R / (1.0 + R), wr, d
     F = fresnel_dielectric(cos_i, eta)
     wt = wp.vec3(0.0, 0.0, 0.0)
@@ -98,3 +100,32 @@ def dielectric_event(d: wp.vec3, ng: wp.vec3, ns: wp.vec3, ior: float, thin: int
         if wp.length_sq(wt) == 0.0:
             F = 1.0
     return F, wr, wt
+
+
+@wp.func
+def dielectric_event(d: wp.vec3, ng: wp.vec3, ns: wp.vec3, ior: float, thin: int):
+    """:func:`interface_event` with air outside (``ext_ior = 1``)."""
+    return interface_event(d, ng, ns, ior, 1.0, thin)
+
+
+@wp.func
+def beer_lambert(beta: wp.vec3, sigma: wp.vec3, t: float):
+    """Throughput ``beta`` after a distance ``t`` (m) through a medium of absorption
+    coefficient ``sigma`` (RGB, 1/m): ``beta * exp(-sigma t)`` per channel."""
+    return wp.vec3(beta[0] * wp.exp(-sigma[0] * t), beta[1] * wp.exp(-sigma[1] * t), beta[2] * wp.exp(-sigma[2] * t))
+
+
+@wp.func
+def medium_after(medium: int, material: int, absorbing: int, thin: int, d: wp.vec3, wi: wp.vec3, ng: wp.vec3):
+    """The absorbing medium (a material index, -1: none) a ray is in after an event at a
+    dielectric surface of ``material``: crossing into its inside (``dot(wi, ng) < 0`` after
+    arriving from the outside) enters it, crossing out leaves to a clear outside; a
+    reflection, or passing a zero-thickness pane, stays where it was."""
+    if thin == 1:
+        return medium
+    crossed = wp.dot(d, ng) * wp.dot(wi, ng) > 0.0
+    if not crossed:
+        return medium
+    if wp.dot(wi, ng) < 0.0 and absorbing == 1:
+        return material
+    return -1

@@ -6,8 +6,8 @@ about its normal; its flux starts at ``Phi = power_l / p_l`` (so the expected
 initial flux is the total light power and ``sum over N paths = N * total``).
 Specular bounces multiply the throughput by the mirror reflectance, by 1 for a
 Fresnel reflection (chosen with probability F) or by the transmittance for a
-refraction; diffuse bounces (cosine sampled about the geometric normal) by the
-albedo. Every weight is <= 1. Russian roulette from the ``rr_depth``-th
+refraction; a segment inside an absorbing dielectric by ``exp(-sigma t)``;
+diffuse bounces (cosine sampled about the geometric normal) by the albedo. Every weight is <= 1. Russian roulette from the ``rr_depth``-th
 bounce on: survival probability ``min(1, max channel of the throughput)``.
 
 Stored: only paths that reach their first diffuse hit through at least one
@@ -34,7 +34,7 @@ import numpy as np
 import warp as wp
 
 from ..photons import PhotonSet
-from .materials import dielectric_event, mirror_direction
+from .materials import beer_lambert, interface_event, medium_after, mirror_direction
 from .records import MAT_DIFFUSE, MAT_MIRROR, Hit, SceneData
 from .sampling import rand_uniform, sample_cosine_hemisphere, seed_key
 from .scene import DeviceScene
@@ -66,7 +66,8 @@ def emit(scene: SceneData, key: wp.uint32, path: wp.uint32):
 @wp.struct
 class PathState:
     """One light path in flight: ray ``o + t d``, flux ``Phi`` at emission, throughput ``beta``
-    relative to it, and ``k``, the path's index in the launch (``>= n_paths``: the slot is done)."""
+    relative to it, and ``k``, the path's index in the launch (``>= n_paths``: the slot is done);
+    ``medium``: the absorbing dielectric the ray travels in (material index), -1 for none."""
 
     o: wp.vec3
     d: wp.vec3
@@ -76,6 +77,7 @@ class PathState:
     depth: int
     specular: int
     n_stored: int
+    medium: int
 
 
 @wp.func
@@ -86,6 +88,7 @@ def start_path(scene: SceneData, key: wp.uint32, path_base: wp.uint32, k: int, n
     st.depth = 0
     st.specular = 0
     st.n_stored = 0
+    st.medium = -1
     if k < n_paths:
         o, d, Phi = emit(scene, key, path_base + wp.uint32(k))
         st.o = o
@@ -109,12 +112,15 @@ def advance(scene: SceneData, key: wp.uint32, path_base: wp.uint32, n_paths: int
     d = st.d
     wi = d
     beta = st.beta
+    medium = st.medium
     if hit.prim < 0:
         end = True
     else:
         prim = scene.prims[hit.prim]
         mat = scene.materials[prim.material]
         dim = _DIMS_EMIT + _DIMS_BOUNCE * st.depth
+        if medium >= 0:  # Beer-Lambert over the segment just travelled (never taken without absorption)
+            beta = beer_lambert(beta, scene.materials[medium].sigma, hit.t)
         ns = hit.ns
         if mat.kind != MAT_DIFFUSE:
             ns = shading_normal(prim, hit)  # one call site: bump noise only at specular hits
@@ -140,12 +146,13 @@ def advance(scene: SceneData, key: wp.uint32, path_base: wp.uint32, n_paths: int
             beta = wp.cw_mul(beta, mat.color)
             st.specular = 1
         else:  # MAT_DIELECTRIC
-            F, wr, wt = dielectric_event(d, hit.ng, ns, mat.ior, prim.thin)
+            F, wr, wt = interface_event(d, hit.ng, ns, mat.ior, mat.ext_ior, prim.thin)
             if rand_uniform(key, path, dim + 2) < F:
                 wi = wr
             else:
                 wi = wt
                 beta = wp.cw_mul(beta, mat.color)
+            medium = medium_after(medium, prim.material, mat.absorbing, prim.thin, d, wi, hit.ng)
             st.specular = 1
         if not end:
             b_max = wp.max(beta[0], wp.max(beta[1], beta[2]))
@@ -163,6 +170,7 @@ def advance(scene: SceneData, key: wp.uint32, path_base: wp.uint32, n_paths: int
                 st.o = spawn_origin(scene, hit.p, hit.ng, wi)
                 st.d = wi
                 st.beta = beta
+                st.medium = medium
                 st.depth = st.depth + 1
     if end:
         count[k] = st.n_stored

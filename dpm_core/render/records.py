@@ -53,11 +53,16 @@ class Prim:
 @wp.struct
 class Material:
     """``kind``: MAT_DIFFUSE (color = albedo), MAT_MIRROR (color = reflectance),
-    MAT_DIELECTRIC (color = transmittance per refraction, ior relative to air)."""
+    MAT_DIELECTRIC (color = transmittance per refraction; ``ior`` the index inside,
+    ``ext_ior`` the index on the side ``ng`` points to; ``sigma`` the Beer-Lambert
+    absorption coefficient inside, RGB 1/m, and ``absorbing`` = 1 iff it is not zero)."""
 
     kind: int
     color: wp.vec3
     ior: float
+    ext_ior: float
+    sigma: wp.vec3
+    absorbing: int
 
 
 @wp.struct

@@ -45,12 +45,15 @@ class DeviceScene:
 
 def _material_record(mat: m.Material) -> Material:
     r = Material()
+    r.ext_ior, r.sigma, r.absorbing = 1.0, wp.vec3(0.0, 0.0, 0.0), 0
     if isinstance(mat, m.Diffuse):
         r.kind, r.color, r.ior = MAT_DIFFUSE, wp.vec3(*mat.albedo), 1.0
     elif isinstance(mat, m.Mirror):
         r.kind, r.color, r.ior = MAT_MIRROR, wp.vec3(*mat.reflectance), 1.0
     elif isinstance(mat, m.Dielectric):
         r.kind, r.color, r.ior = MAT_DIELECTRIC, wp.vec3(*mat.transmittance), float(mat.ior)
+        r.ext_ior, r.sigma = float(mat.ext_ior), wp.vec3(*mat.absorption)
+        r.absorbing = int(any(c > 0 for c in mat.absorption))
     else:
         raise TypeError(f"unknown material {mat!r}")
     return r
@@ -85,9 +88,10 @@ def _mesh_shape_local(shape: m.Shape, root: str | None, n_minor: int):
         v, f = load_mesh(path)
         v = v.astype(np.float64) * shape.scale
         f = f.astype(np.int64)
-        if geo.signed_volume(v, f) < 0:
-            # wound inside-out: flip so ng points outward (dielectrics need it; for an open
-            # surface "outward" is a convention only, and diffuse/mirror are two-sided anyway)
+        if geo.is_closed(v, f) and geo.signed_volume(v, f) < 0:
+            # wound inside-out: flip so ng points outward (dielectrics need it). An open surface
+            # (one side of an interface, e.g. the wine/glass boundary) keeps its file's winding:
+            # its signed volume has no meaning, and the winding says which side is outside.
             f = f[:, [0, 2, 1]]
         return v, f, geo.vertex_normals(v, f), shape.translate, geo.euler_xyz_matrix(shape.rotation)
     if isinstance(shape, m.Torus):

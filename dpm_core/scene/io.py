@@ -37,6 +37,8 @@ _CONSTRAINTS: dict[tuple[type, str], tuple] = {
     (m.Mirror, "reflectance"): _unit,
     (m.Dielectric, "transmittance"): _unit,
     (m.Dielectric, "ior"): (lambda v: v > 1.0, "must be > 1"),
+    (m.Dielectric, "ext_ior"): (lambda v: v >= 1.0, "must be >= 1"),
+    (m.Dielectric, "absorption"): _nonneg3,
     (m.Bump, "amplitude"): (lambda v: v >= 0, "must be >= 0"),
     (m.Bump, "frequency"): _positive,
     (m.Sphere, "radius"): _positive,
@@ -240,6 +242,8 @@ def scene_to_dict(scene: m.Scene) -> dict:
             for f in dataclasses.fields(x):
                 val = getattr(x, f.name)
                 if f.name == "root" or val is None:  # None is every optional field's default
+                    continue
+                if f.metadata.get("omit_default") and val == f.default:  # new fields keep old files' hashes
                     continue
                 out[f.name] = conv(val)
             return out

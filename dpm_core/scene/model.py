@@ -40,6 +40,10 @@ class Dielectric:
 
     ior: float = 1.5
     transmittance: Vec3 = (1.0, 1.0, 1.0)
+    # Interface media (docs/render.md "Materials"): ``ior`` is the index on the inside, ``ext_ior`` on the
+    # side ng points to; ``absorption`` (1/m, RGB): Beer-Lambert inside. Dumped only when not at the default.
+    ext_ior: float = field(default=1.0, metadata={"omit_default": True})
+    absorption: Vec3 = field(default=(0.0, 0.0, 0.0), metadata={"omit_default": True})
     type: str = "dielectric"
 
 
