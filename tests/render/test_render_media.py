@@ -6,7 +6,10 @@ an open mesh keeps its winding."""
 
 from __future__ import annotations
 
+import dataclasses
+import importlib.util
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,7 +19,7 @@ from dpm_core.render import build_device_scene, cast_rays, render_gbuffer, trace
 from dpm_core.render.camera import camera_record
 from dpm_core.render.geometry import is_closed, signed_volume, tessellate_sphere
 from dpm_core.render.materials import interface_event
-from dpm_core.scene import SceneError, dump_scene, parse_scene
+from dpm_core.scene import SceneError, dump_scene, load_mesh, load_scene, parse_scene
 from dpm_core.scene import model as m
 from dpm_core.scene.io import scene_to_dict
 
@@ -191,3 +194,46 @@ def test_open_mesh_keeps_its_winding_closed_mesh_is_flipped_outward(tmp_path):
         # the file's inward winding is kept, ng towards the centre (flipped it would point out)
         radial = np.einsum("ij,ij->i", h.ng, h.position / np.linalg.norm(h.position, axis=1, keepdims=True))
         assert np.all(radial > 0.99 if name == "ball_in.obj" else radial < -0.99), (name, radial)
+
+
+# ------------------------------------------------------------------ the evaluation scenes
+EVAL_SCENES = ("glass_egg", "red_wine", "rings", "water_pool", "water_pool_deep", "complex_glass")
+SCENES_DIR = Path(__file__).resolve().parents[2] / "data" / "scenes"
+
+
+def test_eval_scene_meshes_regenerate_byte_for_byte(tmp_path):
+    """The committed meshes and scene files are what tools/make_eval_scenes.py writes."""
+    spec = importlib.util.spec_from_file_location("make_eval_scenes", SCENES_DIR.parents[1] / "tools" / "make_eval_scenes.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    tool.main(["--out", str(tmp_path)])
+    made = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*") if p.is_file())
+    assert len(made) == len(EVAL_SCENES) + len(list((tmp_path / "meshes").glob("*.ply")))
+    for rel in made:
+        assert (tmp_path / rel).read_bytes() == (SCENES_DIR / rel).read_bytes(), rel
+    knot = load_mesh(SCENES_DIR / "meshes" / "knot.ply")
+    assert len(knot[1]) >= 100_000 and is_closed(*knot)
+
+
+@pytest.mark.parametrize("name", EVAL_SCENES)
+def test_eval_scene_has_a_visible_object_and_a_caustic(name):
+    """At 32 x 32 and 40k paths: the camera sees shading points, specular paths store photons on
+    diffuse receivers, everything finite; the dielectric meshes the renderer treats as closed
+    bodies are closed (interfaces are open by design: wine/glass, wine/air, the glass above it)."""
+    sc = load_scene(SCENES_DIR / f"{name}.yaml")
+    assert (sc.camera.width, sc.camera.height) == (512, 512)
+    sc = dataclasses.replace(sc, camera=dataclasses.replace(sc.camera, width=32, height=32))
+    ds = build_device_scene(sc)
+    gb = render_gbuffer(ds)
+    ps = trace_photons(ds, 40_000, seed=5)
+    assert gb.mask.mean() > 0.9 and np.isfinite(gb.albedo).all() and np.isfinite(gb.position).all()
+    assert len(ps) > 100, len(ps)
+    for a in (ps.position, ps.flux, ps.wi, ps.normal):
+        assert np.isfinite(a).all()
+    assert np.all(ps.flux >= 0) and ps.flux.sum() > 0
+    # pixels reached through a specular surface (throughput below the receivers' albedo): the object is in view
+    assert (gb.albedo.sum(-1)[gb.mask > 0] < 0.6 * gb.albedo.sum(-1)[gb.mask > 0].max()).any()
+    for s in sc.shapes:
+        if isinstance(s, m.Mesh) and isinstance(s.material, m.Dielectric) and s.material.ext_ior == 1.0 \
+                and name != "red_wine":
+            assert is_closed(*load_mesh(SCENES_DIR / s.file)), s.file
