@@ -9,8 +9,8 @@ Scenes (512 x 512, metres, y up; docs/render.md describes the material conventio
 
 * ``red_wine``    -- a wine glass (lathe) holding red wine: glass/air, wine/glass (ior 1.33 inside,
   ext_ior 1.5) and wine/air interfaces, the wine's colour from Beer-Lambert absorption;
-* ``rings``       -- three mirror-metal rings (lathe bands) on a floor, a low light: cardioid
-  and nephroid caustics inside them;
+* ``rings``       -- three mirror-metal rings (lathe bands) on a floor, a low light (~20 degrees
+  elevation): cardioid and nephroid caustics inside them;
 * ``water_pool``  -- shallow (0.3 m) wavy water (height-field volume) over a tiled pool floor, lit
   from above; ``water_pool_deep`` the same at 1.2 m;
 * ``complex_glass`` -- a glass trefoil-knot tube (sweep, >= 100k triangles) on a table.
@@ -87,7 +87,7 @@ def glass_egg(meshes: dict) -> m.Scene:
     v, f = meshes["egg"]
     r_max = float(np.max(np.hypot(v[:, 0], v[:, 2])))
     # lying on its side: local y (the axis) -> world -x; the widest circle touches the table
-    egg = m.Mesh(file="meshes/egg.ply", translate=(0.15, r_max + 1e-3, 0.0), rotation=(0.0, 0.0, 90.0),
+    egg = m.Mesh(file="meshes/egg.ply", translate=(0.15, round(r_max + 1e-3, 6), 0.0), rotation=(0.0, 0.0, 90.0),
                  material=GLASS)
     # light behind-left: the egg focuses it onto the table in front of it, towards the camera
     return m.Scene(name="glass_egg", camera=camera((0.3, 0.5, 0.95), (0.08, 0.04, 0.08), 38.0),
@@ -147,10 +147,11 @@ def wine_glass_profiles():
 def red_wine(meshes: dict) -> m.Scene:
     wine_side = m.Dielectric(ior=1.33, ext_ior=1.5, absorption=WINE_SIGMA)   # wine inside, glass outside
     wine_top = m.Dielectric(ior=1.33, absorption=WINE_SIGMA)                 # wine inside, air above
+    lift = (0.0, 5e-4, 0.0)  # the foot off the table (coincident faces); one placement keeps the shared rings equal
     shapes = (floor_quad(0.6, (0.75, 0.75, 0.72)), back_wall(0.6, -0.35, 0.6),
-              m.Mesh(file="meshes/wine_glass.ply", material=GLASS),
-              m.Mesh(file="meshes/wine_side.ply", material=wine_side),
-              m.Mesh(file="meshes/wine_top.ply", material=wine_top))
+              m.Mesh(file="meshes/wine_glass.ply", translate=lift, material=GLASS),
+              m.Mesh(file="meshes/wine_side.ply", translate=lift, material=wine_side),
+              m.Mesh(file="meshes/wine_top.ply", translate=lift, material=wine_top))
     return m.Scene(name="red_wine", camera=camera((0.2, 0.24, 0.42), (-0.01, 0.07, -0.04), 36.0), shapes=shapes,
                    lights=(light_facing((-0.19, 0.28, 0.13), (0.0, 0.12, 0.0), 0.027, 2.0),))
 
@@ -184,7 +185,7 @@ def rings(meshes: dict) -> m.Scene:
     for i, (_, _, (x, z)) in enumerate(RINGS):
         shapes.append(m.Mesh(file=f"meshes/ring_{i}.ply", translate=(x, 5e-4, z), material=METAL))
     return m.Scene(name="rings", camera=camera((0.0, 1.35, 1.25), (0.0, 0.0, 0.05), 42.0), shapes=tuple(shapes),
-                   lights=(light_facing((0.0, 0.6, -1.0), (0.0, 0.05, 0.0), 0.04, 35.0),))
+                   lights=(light_facing((0.0, 0.4, -1.05), (0.0, 0.05, 0.0), 0.04, 35.0),))
 
 
 # ----------------------------------------------------------------------------- water pools
@@ -226,16 +227,16 @@ def pool_tiles(half: float, wall: float):
     return quads_mesh(a), quads_mesh(b)
 
 
-def pool_meshes(depth: float, wall: float, wavelength0: float, steepness: float, grid: int = 160):
+def pool_meshes(depth: float, wall: float, wavelength0: float, steepness: float, n_waves: int, grid: int = 160):
     half, lip = 1.0, 0.01
     # the water's sides and bottom sit 1 cm inside the walls and the floor, so every ray in the
     # water meets a tile first: the volume is closed for the renderer, and only its wavy top is seen
     water = height_field_volume(grid, grid, (-half - lip, half + lip), (-half - lip, half + lip), -lip,
-                                lambda X, Z: depth + waves(X, Z, wavelength0, steepness))
+                                lambda X, Z: depth + waves(X, Z, wavelength0, steepness, n_waves))
     return water, *pool_tiles(half, wall)
 
 
-def water_pool(meshes: dict, name: str, depth: float, wall: float) -> m.Scene:
+def water_pool(meshes: dict, name: str, depth: float, wall: float, eye_z: float) -> m.Scene:
     half, deck = 1.0, 1.0
     deck_mat = m.Diffuse((0.62, 0.6, 0.56))
     decks = (m.Quad(corner=(-half - deck, wall, -half - deck), edge_u=(0, 0, 2 * (half + deck)), edge_v=(deck, 0, 0),
@@ -248,7 +249,7 @@ def water_pool(meshes: dict, name: str, depth: float, wall: float) -> m.Scene:
               m.Mesh(file=f"meshes/{name}_tiles_a.ply", material=m.Diffuse(TILE_A)),
               m.Mesh(file=f"meshes/{name}_tiles_b.ply", material=m.Diffuse(TILE_B))) + decks
     eye_y = wall + 1.9
-    return m.Scene(name=name, camera=camera((0.0, eye_y, 2.0), (0.0, 0.0, -0.15), 48.0), shapes=shapes,
+    return m.Scene(name=name, camera=camera((0.0, eye_y, eye_z), (0.0, 0.0, -0.15), 48.0), shapes=shapes,
                    lights=(light_facing((0.25, wall + 3.0, 0.15), (0.25, 0.0, 0.15), 0.15, 400.0),))
 
 
@@ -265,7 +266,7 @@ def knot_mesh(n_along: int = 1536, n_around: int = 40):
 def complex_glass(meshes: dict) -> m.Scene:
     v, _ = meshes["knot"]
     # the knot's plane (local xy) laid on the table: local z -> world y
-    lift = float(-v[:, 2].min()) + 1e-3
+    lift = round(float(-v[:, 2].min()) + 1e-3, 6)  # rounded: the YAML text must not hang on the last bit
     knot = m.Mesh(file="meshes/knot.ply", translate=(0.0, lift, 0.0), rotation=(-90.0, 0.0, 0.0), material=GLASS)
     return m.Scene(name="complex_glass", camera=camera((0.0, 0.75, 0.85), (0.0, 0.02, -0.05), 42.0),
                    shapes=(floor_quad(1.5), back_wall(1.5, -1.0, 1.5), knot),
@@ -281,16 +282,18 @@ def build_meshes() -> dict:
     meshes["wine_top"] = lathe(top, 128)
     for i, (r, h, _) in enumerate(RINGS):
         meshes[f"ring_{i}"] = ring_mesh(r, h)
-    for name, depth, wall, lam, steep in (("water_pool", 0.3, 0.6, 0.4, 0.009),
-                                          ("water_pool_deep", 1.2, 1.4, 0.9, 0.005)):
-        water, ta, tb = pool_meshes(depth, wall, lam, steep)
+    # wave curvatures sum to ~ n / ((n - 1) depth): the surface focuses near the floor, where
+    # the caustic network is sharpest (shallow: 5 waves of 0.30..0.11 m; deep: 6 of 0.9..0.26 m)
+    for name, depth, wall, lam, steep, n_waves in (("water_pool", 0.3, 0.6, 0.3, 0.018, 5),
+                                                   ("water_pool_deep", 1.2, 1.4, 0.9, 0.011, 6)):
+        water, ta, tb = pool_meshes(depth, wall, lam, steep, n_waves)
         meshes[f"{name}_water"], meshes[f"{name}_tiles_a"], meshes[f"{name}_tiles_b"] = water, ta, tb
     return meshes
 
 
 def build_scenes(meshes: dict) -> list[m.Scene]:
     return [glass_egg(meshes), red_wine(meshes), rings(meshes),
-            water_pool(meshes, "water_pool", 0.3, 0.6), water_pool(meshes, "water_pool_deep", 1.2, 1.4),
+            water_pool(meshes, "water_pool", 0.3, 0.6, 2.0), water_pool(meshes, "water_pool_deep", 1.2, 1.4, 1.5),
             complex_glass(meshes)]
 
 

@@ -23,7 +23,7 @@ shapes:
     type: diffuse
   type: quad
 - file: meshes/knot.ply
-  translate: [0.0, 0.11099861919295667, 0.0]
+  translate: [0.0, 0.110999, 0.0]
   rotation: [-90.0, 0.0, 0.0]
   scale: 1.0
   material:

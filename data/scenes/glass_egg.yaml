@@ -23,7 +23,7 @@ shapes:
     type: diffuse
   type: quad
 - file: meshes/egg.ply
-  translate: [0.15, 0.10170751787862808, 0.0]
+  translate: [0.15, 0.101708, 0.0]
   rotation: [0.0, 0.0, 90.0]
   scale: 1.0
   material:

@@ -23,7 +23,7 @@ shapes:
     type: diffuse
   type: quad
 - file: meshes/wine_glass.ply
-  translate: [0.0, 0.0, 0.0]
+  translate: [0.0, 0.0005, 0.0]
   rotation: [0.0, 0.0, 0.0]
   scale: 1.0
   material:
@@ -32,7 +32,7 @@ shapes:
     type: dielectric
   type: mesh
 - file: meshes/wine_side.ply
-  translate: [0.0, 0.0, 0.0]
+  translate: [0.0, 0.0005, 0.0]
   rotation: [0.0, 0.0, 0.0]
   scale: 1.0
   material:
@@ -43,7 +43,7 @@ shapes:
     type: dielectric
   type: mesh
 - file: meshes/wine_top.ply
-  translate: [0.0, 0.0, 0.0]
+  translate: [0.0, 0.0005, 0.0]
   rotation: [0.0, 0.0, 0.0]
   scale: 1.0
   material:

@@ -40,9 +40,9 @@ shapes:
     type: mirror
   type: mesh
 lights:
-- corner: [0.02, 0.617524, -0.990362]
+- corner: [0.02, 0.418974, -1.043675]
   edge_u: [-0.04, 0.0, 0.0]
-  edge_v: [-0.0, -0.035049, -0.019277]
+  edge_v: [-0.0, -0.037947, -0.012649]
   power: [35.0, 35.0, 35.0]
   type: quad
 name: rings

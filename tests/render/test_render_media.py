@@ -202,7 +202,10 @@ SCENES_DIR = Path(__file__).resolve().parents[2] / "data" / "scenes"
 
 
 def test_eval_scene_meshes_regenerate_byte_for_byte(tmp_path):
-    """The committed meshes and scene files are what tools/make_eval_scenes.py writes."""
+    """The committed meshes and scene files are what tools/make_eval_scenes.py writes: byte for
+    byte where numpy's float64 sin/cos are those of the machine that wrote them; elsewhere
+    (another SIMD sin/cos can differ in the last bit) the YAML text and faces must still be
+    identical and the float32 vertices within 2 ulp."""
     spec = importlib.util.spec_from_file_location("make_eval_scenes", SCENES_DIR.parents[1] / "tools" / "make_eval_scenes.py")
     tool = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tool)
@@ -210,7 +213,12 @@ def test_eval_scene_meshes_regenerate_byte_for_byte(tmp_path):
     made = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*") if p.is_file())
     assert len(made) == len(EVAL_SCENES) + len(list((tmp_path / "meshes").glob("*.ply")))
     for rel in made:
-        assert (tmp_path / rel).read_bytes() == (SCENES_DIR / rel).read_bytes(), rel
+        new, old = (tmp_path / rel).read_bytes(), (SCENES_DIR / rel).read_bytes()
+        if new != old:
+            assert rel.suffix == ".ply", rel
+            (v1, f1), (v0, f0) = load_mesh(tmp_path / rel), load_mesh(SCENES_DIR / rel)
+            np.testing.assert_array_equal(f1, f0)
+            np.testing.assert_array_max_ulp(v1, v0, maxulp=2)
     knot = load_mesh(SCENES_DIR / "meshes" / "knot.ply")
     assert len(knot[1]) >= 100_000 and is_closed(*knot)
 
