@@ -8,10 +8,10 @@ a diffuse surface -- the pixel's shading point -- or escapes, or runs out of
 Albedo-throughput convention: the G-buffer ``albedo`` is the diffuse albedo of
 the shading point times the throughput of the camera path that reached it
 (mirror reflectance; at a dielectric the Fresnel factor of the branch taken, F
-or 1 - F, times the transmittance on refraction; ``exp(-sigma t)`` per segment inside an
-absorbing dielectric). A dielectric takes the more
-probable branch (reflect iff F >= 1/2; total internal reflection reflects), so
-the G-buffer is deterministic. The pixel's caustic radiance is then
+or 1 - F, times the transmittance on refraction; ``exp(-sigma t)`` per segment
+inside an absorbing dielectric). A dielectric takes the more probable branch
+(reflect iff F >= 1/2; total internal reflection reflects), so the G-buffer is
+deterministic. The pixel's caustic radiance is then
 ``L = albedo / pi * E(position)`` with E the photon irradiance estimate.
 """
 

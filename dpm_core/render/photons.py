@@ -7,8 +7,9 @@ initial flux is the total light power and ``sum over N paths = N * total``).
 Specular bounces multiply the throughput by the mirror reflectance, by 1 for a
 Fresnel reflection (chosen with probability F) or by the transmittance for a
 refraction; a segment inside an absorbing dielectric by ``exp(-sigma t)``;
-diffuse bounces (cosine sampled about the geometric normal) by the albedo. Every weight is <= 1. Russian roulette from the ``rr_depth``-th
-bounce on: survival probability ``min(1, max channel of the throughput)``.
+diffuse bounces (cosine sampled about the geometric normal) by the albedo.
+Every weight is <= 1. Russian roulette from the ``rr_depth``-th bounce on:
+survival probability ``min(1, max channel of the throughput)``.
 
 Stored: only paths that reach their first diffuse hit through at least one
 specular bounce. Such a path stores a photon at its first diffuse hit and at
