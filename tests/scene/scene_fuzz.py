@@ -227,7 +227,7 @@ def text_cases(text: str) -> list[tuple[str, bytes]]:
 def magnitude_cases(data: dict) -> list[tuple[str, dict, str]]:
     """Values of the right type but absurd size (the issue's list and the bounds of limits.py)."""
     cases = []
-    solid = [i for i, s in enumerate(data["shapes"]) if s["type"] != "quad"]
+    solid = [i for i, s in enumerate(data["shapes"]) if s["type"] not in ("quad", "mesh")]
     sh = solid[0] if solid else 0
     if solid:
         s = data["shapes"][sh]
@@ -241,8 +241,9 @@ def magnitude_cases(data: dict) -> list[tuple[str, dict, str]]:
             ("rotation-1e9", _set(data, ("shapes", sh, "rotation"), [0.0, 1e9, 0.0]), f"shapes[{sh}].rotation"),
         ]
     light = {k: v for k, v in data["lights"][0].items() if k != "power"}
+    q = next(i for i, s in enumerate(data["shapes"]) if s["type"] == "quad")   # every scene has a floor quad
     cases += [
-        ("corner-2e6", _set(data, ("shapes", 0, "corner"), [0.0, -2e6, 0.0]), "shapes[0].corner"),
+        ("corner-2e6", _set(data, ("shapes", q, "corner"), [0.0, -2e6, 0.0]), f"shapes[{q}].corner"),
         ("fov-1e-300", _set(data, ("camera", "fov"), 1e-300), "camera.fov"),
         ("fov-179.5", _set(data, ("camera", "fov"), 179.5), "camera.fov"),
         ("fov-0", _set(data, ("camera", "fov"), 0.0), "camera.fov"),
@@ -261,8 +262,8 @@ def magnitude_cases(data: dict) -> list[tuple[str, dict, str]]:
         ("no-lights", _set(data, ("lights",), []), "lights"),
         ("no-shapes", _set(data, ("shapes",), []), "shapes"),
         ("light-edge-1e-9", _set(data, ("lights", 0, "edge_u"), [1e-9, 0.0, 0.0]), "lights[0].edge_u"),
-        ("quad-parallel", _set(data, ("shapes", 0, "edge_v"), [2 * c for c in data["shapes"][0]["edge_u"]]),
-         "shapes[0].edge_v"),
+        ("quad-parallel", _set(data, ("shapes", q, "edge_v"), [2 * c for c in data["shapes"][q]["edge_u"]]),
+         f"shapes[{q}].edge_v"),
         ("name-int", _set(data, ("name",), 5), "name"),
         ("shapes-mapping", _set(data, ("shapes",), {"a": 1}), "shapes"),
     ]

@@ -5,7 +5,10 @@ well under a second; the valid sources must keep loading to the same canonical t
 
 from __future__ import annotations
 
+import os
+import shutil
 import struct
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,6 +20,15 @@ from scene_fuzz import (check_error, data_mutations, duplicate_key_cases, magnit
 
 _DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)  # test files only: speed, not canonical bytes
 SOURCES = valid_sources()
+SCENES_DIR = Path(__file__).resolve().parents[2] / "data" / "scenes"
+
+
+@pytest.fixture
+def scene_dir(tmp_path):
+    """A scene folder whose meshes/ is the committed evaluation scenes' (their files reference it)."""
+    # hard links, not a symlink: a mesh path resolving outside the scene's folder is refused
+    shutil.copytree(SCENES_DIR / "meshes", tmp_path / "meshes", copy_function=os.link)
+    return tmp_path
 DATA = {k: yaml.safe_load(v) for k, v in SOURCES.items()}
 
 MUTATIONS = [(f"{src}:{what}@{kp}", src, d, kp) for src, data in DATA.items()
@@ -29,8 +41,9 @@ DUPLICATES = rng_subset(DUPLICATES, 30, seed=14)
 TEXTS = [(f"{src}:{what}", raw) for src in ("glass_ball", "proc7_3") for what, raw in text_cases(SOURCES[src])]
 
 
-def test_sources_are_valid_and_canonical(tmp_path):
+def test_sources_are_valid_and_canonical(scene_dir):
     """The generators start from scenes that load, and loading them changes nothing."""
+    tmp_path = scene_dir
     for name, text in SOURCES.items():
         p = tmp_path / f"{name}.yaml"
         p.write_text(text)
@@ -42,14 +55,16 @@ def test_sources_are_valid_and_canonical(tmp_path):
 
 
 @pytest.mark.parametrize("case,src,data,key_path", MUTATIONS, ids=[m[0] for m in MUTATIONS])
-def test_data_mutation(tmp_path, case, src, data, key_path):
+def test_data_mutation(scene_dir, case, src, data, key_path):
+    tmp_path = scene_dir
     p = tmp_path / "scene.yaml"
     p.write_text(yaml.dump(data, Dumper=_DUMPER, sort_keys=False))
     check_error(lambda: load_scene(p), str(p), key_path)
 
 
 @pytest.mark.parametrize("case,src,data,key_path", MAGNITUDES, ids=[m[0] for m in MAGNITUDES])
-def test_absurd_magnitude(tmp_path, case, src, data, key_path):
+def test_absurd_magnitude(scene_dir, case, src, data, key_path):
+    tmp_path = scene_dir
     p = tmp_path / "scene.yaml"
     p.write_text(yaml.dump(data, Dumper=_DUMPER, sort_keys=False))
     check_error(lambda: load_scene(p), str(p), key_path)
@@ -63,7 +78,8 @@ def test_duplicate_key(tmp_path, case, src, text, key_path):
     check_error(lambda: load_scene(p), str(p), key_path, contains="duplicate key")
 
 
-def test_flow_yaml_without_duplicates_is_the_same_scene(tmp_path):
+def test_flow_yaml_without_duplicates_is_the_same_scene(scene_dir):
+    tmp_path = scene_dir
     """The duplicate-key generator's emitter is faithful: without the duplicate it is the same scene."""
     from scene_fuzz import flow_yaml
     for name in ("water_pool", "proc7_3"):
