@@ -113,6 +113,8 @@ _CONSTRAINTS: dict[tuple[type, str], Any] = {
     (m.Mirror, "reflectance"): _unit3,
     (m.Dielectric, "transmittance"): _unit3,
     (m.Dielectric, "ior"): _ior,
+    (m.Dielectric, "ext_ior"): _in(1.0, L.IOR_MAX),   # the medium the normal points into (1: air)
+    (m.Dielectric, "absorption"): _per(_in(0.0, 1e6, " 1/m")),   # Beer-Lambert sigma inside
     (m.Bump, "amplitude"): _in(0.0, L.BUMP_AMPLITUDE_MAX),
     (m.Bump, "frequency"): _in(0.0, L.BUMP_FREQUENCY_MAX, " 1/m", lo_open=True),
     (m.Bump, "seed"): _in(0, L.SEED_MAX),
@@ -375,6 +377,8 @@ def scene_to_dict(scene: m.Scene) -> dict:
             for f in dataclasses.fields(x):
                 val = getattr(x, f.name)
                 if f.name == "root" or val is None:  # None is every optional field's default
+                    continue
+                if f.metadata.get("omit_default") and val == f.default:  # new fields keep old files' hashes
                     continue
                 out[f.name] = conv(val)
             return out
