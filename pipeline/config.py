@@ -207,6 +207,9 @@ class EvaluateConfig:
     metrics: list[str] = field(default_factory=lambda: ["relmse", "psnr", "ssim", "flip"])
     images: bool = True            # per-method EXR + PNG + error map for every budget
     plugins: list[str] = field(default_factory=list)  # "module:function" called to register learned methods
+    # trained networks (paths or globs, e.g. data/models/*/model.safetensors), each evaluated as a
+    # learned method at the K it was trained for (a one-network-for-every-K model: every k above)
+    models: list[str] = field(default_factory=list)
 
 
 @dataclass

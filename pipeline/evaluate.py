@@ -17,6 +17,7 @@ then all scenes' rows in ``eval/metrics.parquet`` and ``eval/metrics.csv``. Usag
 
 from __future__ import annotations
 
+import glob
 import importlib
 import math
 import os
@@ -31,6 +32,7 @@ import pyarrow.parquet as pq
 from omegaconf import DictConfig, OmegaConf
 
 from dpm_core.eval import methods as M
+from dpm_core.eval.learned import register_model
 from dpm_core.eval.metrics import METRICS, compute_metrics, exposure, relmse_map, tonemap
 from dpm_core.io import read_exr, write_exr
 from dpm_core.render import build_device_scene
@@ -157,8 +159,15 @@ def run(cfg: DictConfig) -> None:
     device = stage_device(cfg)
     e = cfg.evaluate
     settings = _settings(cfg, e)
+    learned = []
+    for pattern in e.models:   # trained networks: each a learned method at its K (any-K: every evaluate.k)
+        files = sorted(glob.glob(str(Path(str(pattern)).expanduser())))
+        if not files:
+            raise UserError(f"evaluate.models: {pattern}: no such model file")
+        for f in files:
+            learned += register_model(f, ks=tuple(int(k) for k in e.k), device=device)
     try:
-        methods = M.select(list(e.methods), settings)
+        methods = M.select(list(e.methods) + learned, settings)
     except ValueError as err:
         raise UserError(f"evaluate.methods: {err}") from None
     hashed = {NAME: OmegaConf.to_container(e, resolve=True), "photons": settings.trace_kw,

@@ -79,9 +79,11 @@ def model_config(cfg: DictConfig, preprocessing: str) -> ModelConfig:
 
 
 def preprocessing_version(info) -> str:
-    """What the network's input depends on, from a shard's metadata (dpm_core.io.shards)."""
+    """What the network's input depends on: the feature constants the shards were made with
+    (``dpm_core.nn.features``: the flux constant a and the channel layout), not how they are
+    stored, so a new storage schema keeps its models valid."""
     m = info.metadata
-    return f"{m.get('format')}/v{m.get('schema_version')}/flux_a={m.get('flux_a')}/{m.get('channels')}"
+    return f"dpm-features/flux_a={m.get('flux_a')}/{m.get('channels')}"
 
 
 def _distributed(device: str) -> tuple[int, int, str]:
@@ -181,7 +183,7 @@ def run(cfg: DictConfig) -> None:
 
     _train_loop(cfg, stage, trainer, loader, val_loader, history, checkpoint, rank, name)
     val = next((r[3] for r in reversed(history) if not math.isnan(r[3])), math.nan)
-    checkpoint(final, with_state=False, val_loss=val)  # weights only: small, for inference and data/models/
+    checkpoint(final, with_state=False, val_loss=val, k=list(k) if isinstance(k, tuple) else k)  # weights only: small, for inference and data/models/
     if rank == 0:
         _write_log(stage.model_dir, history)
         stage.finish(name=name, target=target, steps=trainer.step, val_loss=val, skipped_batches=trainer.skipped,

@@ -34,3 +34,4 @@ evaluate:
   calibration_paths: 20000
   pass_paths: 5000
   max_passes: 8
+  models: ["${paths.out}/models/*/model.safetensors"]   # the DPM the demo just trained

@@ -231,7 +231,7 @@ def register_learned(name: str, predict_weights: Callable, k: int, features: Cal
     """Register a learned estimator under ``name``: ``predict_weights(features, mask, *, radius,
     n_emitted, n_photons, k) -> [Q, K]`` kernel weights (numpy or torch), given ``features``
     [Q, K, 9] float32 and ``mask`` [Q, K] bool (numpy). ``features(points, photon_map, knn)``
-    builds the features; default :func:`contract_features` (the training batch's layout).
+    builds the features; default :func:`network_features` (``dpm_core.nn.features``, as in training).
     ``tag`` (e.g. the checkpoint's sha256) is recorded with the method, so an evaluation whose
     weights changed is not skipped as up to date. ``direct=True``: the callable returns the
     irradiance itself, [Q, 3] W/m^2 (the paper's direct-prediction baseline), not kernel weights."""
@@ -255,48 +255,39 @@ def _learned(predict: Callable, k: int, features: Callable | None, direct: bool)
         pm, t_trace = b.photon_map()
         nb, flux, t_search = b.neighbours(k)
         t0 = _sync(b.points.device)
-        feats, mask, r = (features or contract_features)(b.points, pm, nb)
-        out = predict(feats, mask, radius=r, n_emitted=float(b.n_paths), n_photons=float(pm.n_photons), k=k)
-        if direct:
-            E = _host(out).astype(np.float64).reshape(-1, 3)
+        feats, mask, r = (features or network_features)(b.points, pm, nb)
+        kw = dict(radius=r, n_emitted=float(b.n_paths), n_photons=float(pm.n_photons), k=k)
+        if direct:   # the callable returns the irradiance itself (it needs the albedo for its scale)
+            E = _host(predict(feats, mask, albedo=b.points.albedo, **kw)).astype(np.float64).reshape(-1, 3)
         else:
-            w = np.where(mask, _host(out).astype(np.float32), 0.0).astype(np.float32)
+            w = np.where(_host(mask), _host(predict(feats, mask, **kw)).astype(np.float32), 0.0).astype(np.float32)
             E = learned_estimate(w, flux.numpy(), nb.dist2.numpy(), b.n_paths)
         L = np.asarray(b.points.albedo, np.float64) / math.pi * np.asarray(E, np.float64)
         return Result(L, pm.n_photons, b.n_paths, t_trace, t_search, _sync(b.points.device) - t0, {"k": k})
     return run
 
 
-def _frame(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Tangent t and bitangent b of unit normals n [Q, 3] (Duff et al. 2017: continuous, branch-free)."""
-    sign = np.where(n[:, 2] >= 0, 1.0, -1.0)
-    a = -1.0 / (sign + n[:, 2])
-    bb = n[:, 0] * n[:, 1] * a
-    t = np.stack([1 + sign * n[:, 0] ** 2 * a, sign * bb, -sign * n[:, 0]], 1)
-    b = np.stack([bb, sign + n[:, 1] ** 2 * a, -n[:, 1]], 1)
-    return t, b
+def network_features(points: Points, pm: PhotonMap, nb, seed: int = 0):
+    """``(features [Q, K, 9], mask [Q, K], radius [Q])`` torch tensors on the points' device, made by
+    :func:`dpm_core.nn.features.photon_features`: the preprocessing the training shards were made
+    with (the tangent frames rotated by seeded random angles, as in the shard stage)."""
+    import torch
 
+    from dpm_core.nn.features import neighbourhood_radius, photon_features
 
-def contract_features(points: Points, pm: PhotonMap, nb) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(features [Q, K, 9], mask [Q, K], radius [Q])`` as the training batch defines them:
-    neighbour offset in the shading point's frame (t, b, n) / r, incoming direction in that frame,
-    flux mapped by t(u) = (log(u+a) - log a) / (log(u+a) - log a + 1), a = 0.01, then 2t - 1;
-    padding 0. To be replaced by ``dpm_core.nn.features`` when it lands (same layout)."""
-    idx = nb.index.numpy()
-    mask = idx >= 0
-    safe = np.where(mask, idx, 0)
-    pos, wi, flux = (a.numpy().reshape(-1, 3)[safe] for a in (pm.position, pm.wi, pm.flux))
-    d2 = np.where(mask, nb.dist2.numpy(), 0.0)
-    r = np.maximum(np.sqrt(d2.max(1)), 1e-6).astype(np.float32)
-    n = points.normal.astype(np.float64)
-    t, b = _frame(n)
-    frame = np.stack([t, b, n], 1)                                   # [Q, 3, 3] rows t, b, n
-    rel = np.einsum("qij,qkj->qki", frame, pos - points.position[:, None, :]) / r[:, None, None]
-    loc_wi = np.einsum("qij,qkj->qki", frame, wi)
-    a = 0.01
-    lu = np.log(np.maximum(flux, 0.0) + a) - math.log(a)
-    f = np.concatenate([rel, loc_wi, 2 * lu / (lu + 1) - 1], 2)
-    return np.where(mask[..., None], f, 0.0).astype(np.float32), mask, r
+    to = lambda a: wp.to_torch(a)  # noqa: E731  (zero-copy on the device of the Warp array)
+    index, d2, count = to(nb.index).long(), to(nb.dist2), to(nb.count).long()
+    Q, K = index.shape
+    dev = index.device
+    safe = index.clamp_min(0)
+    pos, wi, flux = (to(a).reshape(-1, 3)[safe] for a in (pm.position, pm.wi, pm.flux))
+    x, n = to(points.wp_position), to(points.wp_normal)
+    radius = neighbourhood_radius(d2.sqrt(), count, K)
+    angle = torch.from_numpy(np.random.default_rng(seed).uniform(0.0, 2 * math.pi, Q).astype(np.float32)).to(dev)
+    feats = photon_features(x, n, pos, wi, flux, count, radius, angle,
+                            torch.full((Q,), float(pm.n_emitted), dtype=torch.float64, device=dev))
+    mask = torch.arange(K, device=dev)[None, :] < count[:, None]
+    return feats, mask, radius
 
 
 def available(settings: Settings) -> dict[str, Method]:

@@ -78,7 +78,7 @@ def test_learned_hook_with_unit_weights_is_uniform_pm(mirror):
     finally:
         M.unregister_learned("unit")
     np.testing.assert_allclose(got.radiance, ref.radiance, rtol=1e-6)
-    f, mask = seen["features"], seen["mask"]
+    f, mask = seen["features"].cpu().numpy(), seen["mask"].cpu().numpy()   # torch, on the points' device
     assert f.shape == (len(pts.position), 16, 9) and f.dtype == np.float32 and mask.all()
     assert np.abs(f).max() <= 1.0 + 1e-5                 # the contract: every feature in [-1, 1]
     assert np.abs(f[..., 2]).max() < 1e-4                 # photons lie on the floor: no normal offset

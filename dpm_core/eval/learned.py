@@ -1,0 +1,65 @@
+"""Trained networks as evaluation methods: a ``model.safetensors`` (stage ``train``, or the
+committed ``data/models/``) becomes a learned method of :mod:`dpm_core.eval.methods`, fed by the
+preprocessing its training shards were made with (:func:`~dpm_core.eval.methods.network_features`,
+i.e. ``dpm_core.nn.features``) and run on the shading points' device.
+
+A kernel-predicting network (DPM, DPM-L, DPM-any-K) returns one weight per photon and the
+estimate is paper Eqn. 2 (``learned_estimate``); the direct baseline returns the tone-mapped
+radiance, turned back into irradiance with the shading point's albedo.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from pathlib import Path
+
+import numpy as np
+
+from dpm_core.eval.methods import register_learned
+
+
+def _sha(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
+def register_model(path: str | Path, ks: tuple[int, ...] = (50,), device: str = "cpu",
+                   name: str | None = None) -> list[str]:
+    """Register the network in ``path`` under ``name`` (default: its folder's name, e.g.
+    ``dpm_k50``). A network trained for one K is registered at that K (from its header); a
+    one-network-for-every-K model once per K of ``ks`` (``<name>@k<K>``). Returns the names."""
+    import torch
+
+    from dpm_core.nn.checkpoint import load_model
+    from dpm_core.nn.loss import inverse_mulaw
+    from dpm_core.nn.models import direct_log_scale
+
+    path = Path(path)
+    model, header = load_model(path, device=device)
+    cfg, tag = model.cfg, _sha(path)
+    name = name or path.parent.name
+    trained_k = header.get("k")
+
+    @torch.no_grad()
+    def weights(features, mask, *, radius, n_emitted, n_photons, k):
+        n = torch.full((features.shape[0],), float(n_photons), device=features.device)
+        return model(features, mask, n, k)
+
+    @torch.no_grad()
+    def irradiance(features, mask, *, radius, n_emitted, n_photons, k, albedo):
+        dev = features.device
+        a = torch.as_tensor(np.asarray(albedo, np.float32), device=dev)
+        N = torch.full((features.shape[0],), float(n_emitted), dtype=torch.float64, device=dev)
+        n = torch.full((features.shape[0],), float(n_photons), device=dev)
+        t = model(features, mask, n, direct_log_scale(a, radius, N), k).float()
+        L = inverse_mulaw(t, cfg.mu)                                  # W m^-2 sr^-1
+        return math.pi * L / a.clamp_min(1e-12)                       # E = pi L / albedo
+
+    predict, direct = (irradiance, True) if cfg.arch == "direct" else (weights, False)
+    if cfg.any_k or trained_k is None or isinstance(trained_k, list):
+        names = [f"{name}@k{k}" for k in ks]
+        for n_, k in zip(names, ks):
+            register_learned(n_, predict, int(k), tag=tag, direct=direct)
+        return names
+    register_learned(name, predict, int(trained_k), tag=tag, direct=direct)
+    return [name]
