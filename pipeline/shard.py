@@ -26,13 +26,12 @@ import re
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
 from omegaconf import DictConfig, OmegaConf
 
 from dpm_core.io import read_exr
 from dpm_core.io.atomic import TMP_MARK
 from dpm_core.io.photons import read_photons
-from dpm_core.io.shards import ShardWriter, column_type, COLUMNS
+from dpm_core.io.shards import ShardWriter, columns, row_bytes
 from dpm_core.nn.features import neighbourhood_rows, sample_points
 from .artifacts import read_json
 from .errors import UserError
@@ -70,16 +69,6 @@ def _photon_files(d: Path, roles) -> list[tuple[str, str]]:
     return [(str(r), f) for r in roles for f in sets.get(str(r), [])]
 
 
-def _row_bytes(k_max: int) -> int:
-    """Uncompressed bytes of one row (strings counted at ~32 bytes): sizes the files."""
-    size = 0
-    for c in COLUMNS:
-        t = column_type(c, k_max)
-        size += 32 if pa.types.is_string(t) else (t.list_size * t.value_type.bit_width // 8
-                                                  if pa.types.is_fixed_size_list(t) else t.bit_width // 8)
-    return size
-
-
 def run(cfg: DictConfig) -> None:
     s = cfg.shard
     _check(s)
@@ -88,7 +77,7 @@ def run(cfg: DictConfig) -> None:
     hashed = {"shard": OmegaConf.to_container(s, resolve=True), "seed": int(cfg.seed), "device": device}
     stage = Stage(NAME, cfg, hashed, device=device)
     shards = stage.out / "shards"
-    per_file = max(1, int(float(s.file_target_mb) * 2**20 // _row_bytes(k_max)))
+    per_file = max(1, int(float(s.file_target_mb) * 2**20 // row_bytes(k_max)))
     totals = {k: 0 for k in SPLITS}
 
     def inputs(d: Path) -> dict[str, Path]:
@@ -107,7 +96,7 @@ def run(cfg: DictConfig) -> None:
         gt_complete = bool(((read_json(d / "_manifest.json") or {}).get("gt") or {}).get("complete", True))
         if not gt_complete:
             log(NAME, f"{scene_id}: warning: gt stopped at its time budget; its rows carry a noisier target")
-        cols: dict[str, list] = {c: [] for c in COLUMNS}
+        cols: dict[str, list] = {c: [] for c in columns(k_max)}
         for role, name in _photon_files(d, s.roles):
             photons = read_photons(d / name)
             rng = np.random.default_rng(derive_seed(cfg.seed, scene_id, NAME, name))
@@ -120,7 +109,7 @@ def run(cfg: DictConfig) -> None:
                         photon_set=np.full(n, name), role=np.full(n, role), n_emitted=np.full(n, photons.n_emitted),
                         n_photons=np.full(n, len(photons)), albedo=flat(gb["albedo.RGB"])[idx], normal=nrm,
                         position=pos, gt=L[idx], weight=weight, angle=angle)
-            for c in COLUMNS:
+            for c in cols:
                 cols[c].append(rows[c])
         n_rows = sum(len(v) for v in cols["radius"])
         table = {c: np.concatenate(v) for c, v in cols.items()} if n_rows else {}

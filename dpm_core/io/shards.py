@@ -1,9 +1,33 @@
-"""Training shards as Parquet: one row per sampled shading point of one photon set.
+"""Training shards as Parquet: one row per sampled shading point of one photon set (schema v2).
 
 Each row holds the point's K_max nearest photons, preprocessed by :mod:`dpm_core.nn.features`,
 with everything needed to compute both the classical and the learned estimate from the row alone
-(and any K <= K_max at load time). Neighbourhoods are ``FixedSizeList`` columns, so a batch of
-rows becomes a ``[B, K_max, C]`` array with one reshape, without per-row Python.
+(and any K <= K_max at load time).
+
+Neighbourhoods are stored as packed 28-byte *neighbour records* (:data:`NEIGHBOUR_RECORD`, little
+endian), nearest first, cut by neighbour index into *blocks* [0,16), [16,32), [32,64), [64,128),
+... [., K_max), one ``fixed_size_binary`` column per block (``nbr_<lo>_<hi>``). Why not
+``FixedSizeList``: Parquet has no fixed-size list, so a FixedSizeList column is written as a
+LIST with a repetition and a definition level per float (6500 per row at K_max = 500), which made
+encoding and decoding 4-6x slower than the bytes themselves (benchmarks/shard.py). A binary block
+is one value per row, written and read as a memcpy, and still becomes a ``[B, K, C]`` array with
+one ``np.frombuffer`` + structured view, without per-row Python. Why blocks: Parquet reads whole
+columns, so a loader at K = 50 reads only ``nbr_0_16 .. nbr_32_64`` (64 records) of a K_max = 500
+row instead of all 500.
+
+==================  =====================  ======================================================
+record field        type                   meaning (per neighbour, 28 bytes)
+==================  =====================  ======================================================
+``distance``        float32                distance to the shading point (m), inf = pad; sorted
+``flux``            float32[3]             raw RGB flux (W per emitted path); 0 = pad
+``features``        float16[6]             channels 0..5 at r = radius: position in the local
+                                           frame / r, then wi in that frame; 0 = pad
+==================  =====================  ======================================================
+
+The flux channels 6..8 are not stored (the loader recomputes them in float32 from ``flux`` for the
+K it takes); ``distance`` is kept in float32 although ``|position| * r`` gives it, because from
+float16 positions it is only good to ~5e-4 relative (|p| r / d - 1 is printed by the benchmark)
+and r_k = distance of the k-th photon sets the bandwidth (E ~ 1 / r_k^2) of every K < K_max.
 
 ========================  =================================  ==========================================
 column                    type                               meaning
@@ -17,10 +41,7 @@ column                    type                               meaning
 ``radius``                float32                            r at K_max (m): K_max-th distance, or the
                                                              search radius when fewer were found
 ``valid``                 int32                              photons found (<= K_max); later rows pad
-``distance``              fixed_size_list<float32>[K_max]    sorted neighbour distances (m), inf = pad
-``features``              fixed_size_list<float16>[9 K_max]  the 9 channels per photon at r = radius,
-                                                             photon-major ([K_max, 9]); 0 = pad
-``flux``                  fixed_size_list<float32>[3 K_max]  raw RGB flux (W per emitted path); 0 = pad
+``nbr_<lo>_<hi>``         fixed_size_binary[28 (hi - lo)]    neighbour records lo..hi-1 (above)
 ``albedo``                fixed_size_list<float32>[3]        albedo x camera-path throughput
 ``normal``                fixed_size_list<float32>[3]        shading normal (world, unit)
 ``position``              fixed_size_list<float32>[3]        shading point (world, m)
@@ -30,9 +51,11 @@ column                    type                               meaning
 ========================  =================================  ==========================================
 
 File metadata (all strings): ``format`` = ``dpm-shards``, ``schema_version``, ``flux_a`` (the
-constant a of t(u)), ``channels`` (comma-separated channel layout), ``k_max``,
-``feature_dtype``, ``search_radius`` (m, ``inf`` = unbounded), plus free provenance keys.
-A reader refuses a file whose format, version or constants differ from this code's.
+constant a of t(u)), ``channels`` (comma-separated channel layout of the network input),
+``record`` (the neighbour record layout), ``k_max``, ``feature_dtype``, ``search_radius`` (m,
+``inf`` = unbounded), plus free provenance keys. A reader refuses a file whose format, version or
+constants differ from this code's. Pages carry CRC32 checksums (verified on read), so a flipped
+byte in an uncompressed page is an error, not a silently wrong photon.
 """
 
 from __future__ import annotations
@@ -50,24 +73,61 @@ from ..errors import ArtifactError
 from .atomic import atomic_path
 
 FORMAT = "dpm-shards"
-SCHEMA_VERSION = 1
-# float16 channels: position/direction within 2.4e-4 (half an ulp below 1). The flux channels
-# re-inverted would put 0.2% (median) / 1.2% (p99) into E at K = 50 (benchmarks/shard.py), so the
-# loader never uses them: it recomputes them in float32 from the raw float32 ``flux`` column.
+SCHEMA_VERSION = 2
+# float16 channels: position/direction within 2.4e-4 (half an ulp below 1). Flux channels are not
+# stored (float16 ones would put 0.2% median / 1.2% p99 into E at K = 50): the loader recomputes
+# them in float32 from the raw float32 flux.
 FEATURE_DTYPE = np.float16
 N_CHANNELS = 9
 CHANNELS = ("pos_t", "pos_b", "pos_n", "wi_t", "wi_b", "wi_n", "flux_r", "flux_g", "flux_b")
+STORED_CHANNELS = 6   # channels 0..5 (position, direction) are stored; 6..8 are derived from flux
 FLUX_A = 0.01  # must equal dpm_core.nn.features.FLUX_A (a test checks; io does not import torch)
+NEIGHBOUR_RECORD = np.dtype([("distance", "<f4"), ("flux", "<f4", (3,)), ("features", "<f2", (STORED_CHANNELS,))])
+RECORD_LAYOUT = "distance:<f4,flux:<f4x3,features:<f2x6"
+RECORD_BYTES = NEIGHBOUR_RECORD.itemsize   # 28
+BLOCK_EDGES = (16, 32, 64, 128, 256, 512, 1024, 2048)   # then every further 2048
+
+# writer options (benchmarks/shard.py measured each): no compression (random float mantissas
+# shrink by ~9% under zstd at half the write speed), no dictionaries or statistics on the
+# neighbour blocks (pure cost), large data pages (fewer page headers and checksums), checksums on
+DEFAULT_COMPRESSION = "none"
+DATA_PAGE_BYTES = 8 << 20
 
 SCALAR_COLUMNS = {"scene_id": pa.string(), "photon_set": pa.string(), "role": pa.string(),
                   "n_emitted": pa.int64(), "n_photons": pa.int64(), "radius": pa.float32(),
                   "valid": pa.int32(), "weight": pa.float32(), "angle": pa.float32()}
 VECTOR_COLUMNS = {"pixel": (pa.int32(), 2), "albedo": (pa.float32(), 3), "normal": (pa.float32(), 3),
                   "position": (pa.float32(), 3), "gt": (pa.float32(), 3)}
-# neighbourhood columns: (element type, channels per photon)
-NEIGHBOUR_COLUMNS = {"distance": (pa.float32(), 1), "features": (pa.float16(), N_CHANNELS),
-                     "flux": (pa.float32(), 3)}
-COLUMNS = tuple(SCALAR_COLUMNS) + tuple(VECTOR_COLUMNS) + tuple(NEIGHBOUR_COLUMNS)
+ROW_COLUMNS = tuple(SCALAR_COLUMNS) + tuple(VECTOR_COLUMNS)
+# the unpacked neighbourhood arrays a writer also accepts (and read_shard returns)
+NEIGHBOUR_FIELDS = ("distance", "flux", "features")
+
+
+def neighbour_blocks(k_max: int) -> tuple[tuple[int, int], ...]:
+    """(lo, hi) neighbour ranges of the block columns of a K_max shard: [0,16), [16,32), [32,64)..."""
+    edges = [e for e in BLOCK_EDGES if e < k_max]
+    while edges and edges[-1] + 2048 < k_max:
+        edges.append(edges[-1] + 2048)
+    edges = [0] + edges + [int(k_max)]
+    return tuple(zip(edges[:-1], edges[1:]))
+
+
+def block_name(lo: int, hi: int) -> str:
+    return f"nbr_{lo}_{hi}"
+
+
+def block_columns(k_max: int, k: int | None = None) -> tuple[str, ...]:
+    """Names of the block columns holding neighbours 0..k-1 (all K_max by default)."""
+    k = k_max if k is None else k
+    return tuple(block_name(lo, hi) for lo, hi in neighbour_blocks(k_max) if lo < k)
+
+
+def columns(k_max: int) -> tuple[str, ...]:
+    """Every column of a K_max shard, in file order."""
+    return ROW_COLUMNS + block_columns(k_max)
+
+
+COLUMNS = ROW_COLUMNS   # the per-row (non-neighbour) columns every shard has, whatever its K_max
 
 
 def column_type(name: str, k_max: int) -> pa.DataType:
@@ -76,25 +136,61 @@ def column_type(name: str, k_max: int) -> pa.DataType:
     if name in VECTOR_COLUMNS:
         t, n = VECTOR_COLUMNS[name]
         return pa.list_(t, n)
-    t, c = NEIGHBOUR_COLUMNS[name]
-    return pa.list_(t, k_max * c)
+    for lo, hi in neighbour_blocks(k_max):
+        if name == block_name(lo, hi):
+            return pa.binary((hi - lo) * RECORD_BYTES)
+    raise KeyError(f"shard column {name}: not a column of a K_max={k_max} shard")
+
+
+def row_bytes(k_max: int) -> int:
+    """Uncompressed bytes of one row (strings counted at ~32 bytes)."""
+    size = 0
+    for c in columns(k_max):
+        t = column_type(c, k_max)
+        size += (32 if pa.types.is_string(t) else t.byte_width if pa.types.is_fixed_size_binary(t)
+                 else t.list_size * t.value_type.bit_width // 8 if pa.types.is_fixed_size_list(t) else t.bit_width // 8)
+    return size
 
 
 def shard_metadata(k_max: int, search_radius: float = math.inf, **extra: object) -> dict[str, str]:
     return {"format": FORMAT, "schema_version": str(SCHEMA_VERSION), "flux_a": repr(FLUX_A),
-            "channels": ",".join(CHANNELS), "k_max": str(int(k_max)),
+            "channels": ",".join(CHANNELS), "record": RECORD_LAYOUT, "k_max": str(int(k_max)),
             "feature_dtype": np.dtype(FEATURE_DTYPE).name, "search_radius": repr(float(search_radius)),
             **{k: str(v) for k, v in extra.items()}}
 
 
 def shard_schema(k_max: int, metadata: dict[str, str] | None = None) -> pa.Schema:
-    return pa.schema([(c, column_type(c, k_max)) for c in COLUMNS], metadata=metadata)
+    return pa.schema([(c, column_type(c, k_max)) for c in columns(k_max)], metadata=metadata)
+
+
+def pack_neighbours(distance: np.ndarray, flux: np.ndarray, features: np.ndarray) -> np.ndarray:
+    """Records [n, K] of NEIGHBOUR_RECORD from distance [n,K] (m), flux [n,K,3] and features
+    [n,K,>=6] (channels 0..5 kept, cast to float16). Host-side; the shard stage packs on its device."""
+    distance = np.asarray(distance)
+    rec = np.empty(distance.shape, NEIGHBOUR_RECORD)
+    rec["distance"] = distance
+    rec["flux"] = np.asarray(flux)
+    rec["features"] = np.asarray(features)[..., :STORED_CHANNELS]
+    return rec
+
+
+def split_blocks(records: np.ndarray, k_max: int) -> dict[str, np.ndarray]:
+    """Block columns (uint8 [n, 28 (hi - lo)], contiguous) of records [n, K_max]."""
+    if records.ndim != 2 or records.shape[1] != k_max:
+        raise ValueError(f"shard neighbours: expected records [n, {k_max}], got shape {records.shape}")
+    return {block_name(lo, hi): np.ascontiguousarray(records[:, lo:hi]).view(np.uint8).reshape(len(records), -1)
+            for lo, hi in neighbour_blocks(k_max)}
 
 
 def _arrow_column(name: str, values: np.ndarray, k_max: int, n: int) -> pa.Array:
     t = column_type(name, k_max)
     if name in SCALAR_COLUMNS:
         return pa.array(values, type=t)
+    if pa.types.is_fixed_size_binary(t):
+        flat = np.ascontiguousarray(values).view(np.uint8).reshape(-1)
+        if flat.size != n * t.byte_width:
+            raise ValueError(f"shard column {name}: expected {n} rows of {t.byte_width} bytes, got {flat.size} bytes")
+        return pa.Array.from_buffers(t, n, [None, pa.py_buffer(flat)])   # zero-copy
     width = t.list_size
     flat = np.ascontiguousarray(values, dtype=t.value_type.to_pandas_dtype()).reshape(-1)
     if flat.size != n * width:
@@ -106,12 +202,18 @@ class ShardWriter:
     """Write shard rows to ``path`` in row groups of ``row_group_rows`` (the last may be shorter),
     renamed into place on a clean close (a failed or killed write leaves only a hidden temporary).
 
-    >>> with ShardWriter(path, k_max=500, row_group_rows=4096) as w:
-    ...     w.write({"scene_id": ids, "features": f16_array_BxKx9, ...})   # numpy per column
+    :meth:`write` takes numpy columns: every per-row column (:data:`COLUMNS`) and the
+    neighbourhoods either as block columns ``nbr_<lo>_<hi>`` (uint8 [n, 28 (hi - lo)], what
+    :func:`dpm_core.nn.features.neighbourhood_rows` returns: passed to Arrow without a copy) or
+    unpacked as ``distance`` [n,K_max], ``flux`` [n,K_max,3], ``features`` [n,K_max,6 or 9]
+    (packed here, with a copy).
+
+    >>> with ShardWriter(path, k_max=500, row_group_rows=2048) as w:
+    ...     w.write({"scene_id": ids, "nbr_0_16": ..., ...})
     """
 
-    def __init__(self, path: str | os.PathLike, k_max: int, row_group_rows: int = 4096,
-                 search_radius: float = math.inf, compression: str = "zstd", **meta: object):
+    def __init__(self, path: str | os.PathLike, k_max: int, row_group_rows: int = 2048,
+                 search_radius: float = math.inf, compression: str = DEFAULT_COMPRESSION, **meta: object):
         if row_group_rows < 1:
             raise ValueError(f"row_group_rows: must be >= 1, got {row_group_rows}")
         self.path, self.k_max, self.row_group_rows = Path(path), int(k_max), int(row_group_rows)
@@ -124,19 +226,24 @@ class ShardWriter:
     def __enter__(self) -> "ShardWriter":
         self._ctx = atomic_path(self.path)
         tmp = self._ctx.__enter__()
-        # dictionaries only for the repeated strings; float lists compress better without
+        # dictionaries only for the repeated strings; statistics only where a reader might filter
         self._writer = pq.ParquetWriter(tmp, self.schema, compression=self.compression,
                                         use_dictionary=["scene_id", "photon_set", "role"],
-                                        write_statistics=["scene_id", "n_emitted", "valid"])
+                                        write_statistics=["scene_id", "n_emitted", "valid"],
+                                        data_page_size=DATA_PAGE_BYTES, write_page_checksum=True)
         return self
 
-    def write(self, columns: dict[str, np.ndarray]) -> None:
-        """Append rows: ``columns`` maps every column name to a numpy array of n rows."""
-        missing = set(COLUMNS) - set(columns)
+    def write(self, cols: dict[str, np.ndarray]) -> None:
+        """Append rows (class doc for what ``cols`` holds)."""
+        cols = dict(cols)
+        blocks = block_columns(self.k_max)
+        if not all(b in cols for b in blocks) and all(f in cols for f in NEIGHBOUR_FIELDS):
+            cols.update(split_blocks(pack_neighbours(*(cols[f] for f in NEIGHBOUR_FIELDS)), self.k_max))
+        missing = set(columns(self.k_max)) - set(cols)
         if missing:
             raise ValueError(f"shard rows: missing columns {sorted(missing)}")
-        n = len(columns["radius"])
-        table = pa.Table.from_arrays([_arrow_column(c, np.asarray(columns[c]), self.k_max, n) for c in COLUMNS],
+        n = len(cols["radius"])
+        table = pa.Table.from_arrays([_arrow_column(c, np.asarray(cols[c]), self.k_max, n) for c in columns(self.k_max)],
                                      schema=self.schema)
         self._pending.append(table)
         self._pending_rows += n
@@ -177,12 +284,12 @@ def open_shard(path: str | os.PathLike) -> tuple[pq.ParquetFile, ShardInfo]:
     column's presence and type. Raises ArtifactError naming the file and the field."""
     path = Path(path)
     try:
-        f = pq.ParquetFile(path)
+        f = pq.ParquetFile(path, page_checksum_verification=True)
     except (OSError, pa.ArrowException) as e:
         raise ArtifactError(f"{path}: not a readable Parquet shard (truncated or corrupt: {e})") from None
     meta = {k.decode(): v.decode() for k, v in (f.schema_arrow.metadata or {}).items()}
     want = shard_metadata(1)
-    for key in ("format", "schema_version", "flux_a", "channels", "feature_dtype"):
+    for key in ("format", "schema_version", "flux_a", "channels", "record", "feature_dtype"):
         if meta.get(key) != want[key]:
             raise ArtifactError(f"{path}: metadata.{key}: expected {want[key]!r}, got {meta.get(key)!r}")
     try:
@@ -192,7 +299,7 @@ def open_shard(path: str | os.PathLike) -> tuple[pq.ParquetFile, ShardInfo]:
     if k_max < 1:
         raise ArtifactError(f"{path}: metadata.k_max: must be >= 1, got {k_max}")
     schema = f.schema_arrow
-    for c in COLUMNS:
+    for c in columns(k_max):
         if schema.get_field_index(c) < 0:
             raise ArtifactError(f"{path}: column {c}: missing")
         if schema.field(c).type != column_type(c, k_max):
@@ -202,40 +309,68 @@ def open_shard(path: str | os.PathLike) -> tuple[pq.ParquetFile, ShardInfo]:
                         meta)
 
 
-def column_numpy(table: pa.Table | pa.RecordBatch, name: str, k_max: int) -> np.ndarray:
-    """A column as numpy: scalars [n], vectors [n, w], neighbourhoods [n, K_max, C] (C = 1 squeezed)."""
-    col = table.column(name)
+def _one_array(col) -> pa.Array:
     if isinstance(col, pa.ChunkedArray):
-        col = col.combine_chunks()
+        return col.chunk(0) if col.num_chunks == 1 else col.combine_chunks()
+    return col
+
+
+def column_numpy(table: pa.Table | pa.RecordBatch, name: str, k_max: int) -> np.ndarray:
+    """A column as numpy: scalars [n], vectors [n, w], neighbour blocks uint8 [n, 28 (hi - lo)]
+    (zero-copy views of Arrow's buffer where the column is one chunk)."""
+    col = _one_array(table.column(name))
     if name in SCALAR_COLUMNS:
         return col.to_numpy(zero_copy_only=False)
-    flat = col.flatten().to_numpy(zero_copy_only=False)   # flatten() honours slice offsets
     n = len(col)
     if name in VECTOR_COLUMNS:
-        return flat.reshape(n, VECTOR_COLUMNS[name][1])
-    c = NEIGHBOUR_COLUMNS[name][1]
-    return flat.reshape(n, k_max) if c == 1 else flat.reshape(n, k_max, c)
+        return col.flatten().to_numpy(zero_copy_only=False).reshape(n, VECTOR_COLUMNS[name][1])
+    w = col.type.byte_width
+    buf = np.frombuffer(col.buffers()[1], np.uint8)   # fixed-size binary: [validity, data]
+    return buf[col.offset * w:(col.offset + n) * w].reshape(n, w)
 
 
-def read_row_group(f: pq.ParquetFile, info: ShardInfo, index: int, columns: tuple[str, ...] = COLUMNS,
-                   batch_rows: int = 1 << 16) -> dict[str, np.ndarray]:
-    """One row group's columns as numpy (see :func:`column_numpy`), read with ``iter_batches``;
-    a corrupt page is an ArtifactError naming the file and the row group."""
+def neighbour_records(cols: dict[str, np.ndarray], k_max: int, k: int | None = None) -> np.ndarray:
+    """Records [n, k] (NEIGHBOUR_RECORD) of the nearest k (default K_max) neighbours from block
+    columns as :func:`column_numpy` returns them; one copy (a view when one block suffices)."""
+    k = k_max if k is None else int(k)
+    parts = []
+    for lo, hi in neighbour_blocks(k_max):
+        if lo >= k:
+            break
+        b = cols[block_name(lo, hi)]
+        parts.append(b[:, :(min(hi, k) - lo) * RECORD_BYTES])
+    flat = parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
+    if not flat.flags.c_contiguous:
+        flat = np.ascontiguousarray(flat)
+    return flat.view(NEIGHBOUR_RECORD).reshape(len(flat), k)
+
+
+def read_row_group(f: pq.ParquetFile, info: ShardInfo, index: int, cols: tuple[str, ...] | None = None,
+                   batch_rows: int = 1 << 20, use_threads: bool = True) -> dict[str, np.ndarray]:
+    """One row group's columns (default all) as numpy (see :func:`column_numpy`), read with
+    ``iter_batches``; a corrupt page is an ArtifactError naming the file and the row group."""
+    cols = columns(info.k_max) if cols is None else tuple(cols)
     try:
-        batches = list(f.iter_batches(batch_size=batch_rows, row_groups=[index], columns=list(columns),
-                                      use_threads=False))
-        table = pa.Table.from_batches(batches, schema=pa.schema([f.schema_arrow.field(c) for c in columns]))
+        batches = list(f.iter_batches(batch_size=batch_rows, row_groups=[index], columns=list(cols),
+                                      use_threads=use_threads))
+        table = pa.Table.from_batches(batches, schema=pa.schema([f.schema_arrow.field(c) for c in cols]))
     except (OSError, pa.ArrowException, ValueError) as e:
         raise ArtifactError(f"{info.path}: row group {index}: corrupt shard data ({e})") from None
     if len(table) != info.row_groups[index]:
         raise ArtifactError(f"{info.path}: row group {index}: expected {info.row_groups[index]} rows, got {len(table)}")
-    return {c: column_numpy(table, c, info.k_max) for c in columns}
+    return {c: column_numpy(table, c, info.k_max) for c in cols}
 
 
-def read_shard(path: str | os.PathLike, columns: tuple[str, ...] = COLUMNS) -> dict[str, np.ndarray]:
-    """A whole (small) shard file as numpy columns; for tests and notebooks."""
+def read_shard(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """A whole (small) shard file as numpy, for tests and notebooks: the per-row columns and the
+    neighbourhoods unpacked as ``distance`` [n,K_max] float32, ``flux`` [n,K_max,3] float32 and
+    ``features`` [n,K_max,6] float16 (channels 0..5)."""
     f, info = open_shard(path)
-    parts = [read_row_group(f, info, i, columns) for i in range(len(info.row_groups))]
+    parts = []
+    for i in range(len(info.row_groups)):
+        g = read_row_group(f, info, i)
+        rec = neighbour_records(g, info.k_max)
+        parts.append({**{c: g[c] for c in COLUMNS}, **{fl: rec[fl] for fl in NEIGHBOUR_FIELDS}})
     if not parts:
         return {}
-    return {c: np.concatenate([p[c] for p in parts]) for c in columns}
+    return {c: np.concatenate([p[c] for p in parts]) for c in parts[0]}

@@ -35,11 +35,12 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from ..errors import ArtifactError
-from ..io.shards import ShardInfo, open_shard, read_row_group
+from ..io.shards import NEIGHBOUR_RECORD, ShardInfo, block_columns, neighbour_records, open_shard, read_row_group
 from .features import retake_k
 
-READ_COLUMNS = ("features", "flux", "distance", "valid", "radius", "n_emitted", "n_photons", "albedo", "gt",
-                "weight")
+# per-row columns a batch needs; the neighbourhoods come from the block columns up to the largest K
+ROW_COLUMNS = ("valid", "radius", "n_emitted", "n_photons", "albedo", "gt", "weight")
+READ_COLUMNS = ROW_COLUMNS + ("neighbours",)   # keys of the row dicts below ("neighbours": uint8 [n, 28 k_hi])
 
 
 @dataclass
@@ -169,17 +170,30 @@ class ShardDataset(IterableDataset):
             out.append((int(p[i, 0]), int(p[i, 1]), int(max(lo, start[i]) - start[i]), int(min(hi, start[i + 1]) - start[i])))
         return out
 
+    def _read_piece(self, f, info: ShardInfo, g: int) -> dict:
+        """Row group ``g``: the per-row columns and the nearest k_hi (largest K drawn) neighbour
+        records as uint8 [n, 28 k_hi]. Only the block columns holding them are read: at K = 50
+        of K_max = 500, 64 of the 500 records per row."""
+        k = self.k_range[1]
+        cols = read_row_group(f, info, g, ROW_COLUMNS + block_columns(info.k_max, k))
+        rec = neighbour_records(cols, info.k_max, k)
+        return {**{c: cols[c] for c in ROW_COLUMNS}, "neighbours": rec.view(np.uint8).reshape(len(rec), -1)}
+
     def _windows(self, epoch: int, stream: int, first_batch: int, n_batches: int):
-        """Yield (batch index, rows dict) for this stream's batches from ``first_batch`` on."""
+        """Yield (batch index, rows dict) for this stream's batches from ``first_batch`` on.
+
+        A window is concatenated once (a view when it lies in one row group); the shuffle permutes
+        indices, and each batch is one gather (np.take) of its rows: one copy per batch."""
         B, M = self.batch_size, (self.shuffle_rows if self.shuffle else self.batch_size)
         R = n_batches * B
         segs = self._segments(epoch, stream, R)
         seg_start = np.concatenate([[0], np.cumsum([hi - lo for _, _, lo, hi in segs])])
         files: dict[int, tuple] = {}
         cached: tuple | None = None                       # last row group read (windows share it)
-        carry: dict | None = None
+        carry: dict | None = None                         # < B rows left over from the last window
         first_row = first_batch * B
         b = first_batch
+        take = lambda win, idx: {c: np.take(v, idx, axis=0) for c, v in win.items()}  # noqa: E731
         for w in range(first_row // M, math.ceil(R / M)):
             w0, w1 = w * M, min((w + 1) * M, R)
             parts = []
@@ -188,38 +202,40 @@ class ShardDataset(IterableDataset):
                 if cached is None or cached[0] != (fi, g):
                     if fi not in files:
                         files[fi] = open_shard(self.files[fi])
-                    f, info = files[fi]
-                    cached = ((fi, g), self._trim(read_row_group(f, info, g, READ_COLUMNS)))
+                    cached = ((fi, g), self._read_piece(*files[fi], g))
                 a = lo + max(w0 - seg_start[si], 0)
                 e = lo + min(w1, seg_start[si + 1]) - seg_start[si]
                 parts.append({c: v[a:e] for c, v in cached[1].items()})
-            win = {c: np.concatenate([p[c] for p in parts]) for c in READ_COLUMNS}
-            if self.shuffle:
-                perm = _rng(self.seed, epoch, stream, w, 0x57).permutation(w1 - w0)
-                win = {c: v[perm] for c, v in win.items()}
+            win = parts[0] if len(parts) == 1 else {c: np.concatenate([p[c] for p in parts]) for c in READ_COLUMNS}
+            order = (_rng(self.seed, epoch, stream, w, 0x57).permutation(w1 - w0) if self.shuffle
+                     else np.arange(w1 - w0))
             if w == first_row // M:                         # resuming mid-window: drop rows already served
-                win = {c: v[first_row - w0:] for c, v in win.items()}
+                order = order[first_row - w0:]
+            p = 0
             if carry is not None:
-                win = {c: np.concatenate([carry[c], win[c]]) for c in READ_COLUMNS}
-            n_full = len(win["radius"]) // B
-            for j in range(n_full):
-                yield b, {c: v[j * B:(j + 1) * B] for c, v in win.items()}
+                need = B - len(carry["radius"])
+                head = take(win, order[:need])
+                carry = {c: np.concatenate([carry[c], head[c]]) for c in READ_COLUMNS}
+                p = min(need, len(order))
+                if len(carry["radius"]) < B:
+                    continue
+                yield b, carry
                 b += 1
-            carry = {c: v[n_full * B:] for c, v in win.items()}
-
-    def _trim(self, rows: dict) -> dict:
-        """Keep only the nearest k_hi neighbours (the largest K this dataset draws): at K = 50 of
-        K_max = 500 the shuffle then copies a tenth of the bytes."""
-        k = self.k_range[1]
-        if k == self.k_max:
-            return rows
-        return {**rows, "features": rows["features"][:, :k], "flux": rows["flux"][:, :k],
-                "distance": rows["distance"][:, :k]}
+                carry = None
+            while p + B <= len(order):
+                yield b, take(win, order[p:p + B])
+                b += 1
+                p += B
+            if p < len(order):
+                carry = take(win, order[p:])
 
     def _batch(self, rows: dict, k: int) -> ShardBatch:
-        t = {c: torch.from_numpy(np.ascontiguousarray(v)) for c, v in rows.items()}
+        rec = rows["neighbours"].view(NEIGHBOUR_RECORD)               # [B, k_hi] records
+        t = {c: torch.from_numpy(np.ascontiguousarray(rows[c])) for c in ROW_COLUMNS}
         n_emitted = t["n_emitted"].double()
-        feats, flux, mask, radius = retake_k(t["features"], t["flux"], t["distance"], t["valid"], t["radius"],
+        # strided field views (28-byte records) straight into torch: retake_k reads only [:, :k]
+        feats, flux, mask, radius = retake_k(torch.from_numpy(rec["features"]), torch.from_numpy(rec["flux"]),
+                                             torch.from_numpy(rec["distance"]), t["valid"], t["radius"],
                                              n_emitted, k)
         return ShardBatch(features=feats, flux=flux, mask=mask, radius=radius, n_emitted=n_emitted,
                           n_photons=t["n_photons"].double(), albedo=t["albedo"].float(), gt=t["gt"].float(),

@@ -35,16 +35,21 @@ CHANNELS = ("pos_t", "pos_b", "pos_n", "wi_t", "wi_b", "wi_n", "flux_r", "flux_g
 MIN_RADIUS = 1.0e-6    # metres; a bandwidth below this is clamped (as dpm_core.density does)
 
 
+def _flux_transform_(u: torch.Tensor, a: float = FLUX_A) -> torch.Tensor:
+    """:func:`flux_transform` in place on a float tensor holding u (its memory is reused: the
+    loader's hot path). ``2 t - 1`` is written ``1 - 2 / (l + 1)`` with ``l = log1p(u / a)``:
+    the same value, and u = inf gives 1 without an inf / inf."""
+    return u.clamp_min_(0.0).div_(a).log1p_().add_(1.0).reciprocal_().mul_(-2.0).add_(1.0)
+
+
 def flux_transform(u: torch.Tensor, a: float = FLUX_A) -> torch.Tensor:
     """``2 t(u) - 1`` in [-1, 1) for u >= 0 (negative u is clamped to 0, +inf maps to 1).
 
     ``log(u + a) - log a`` is computed as ``log1p(u / a)`` in float32 at least, so u from 1e-45 to
     3e38 stays finite and monotone.
     """
-    u = u.float().clamp_min(0.0) if u.dtype != torch.float64 else u.clamp_min(0.0)
-    l = torch.log1p(u / a)
-    t = torch.nan_to_num(l / (l + 1.0), nan=1.0)       # u = inf: inf / inf -> 1
-    return 2.0 * t - 1.0
+    u = u.to(torch.float64 if u.dtype == torch.float64 else torch.float32, copy=True)
+    return _flux_transform_(u, a)
 
 
 def flux_inverse(y: torch.Tensor, a: float = FLUX_A) -> torch.Tensor:
@@ -88,7 +93,7 @@ def flux_channels(flux: torch.Tensor, n_emitted: torch.Tensor, radius: torch.Ten
     # the per-point scale in float64 (N pi r^2 spans 1e-12..1e12), the [Q,K,3] product in float32:
     # Phi / (N pi r^2) stays within float32 for Phi in 1e-20..1e20 (tested) and halves the cost
     scale = (1.0 / (n_emitted.double() * math.pi * r * r)).float()
-    return flux_transform(flux.float() * scale[:, None, None])
+    return _flux_transform_(flux.float() * scale[:, None, None])   # the product is a fresh tensor
 
 
 def photon_features(shading_position: torch.Tensor, shading_normal: torch.Tensor,
@@ -138,27 +143,34 @@ def retake_k(features: torch.Tensor, flux: torch.Tensor, dist: torch.Tensor, val
              search_radius: float = math.inf) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Re-take the nearest ``k <= K_max`` of stored neighbourhoods, as if searched with K = k.
 
-    Inputs are the stored rows: ``features`` [B,Kmax,9] (any float dtype) made with r = ``radius``
-    [B] (r at K_max), raw ``flux`` [B,Kmax,3], sorted distances ``dist`` [B,Kmax] (m), ``valid``
-    [B], ``n_emitted`` [B]. New r_k = distance of the k-th photon (fewer valid: the stored radius,
-    which is then the search radius or farthest photon as at K_max); positions are rescaled by
-    r_Kmax / r_k, directions kept, flux channels recomputed from the raw flux with r_k (exact,
-    float32 flux rather than the stored float16 channels). Returns (features [B,k,9] float32,
-    flux [B,k,3] float32, mask [B,k] bool, radius [B] float32).
+    Inputs are the stored rows: ``features`` [B,Kmax,>=6] (any float dtype, any strides; only
+    channels 0..5 are read) made with r = ``radius`` [B] (r at K_max), raw ``flux`` [B,Kmax,3],
+    sorted distances ``dist`` [B,Kmax] (m), ``valid`` [B], ``n_emitted`` [B]. New r_k = distance
+    of the k-th photon (fewer valid: the stored radius, which is then the search radius or
+    farthest photon as at K_max); positions are rescaled by r_Kmax / r_k, directions kept, flux
+    channels computed from the raw float32 flux with r_k (as :func:`flux_channels`). Returns
+    (features [B,k,9] float32, flux [B,k,3] float32, mask [B,k] bool, radius [B] float32), rows
+    past ``valid`` exactly 0.
+
+    In-place ops on contiguous temporaries (the DataLoader workers' hot path).
     """
-    K_max = features.shape[1]
+    B, K_max = features.shape[:2]
     if not 1 <= k <= K_max:
         raise ValueError(f"retake_k: k must be in [1, K_max={K_max}], got {k}")
-    valid_k = valid.long().clamp_max(k)
-    r_k = torch.where(valid.long() >= k, dist[:, k - 1].float(), radius.float()).clamp_min(MIN_RADIUS)
-    mask = valid_mask(valid_k, k)
-    m3 = mask[..., None]
+    valid = valid.long()
+    r_k = torch.where(valid >= k, dist[:, k - 1].float(), radius.float()).clamp_min(MIN_RADIUS)
+    pad = ~valid_mask(valid.clamp_max(k), k)[..., None]
     scale = (radius.float().clamp_min(MIN_RADIUS) / r_k)[:, None, None]
-    pos = features[:, :k, 0:3].float() * scale
-    wi = features[:, :k, 3:6].float()
-    fl = torch.where(m3, flux[:, :k].float(), torch.zeros((), device=flux.device))
-    out = torch.cat([pos, wi, flux_channels(fl, n_emitted, r_k)], -1).clamp(-1.0, 1.0)
-    return torch.where(m3, out, torch.zeros_like(out)), fl, mask, r_k
+    # contiguous copies first (in-place ops and float16 -> float32 on strided views do not
+    # vectorise: 5x slower); positions scaled by r_Kmax / r_k, directions by 1
+    s6 = torch.ones((B, 1, 6), dtype=torch.float32, device=features.device)
+    s6[:, :, 0:3] = scale
+    pw = features[:, :k, 0:6].contiguous().to(torch.float32, copy=True).mul_(s6).clamp_(-1.0, 1.0)
+    fl = flux[:, :k].to(torch.float32, copy=True).masked_fill_(pad, 0.0)
+    # u = Phi / (N pi r_k^2): the per-point scale in float64 (N pi r^2 spans 1e-12..1e12), as flux_channels
+    u_scale = (1.0 / (n_emitted.double() * math.pi * r_k.double() * r_k.double())).float()[:, None, None]
+    out = torch.cat([pw, _flux_transform_(fl * u_scale)], -1)
+    return out.masked_fill_(pad, 0.0), fl, ~pad[..., 0], r_k
 
 
 # ------------------------------------------------------------------------ shard construction
@@ -184,36 +196,67 @@ def sample_points(valid: np.ndarray, caustic: np.ndarray, n: int, caustic_fracti
     return idx.astype(np.int64), (w / w.mean()).astype(np.float32)
 
 
+def pack_records(dist: torch.Tensor, flux: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+    """Neighbour records (dpm_core.io.shards.NEIGHBOUR_RECORD) as uint8 [Q,K,28] on the inputs'
+    device: distance [Q,K] float32 (m), flux [Q,K,3] float32, features [Q,K,>=6] (channels 0..5
+    stored as float16). Byte views of little-endian tensors (CPU and CUDA both are)."""
+    b = lambda a, dt: a.to(dt).contiguous().view(torch.uint8)  # noqa: E731
+    return torch.cat([b(dist[..., None], torch.float32), b(flux, torch.float32),
+                      b(features[..., :6], torch.float16)], -1)
+
+
+def _chunk_rows(k_max: int) -> int:
+    """Queries per chunk: ~2^24 neighbour entries, so the [chunk, K, 3] float32 temporaries of
+    photon_features stay near 200 MB each whatever Q is."""
+    return max(1, (1 << 24) // max(k_max, 1))
+
+
 def neighbourhood_rows(position, normal, photons, k_max: int, angle, *, search_radius: float = math.inf,
                        device: str = "cpu") -> dict:
     """kNN + preprocessing for Q shading points against one photon set, on ``device``.
 
     ``position``, ``normal`` [Q,3] (world m, unit) and ``angle`` [Q] numpy; ``photons`` a
-    dpm_core.photons.PhotonSet. Returns numpy columns of the shard schema: ``distance`` [Q,K]
-    float32 (m, inf = pad), ``valid`` [Q] int32, ``radius`` [Q] float32 (m),
-    ``features`` [Q,K,9] float16, ``flux`` [Q,K,3] float32 (0 = pad).
+    dpm_core.photons.PhotonSet. Returns numpy columns of the shard schema (dpm_core.io.shards):
+    ``valid`` [Q] int32, ``radius`` [Q] float32 (m), and the neighbour block columns
+    ``nbr_<lo>_<hi>`` uint8 [Q, 28 (hi - lo)] (records of distance (m, inf = pad), raw flux
+    (0 = pad) and channels 0..5 as float16; ``dpm_core.io.shards.neighbour_records`` unpacks).
+
+    Everything stays on ``device`` (photons uploaded once, one gather of a [P,6] table for wi and
+    flux, features in query chunks) until one device-to-host copy per column at the end.
     """
     from dpm_core.density import knn
+    from dpm_core.io.shards import block_name, neighbour_blocks
 
     dev = torch.device(device)
     t = lambda a: torch.from_numpy(np.array(a, np.float32)).to(dev)  # noqa: E731  (copy: EXR arrays are read-only)
-    x, n = t(position), t(normal)
+    x, n, ang = t(position), t(normal), t(angle)
     Q = x.shape[0]
+    blocks = neighbour_blocks(k_max)
+    out = {block_name(lo, hi): torch.empty((Q, (hi - lo) * 28), dtype=torch.uint8, device=dev) for lo, hi in blocks}
     if len(photons) == 0 or Q == 0:
-        d2 = torch.full((Q, k_max), math.inf, device=dev)
-        index, count = torch.full((Q, k_max), -1, dtype=torch.int32, device=dev), torch.zeros(Q, dtype=torch.int32, device=dev)
+        index = torch.full((Q, k_max), -1, dtype=torch.int32, device=dev)
+        d2, count = torch.full((Q, k_max), math.inf, device=dev), torch.zeros(Q, dtype=torch.int32, device=dev)
+        ppos = torch.zeros((1, 3), device=dev)
+        table = torch.zeros((1, 6), device=dev)
     else:
-        index, d2, count = knn(x, n, t(photons.position), t(photons.normal), k_max,
-                               max_radius=search_radius, device=device)
-    index, count = index.long(), count.long()
+        ppos = t(photons.position)
+        index, d2, count = knn(x, n, ppos, t(photons.normal), k_max, max_radius=search_radius, device=device)
+        table = torch.cat([t(photons.wi), t(photons.flux)], 1)       # [P,6]: one gather for both
+    count = count.long()
     dist = d2.float().sqrt()                                           # inf stays inf
     radius = neighbourhood_radius(dist, count, k_max, search_radius)
-    safe = index.clamp_min(0)
-    pick = lambda a: t(a)[safe] if len(photons) else torch.zeros(Q, k_max, 3, device=dev)  # noqa: E731
-    pos, wi, flux = pick(photons.position), pick(photons.wi), pick(photons.flux)
-    mask = valid_mask(count, k_max)[..., None]
-    flux = torch.where(mask, flux, torch.zeros((), device=dev))
-    feats = photon_features(x, n, pos, wi, flux, count, radius, t(angle),
-                            torch.full((Q,), float(photons.n_emitted), dtype=torch.float64, device=dev))
-    return {"distance": dist.cpu().numpy(), "valid": count.int().cpu().numpy(), "radius": radius.cpu().numpy(),
-            "features": feats.half().cpu().numpy(), "flux": flux.cpu().numpy()}
+    n_emitted = torch.full((Q,), float(photons.n_emitted), dtype=torch.float64, device=dev)
+    step = _chunk_rows(k_max)
+    for a in range(0, Q, step):
+        e = min(Q, a + step)
+        safe = index[a:e].long().clamp_min(0)
+        pick = table[safe]                                             # [C,K,6]
+        mask = valid_mask(count[a:e], k_max)[..., None]
+        flux = torch.where(mask, pick[..., 3:], torch.zeros((), device=dev))
+        feats = photon_features(x[a:e], n[a:e], ppos[safe], pick[..., :3], flux, count[a:e], radius[a:e],
+                                ang[a:e], n_emitted[a:e])
+        rec = pack_records(dist[a:e], flux, feats)                     # [C,K,28] uint8
+        for lo, hi in blocks:
+            out[block_name(lo, hi)][a:e] = rec[:, lo:hi].reshape(e - a, -1)
+    return {"valid": count.int().cpu().numpy(), "radius": radius.cpu().numpy(),
+            **{c: v.cpu().numpy() for c, v in out.items()}}

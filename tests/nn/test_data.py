@@ -117,7 +117,7 @@ def test_bad_shards_name_the_file(shard_dir, tmp_path):
         ShardDataset(tmp_path, 8)
     (tmp_path / "a.parquet").unlink()
     t = pq.read_table(good)
-    pq.write_table(t.drop_columns(["flux"]), tmp_path / "b.parquet")
+    pq.write_table(t.drop_columns(["nbr_0_6"]), tmp_path / "b.parquet")
     with pytest.raises(ArtifactError, match=r"b\.parquet: "):
         ShardDataset(tmp_path, 8)
     (tmp_path / "b.parquet").unlink()

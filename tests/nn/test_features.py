@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from dpm_core.io.shards import neighbour_records
 from dpm_core.nn.features import (flux_inverse, flux_transform, local_frame, neighbourhood_radius,
                                   photon_features, retake_k)
 
@@ -182,10 +183,27 @@ def test_neighbourhood_rows_match_brute_force():
     photons = PhotonSet(pos, up.copy(), g.random((P, 3)).astype(np.float32), normal.astype(np.float32), n_emitted=10_000)
     x = np.stack([g.uniform(0.2, 0.8, Qn), np.zeros(Qn), g.uniform(0.2, 0.8, Qn)], 1).astype(np.float32)
     rows = neighbourhood_rows(x, np.tile(np.float32([0, 1, 0]), (Qn, 1)), photons, k, g.random(Qn).astype(np.float32))
+    rec = neighbour_records(rows, k)
     d = np.linalg.norm(pos[None] - x[:, None], axis=-1)
     d[:, normal[:, 1] < 0] = np.inf
-    want = np.sort(d, 1)[:, :k]
-    np.testing.assert_allclose(rows["distance"], want, rtol=1e-5)
+    order = np.argsort(d, 1)[:, :k]
+    want = np.take_along_axis(d, order, 1)
+    np.testing.assert_allclose(rec["distance"], want, rtol=1e-5)
     np.testing.assert_allclose(rows["radius"], want[:, -1], rtol=1e-5)
-    assert (rows["valid"] == k).all() and rows["features"].dtype == np.float16
-    assert np.abs(rows["features"][..., 0:3]).max() <= 1 and np.abs(rows["features"][..., 2]).max() < 1e-3  # flat: n-component 0
+    np.testing.assert_array_equal(rec["flux"], photons.flux[order])   # raw float32 flux, bit-exact
+    assert (rows["valid"] == k).all() and rec["features"].dtype == np.float16
+    f = rec["features"].astype(np.float32)
+    assert np.abs(f[..., 0:3]).max() <= 1 and np.abs(f[..., 2]).max() < 1e-3  # flat: n-component 0
+    # |position| r is the distance up to float16 rounding (why distance is stored in float32)
+    np.testing.assert_allclose(np.linalg.norm(f[..., :3], axis=-1) * rows["radius"][:, None], want, rtol=2e-3)
+    np.testing.assert_allclose(f[..., 3:6], np.tile([0, 0, 1.0], (Qn, k, 1)), atol=1e-3)   # wi = up = normal
+
+
+def test_pack_records_matches_the_host_packing():
+    from dpm_core.io.shards import pack_neighbours
+    from dpm_core.nn.features import pack_records
+    g = torch.Generator().manual_seed(3)
+    d, fl, ft = torch.rand(5, 7, generator=g), torch.rand(5, 7, 3, generator=g), torch.rand(5, 7, 9, generator=g) * 2 - 1
+    dev = pack_records(d, fl, ft).numpy()
+    host = pack_neighbours(d.numpy(), fl.numpy(), ft.numpy())
+    np.testing.assert_array_equal(dev.reshape(5, -1), host.view(np.uint8).reshape(5, -1))
