@@ -88,10 +88,12 @@ RECORD_BYTES = NEIGHBOUR_RECORD.itemsize   # 28
 BLOCK_EDGES = (16, 32, 64, 128, 256, 512, 1024, 2048)   # then every further 2048
 
 # writer options (benchmarks/shard.py measured each): no compression (random float mantissas
-# shrink by ~9% under zstd at half the write speed), no dictionaries or statistics on the
-# neighbour blocks (pure cost), large data pages (fewer page headers and checksums), checksums on
+# shrink by ~8% under zstd at half the write speed; lz4 saves nothing), no dictionaries or
+# statistics on the neighbour blocks (pure cost), CRC32 page checksums on (they cost ~20% of the
+# write but make a flipped byte an error now that no codec would notice it); page size 256 KiB..8
+# MiB made no difference beyond noise, so Parquet's default 1 MiB
 DEFAULT_COMPRESSION = "none"
-DATA_PAGE_BYTES = 8 << 20
+DATA_PAGE_BYTES = 1 << 20
 
 SCALAR_COLUMNS = {"scene_id": pa.string(), "photon_set": pa.string(), "role": pa.string(),
                   "n_emitted": pa.int64(), "n_photons": pa.int64(), "radius": pa.float32(),
