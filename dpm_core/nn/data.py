@@ -182,8 +182,9 @@ class ShardDataset(IterableDataset):
     def _windows(self, epoch: int, stream: int, first_batch: int, n_batches: int):
         """Yield (batch index, rows dict) for this stream's batches from ``first_batch`` on.
 
-        A window is concatenated once (a view when it lies in one row group); the shuffle permutes
-        indices, and each batch is one gather (np.take) of its rows: one copy per batch."""
+        A window is never concatenated: the shuffle permutes row indices and each batch is one
+        gather of its rows from the window's parts (views of the row groups read): one copy per
+        row served."""
         B, M = self.batch_size, (self.shuffle_rows if self.shuffle else self.batch_size)
         R = n_batches * B
         segs = self._segments(epoch, stream, R)
@@ -193,7 +194,6 @@ class ShardDataset(IterableDataset):
         carry: dict | None = None                         # < B rows left over from the last window
         first_row = first_batch * B
         b = first_batch
-        take = lambda win, idx: {c: np.take(v, idx, axis=0) for c, v in win.items()}  # noqa: E731
         for w in range(first_row // M, math.ceil(R / M)):
             w0, w1 = w * M, min((w + 1) * M, R)
             parts = []
@@ -206,7 +206,7 @@ class ShardDataset(IterableDataset):
                 a = lo + max(w0 - seg_start[si], 0)
                 e = lo + min(w1, seg_start[si + 1]) - seg_start[si]
                 parts.append({c: v[a:e] for c, v in cached[1].items()})
-            win = parts[0] if len(parts) == 1 else {c: np.concatenate([p[c] for p in parts]) for c in READ_COLUMNS}
+            win = (parts, np.cumsum([0] + [len(p["radius"]) for p in parts]))
             order = (_rng(self.seed, epoch, stream, w, 0x57).permutation(w1 - w0) if self.shuffle
                      else np.arange(w1 - w0))
             if w == first_row // M:                         # resuming mid-window: drop rows already served
@@ -214,7 +214,7 @@ class ShardDataset(IterableDataset):
             p = 0
             if carry is not None:
                 need = B - len(carry["radius"])
-                head = take(win, order[:need])
+                head = self._take(win, order[:need])
                 carry = {c: np.concatenate([carry[c], head[c]]) for c in READ_COLUMNS}
                 p = min(need, len(order))
                 if len(carry["radius"]) < B:
@@ -223,11 +223,30 @@ class ShardDataset(IterableDataset):
                 b += 1
                 carry = None
             while p + B <= len(order):
-                yield b, take(win, order[p:p + B])
+                yield b, self._take(win, order[p:p + B])
                 b += 1
                 p += B
             if p < len(order):
-                carry = take(win, order[p:])
+                carry = self._take(win, order[p:])
+
+    @staticmethod
+    def _take(win: tuple, idx: np.ndarray) -> dict:
+        """Rows ``idx`` (window positions) of a window (parts, part starts), gathered straight into
+        new arrays; rows are grouped by part (stable), so each part is one np.take into a slice."""
+        parts, starts = win
+        if len(parts) == 1:
+            return {c: np.take(v, idx, axis=0) for c, v in parts[0].items()}
+        part = np.searchsorted(starts, idx, side="right") - 1
+        order = np.argsort(part, kind="stable")
+        idx, part = idx[order], part[order]
+        bounds = np.searchsorted(part, np.arange(len(parts) + 1))
+        out = {c: np.empty((len(idx),) + v.shape[1:], v.dtype) for c, v in parts[0].items()}
+        for j, p in enumerate(parts):
+            a, e = bounds[j], bounds[j + 1]
+            if e > a:
+                for c, v in p.items():
+                    np.take(v, idx[a:e] - starts[j], axis=0, out=out[c][a:e])
+        return out
 
     def _batch(self, rows: dict, k: int) -> ShardBatch:
         rec = rows["neighbours"].view(NEIGHBOUR_RECORD)               # [B, k_hi] records

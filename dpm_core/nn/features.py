@@ -166,11 +166,16 @@ def retake_k(features: torch.Tensor, flux: torch.Tensor, dist: torch.Tensor, val
     s6 = torch.ones((B, 1, 6), dtype=torch.float32, device=features.device)
     s6[:, :, 0:3] = scale
     pw = features[:, :k, 0:6].contiguous().to(torch.float32, copy=True).mul_(s6).clamp_(-1.0, 1.0)
-    fl = flux[:, :k].to(torch.float32, copy=True).masked_fill_(pad, 0.0)
+    any_pad = bool(pad.any())      # full neighbourhoods (the common case) skip both masked fills
+    fl = flux[:, :k].to(torch.float32, copy=True)
+    if any_pad:
+        fl.masked_fill_(pad, 0.0)
     # u = Phi / (N pi r_k^2): the per-point scale in float64 (N pi r^2 spans 1e-12..1e12), as flux_channels
     u_scale = (1.0 / (n_emitted.double() * math.pi * r_k.double() * r_k.double())).float()[:, None, None]
     out = torch.cat([pw, _flux_transform_(fl * u_scale)], -1)
-    return out.masked_fill_(pad, 0.0), fl, ~pad[..., 0], r_k
+    if any_pad:
+        out.masked_fill_(pad, 0.0)
+    return out, fl, ~pad[..., 0], r_k
 
 
 # ------------------------------------------------------------------------ shard construction
