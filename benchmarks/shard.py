@@ -70,7 +70,7 @@ def write_files(rows: dict, k: int, paths: list[Path], row_group_rows: int, comp
         return sum(ex.map(one, range(len(paths))))
 
 
-def bench_write(photons, q, k, device, tmp, rng, row_group_rows, threads, compression):
+def bench_write(photons, q, k, device, tmp, rng, row_group_rows, threads, compression, repeat):
     pos, nrm, angle = queries(q, rng)
     neighbourhood_rows(pos[:64], nrm[:64], photons, k, angle[:64], device=device)   # compile / warm up
     if device.startswith("cuda"):
@@ -79,9 +79,12 @@ def bench_write(photons, q, k, device, tmp, rng, row_group_rows, threads, compre
     rows = neighbourhood_rows(pos, nrm, photons, k, angle, device=device)
     t1 = time.perf_counter()
     rows.update(other_columns(q, photons, pos, nrm, angle))
-    size = write_files(rows, k, [tmp / f"w{k}-{i}.parquet" for i in range(threads)], row_group_rows, compression)
-    t2 = time.perf_counter()
-    return q / (t2 - t0), t1 - t0, t2 - t1, size, rows
+    tw = math.inf
+    for _ in range(repeat):    # best of `repeat`: a steady-state writer, not the first file's page faults
+        t2 = time.perf_counter()
+        size = write_files(rows, k, [tmp / f"w{k}-{i}.parquet" for i in range(threads)], row_group_rows, compression)
+        tw = min(tw, time.perf_counter() - t2)
+    return q / (t1 - t0 + tw), t1 - t0, tw, size, rows
 
 
 def fp16_distance_error(rows, k: int) -> float:
@@ -112,6 +115,7 @@ def main() -> None:
     ap.add_argument("--row-group-rows", type=int, default=2048)
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 4])
     ap.add_argument("--writer-threads", type=int, default=1, help="files written in parallel (one thread each)")
+    ap.add_argument("--repeat", type=int, default=3, help="Parquet writes per K (the best is reported)")
     ap.add_argument("--compression", default=shards.DEFAULT_COMPRESSION, help="none | lz4 | zstd | snappy")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
@@ -120,12 +124,12 @@ def main() -> None:
     print(f"device {args.device}, {args.photons} photons, {args.queries} queries, torch threads {torch.get_num_threads()}")
     print(f"Parquet: schema v{shards.SCHEMA_VERSION}, compression {args.compression}, no dictionaries/statistics on "
           f"neighbour blocks, {shards.DATA_PAGE_BYTES >> 20} MiB pages with CRC32, row groups {args.row_group_rows}, "
-          f"{args.writer_threads} writer thread(s)")
+          f"{args.writer_threads} writer thread(s), best of {args.repeat}")
     print(f"{'K':>5} {'points/s written':>17} {'kNN+features s':>15} {'Parquet s':>10} {'Parquet MB/s':>13} "
           f"{'bytes/row':>10} {'fp16 |p|r/d-1 p99':>18}")
     for k in (50, 500):
         rate, tk, tw, size, rows = bench_write(photons, args.queries, k, args.device, tmp, rng, args.row_group_rows,
-                                               args.writer_threads, args.compression)
+                                               args.writer_threads, args.compression, args.repeat)
         err = fp16_distance_error(rows, k)
         print(f"{k:>5} {rate:>17.4g} {tk:>15.3f} {tw:>10.3f} {size / tw / 1e6:>13.0f} {size / args.queries:>10.0f} "
               f"{err:>18.2e}")
