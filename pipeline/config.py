@@ -132,7 +132,7 @@ class ShardConfig:
     split: SplitConfig = field(default_factory=SplitConfig)   # hand-authored scenes are always test
     row_group_rows: int = field(default=2048, metadata=_range(1, 10**7))  # the loader's unit of work
     file_target_mb: float = field(default=256.0, metadata=_range(0, lo_open=True))  # uncompressed file size
-    compression: str = "zstd"    # Parquet codec: zstd | lz4 | snappy | none
+    compression: str = "none"    # Parquet codec: none (fastest; page checksums catch damage) | zstd | lz4 | snappy
 
 
 def _library_fields(cls: type, skip: tuple = (), types: dict | None = None) -> list:
@@ -173,6 +173,7 @@ TrainGroup = dataclasses.make_dataclass("TrainGroup", [
     ("batch_size", int, field(default=2000, metadata=_range(1, 10**7))),  # global, split over DDP ranks
     ("epochs", int, field(default=100, metadata=_range(1))),     # paper: 6000 (500 scenes x 512^2 points)
     ("max_steps", Optional[int], field(default=None, metadata=_range(1))),  # stop earlier (null: all epochs)
+    ("time_budget_s", Optional[float], field(default=None, metadata=_range(0, lo_open=True))),  # stop after
     ("compile", str, field(default="false")),
     ("checkpoint_every", int, field(default=1000, metadata=_range(1))),   # steps (and one every epoch end)
     ("log_every", int, field(default=50, metadata=_range(1))),   # steps per CSV row

@@ -46,7 +46,8 @@ NAME = "train"
 LOG_COLUMNS = ("step", "epoch", "train_loss", "val_loss", "points_per_s", "wall_s")
 # Not in the hash: they do not change the loss curve (epochs/max_steps only say where it stops, so a
 # run with more epochs resumes the checkpoint of a shorter one).
-_UNHASHED = ("checkpoint_every", "log_every", "progress", "name", "num_workers", "epochs", "max_steps")
+_UNHASHED = ("checkpoint_every", "log_every", "progress", "name", "num_workers", "epochs", "max_steps",
+             "time_budget_s")
 
 
 class ModelStage(Stage):
@@ -145,7 +146,7 @@ def run(cfg: DictConfig) -> None:
     stage.model_dir = out / "models" / name
     final = stage.model_dir / "model.safetensors"
     done = read_json(stage.model_dir / "_manifest.json") or {}
-    target = {"epochs": int(t.epochs), "max_steps": t.max_steps}
+    target = {"epochs": int(t.epochs), "max_steps": t.max_steps, "time_budget_s": t.time_budget_s}
     if not stage.force and done.get("config_hash") == stage.config_hash and done.get("target") == target \
             and final.is_file():
         log(NAME, f"{name}: up to date -> {final}")
@@ -198,12 +199,15 @@ def _train_loop(cfg, stage, trainer, loader, val_loader, history, checkpoint, ra
     validation and a checkpoint at each epoch end, a checkpoint every train.checkpoint_every."""
     t = cfg.train
     max_steps = int(t.max_steps) if t.max_steps else None
+    budget = float(t.time_budget_s) if t.time_budget_s else None   # wall seconds of this run
     tty = sys.stderr.isatty() and bool(t.progress) and rank == 0
     wall0 = history[-1][5] if history else 0.0
     t0, points, losses = time.time(), 0, []
     bar = tqdm(total=max_steps or int(t.epochs) * len(loader), initial=trainer.step, desc=f"train {name}",
                unit="step", file=sys.stderr, disable=not tty, dynamic_ncols=True)
-    while loader.state_dict()["epoch"] < int(t.epochs) and not (max_steps and trainer.step >= max_steps):
+    over = lambda: budget is not None and time.time() - t0 >= budget  # noqa: E731
+    while loader.state_dict()["epoch"] < int(t.epochs) and not (max_steps and trainer.step >= max_steps) \
+            and not over():
         epoch = loader.state_dict()["epoch"]
         for batch in loader:
             where = f"{stage.out / 'shards/train'}: epoch {epoch} batch {loader.state_dict()['position']}"
@@ -219,7 +223,7 @@ def _train_loop(cfg, stage, trainer, loader, val_loader, history, checkpoint, ra
                 losses = []
             if int(t.checkpoint_every) and trainer.step % int(t.checkpoint_every) == 0:
                 checkpoint(stage.model_dir / "checkpoint.safetensors")
-            if max_steps and trainer.step >= max_steps:
+            if (max_steps and trainer.step >= max_steps) or over():
                 break
         val = trainer.evaluate(val_loader)
         el = time.time() - t0

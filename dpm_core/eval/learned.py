@@ -18,6 +18,8 @@ import numpy as np
 
 from dpm_core.eval.methods import register_learned
 
+CHUNK_ENTRIES = 1 << 22   # photon rows (points x K) per forward pass of a network
+
 
 def _sha(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
@@ -40,10 +42,16 @@ def register_model(path: str | Path, ks: tuple[int, ...] = (50,), device: str = 
     name = name or path.parent.name
     trained_k = header.get("k")
 
+    def chunks(Q: int, K: int):
+        """Point ranges of at most CHUNK_ENTRIES photon rows: a 512x512 image at K = 500 through
+        DPM-L at once would need ~24 GB of activations."""
+        step = max(1, CHUNK_ENTRIES // max(K, 1))
+        return [slice(i, min(i + step, Q)) for i in range(0, Q, step)]
+
     @torch.no_grad()
     def weights(features, mask, *, radius, n_emitted, n_photons, k):
         n = torch.full((features.shape[0],), float(n_photons), device=features.device)
-        return model(features, mask, n, k)
+        return torch.cat([model(features[c], mask[c], n[c], k) for c in chunks(*mask.shape)])
 
     @torch.no_grad()
     def irradiance(features, mask, *, radius, n_emitted, n_photons, k, albedo):
@@ -51,7 +59,8 @@ def register_model(path: str | Path, ks: tuple[int, ...] = (50,), device: str = 
         a = torch.as_tensor(np.asarray(albedo, np.float32), device=dev)
         N = torch.full((features.shape[0],), float(n_emitted), dtype=torch.float64, device=dev)
         n = torch.full((features.shape[0],), float(n_photons), device=dev)
-        t = model(features, mask, n, direct_log_scale(a, radius, N), k).float()
+        scale = direct_log_scale(a, radius, N)
+        t = torch.cat([model(features[c], mask[c], n[c], scale[c], k).float() for c in chunks(*mask.shape)])
         L = inverse_mulaw(t, cfg.mu)                                  # W m^-2 sr^-1
         return math.pi * L / a.clamp_min(1e-12)                       # E = pi L / albedo
 

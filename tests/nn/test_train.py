@@ -268,7 +268,7 @@ def test_stage_trains_resumes_and_refuses_another_architecture(tmp_path):
     rows = _log(d)
     assert [r["val_loss"] != "" for r in rows].count(True) == 2  # one validation per epoch
     model, header = load_model(d / "model.safetensors")
-    assert header["step"] == int(rows[-1]["step"]) and header["preprocessing"].startswith("dpm-shards/v")
+    assert header["step"] == int(rows[-1]["step"]) and header["preprocessing"].startswith("dpm-features/flux_a=0.01/")
 
     # "killed" after 2 epochs, resumed to 3: the same curve as a run of 3 epochs from scratch
     stage.run(_stage_cfg(tmp_path, *common, "train.epochs=3"))
