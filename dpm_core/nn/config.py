@@ -52,7 +52,9 @@ def preset(arch: str, **kw) -> ModelConfig:
 @dataclass
 class TrainConfig:
     lr: float = 1e-4
-    loss: str = "l1"  # l1 | l2 on mu-law tone-mapped radiance
+    # l1 | l2 on mu-law tone-mapped radiance. The paper's text loses which; trained once each on the same
+    # shards (data/models/dpm_k50, dpm_k50_l2), L2 gave the lower held-out error (docs/results)
+    loss: str = "l2"
     mu: float = 5000.0
     amp: bool = False  # bfloat16 autocast of the network (CUDA); the estimator stays float32
     grad_clip: float | None = None  # max gradient norm, None = off
