@@ -2,14 +2,11 @@
 closed-form planar-mirror caustic as photons grow; the learned-method hook with unit weights is
 exactly uniform PM; chunked tracing equals one launch; budget conversions."""
 
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from eval_mirror import analytic_floor_radiance, mirror_scene  # noqa: E402
+from mirror_caustic import analytic_floor_radiance, mirror_scene  # noqa: E402  (tests/, via conftest)
 
 from dpm_core.eval import methods as M  # noqa: E402
 from dpm_core.render import build_device_scene, render_gbuffer  # noqa: E402

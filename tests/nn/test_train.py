@@ -12,32 +12,14 @@ import pytest
 import torch
 
 from dpm_core.nn.checkpoint import load_training_state, save_checkpoint
+from dpm_core.nn.data import ShardBatch
 from dpm_core.nn.models import build_model, preset
 from dpm_core.nn.train import BadBatchError, Trainer, TrainConfig
 
 
-@dataclasses.dataclass
-class Batch:
-    """The ShardBatch CONTRACT fields (dpm_core.nn.data builds the real one from shards)."""
-
-    features: torch.Tensor
-    flux: torch.Tensor
-    mask: torch.Tensor
-    radius: torch.Tensor
-    n_emitted: torch.Tensor
-    n_photons: torch.Tensor
-    albedo: torch.Tensor
-    gt: torch.Tensor
-    weight: torch.Tensor
-    k: int
-
-    def to(self, device):
-        return dataclasses.replace(self, **{f.name: getattr(self, f.name).to(device)
-                                            for f in dataclasses.fields(self) if f.name != "k"})
-
-    def rows(self, sl):
-        return dataclasses.replace(self, **{f.name: getattr(self, f.name)[sl]
-                                            for f in dataclasses.fields(self) if f.name != "k"})
+def rows(batch: ShardBatch, sl) -> ShardBatch:
+    """The rows ``sl`` of a batch (a DDP rank's slice of the global batch)."""
+    return batch._map(lambda t: t[sl])
 
 
 def flux_map(u, a=0.01):
@@ -81,7 +63,7 @@ def caustic_batch(rng, B=64, K=16, M=400, n_emitted=1e5):
         albedo.append(a)
         gt.append(a / math.pi * E(np.zeros(2)) * colour)
     t = lambda x, dt=torch.float32: torch.tensor(np.array(x), dtype=dt)  # noqa: E731
-    return Batch(t(feats), t(flux), torch.ones(B, K, dtype=torch.bool), t(radius),
+    return ShardBatch(t(feats), t(flux), torch.ones(B, K, dtype=torch.bool), t(radius),
                  torch.full((B,), n_emitted, dtype=torch.float64), torch.full((B,), float(M), dtype=torch.float64),
                  t(albedo), t(gt), torch.ones(B), K)
 
@@ -184,8 +166,8 @@ def _ddp_worker(rank, world, port, batches, steps, out):
         for i in range(steps):
             b = batches[i % len(batches)]
             n = b.gt.shape[0] // world
-            losses.append(tr.train_step(b.rows(slice(rank * n, (rank + 1) * n))))
-        losses.append(tr.evaluate([b.rows(slice(rank, None, world)) for b in batches]))
+            losses.append(tr.train_step(rows(b, slice(rank * n, (rank + 1) * n))))
+        losses.append(tr.evaluate([rows(b, slice(rank, None, world)) for b in batches]))
         if rank == 0:
             out.put(losses)
         dist.barrier()  # no rank leaves (or hangs) before the others finish the epoch

@@ -17,7 +17,7 @@ def test_smoke_experiment_end_to_end(tmp_path):
     assert len(scenes) == 3
     for d in scenes:
         rec = json.loads((d / "_manifest.json").read_text())
-        assert set(rec) == {"scenes", "trace", "gt", "shard"}
+        assert set(rec) == {"scenes", "trace", "gt", "shard", "evaluate"}
         for f in ("scene.yaml", "gbuffer.exr", "preview.png", "gt.exr", "gt_preview.png", "gt_convergence.csv"):
             assert (d / f).is_file(), f
         assert not (d / "gt_state.npz").exists()
@@ -32,9 +32,12 @@ def test_smoke_experiment_end_to_end(tmp_path):
     model = tmp_path / "models" / "dpm_k16"
     for f in ("model.safetensors", "train_log.csv", "loss_curve.png", "_manifest.json"):
         assert (model / f).is_file(), f
-    for stage in ("scenes", "trace", "gt", "shard"):
+    report = (tmp_path / "eval" / "report.md").read_text()
+    assert "dpm_k16" in report                                   # the trained DPM was evaluated
+    assert (tmp_path / "eval" / "metrics.csv").is_file()
+    for stage in ("scenes", "trace", "gt", "shard", "evaluate", "report"):
         assert (tmp_path / "stages" / stage / "_manifest.json").is_file()
     # The demo is resumable: a second run does nothing.
     again = run_cli("pipeline.run", "experiment=smoke", f"paths.out={tmp_path}")
     assert "0 traced, 3 up to date" in again.stdout and "0 converged, 3 up to date" in again.stdout
-    assert "0 sharded, 3 up to date" in again.stdout
+    assert "0 sharded, 3 up to date" in again.stdout and "0 evaluated, 3 up to date" in again.stdout

@@ -1,6 +1,5 @@
 """Stages trace + gt through the real CLI: closed-form mirror caustic, resume after SIGKILL."""
 
-import math
 import signal
 import subprocess
 import sys
@@ -15,37 +14,9 @@ from dpm_core.io.exr import read_exr
 
 pytestmark = pytest.mark.integration  # runs the real CLI in subprocesses
 
-# A light facing up under a large horizontal mirror: every photon reaching the floor took
-# the path light -> mirror -> floor, so the floor sees the mirror image of the light (a
-# downward-facing quad at height 2*H_MIRROR - H_LIGHT) times the mirror's reflectance. The
-# floor albedo is tiny so that light bouncing floor -> mirror -> floor again is negligible.
-H_LIGHT, H_MIRROR, SIDE, POWER, RHO, ALBEDO = 1.0, 2.0, 0.5, 30.0, 0.8, 1e-3
-MIRROR_SCENE = {
-    "name": "mirror_closed_form",
-    "camera": {"eye": [0.0, 1.5, 0.0], "look_at": [0.0, 0.0, 0.0], "up": [0.0, 0.0, -1.0],
-               "fov": 30.0, "width": 12, "height": 12},
-    "shapes": [
-        {"type": "quad", "corner": [-10, 0, 10], "edge_u": [20, 0, 0], "edge_v": [0, 0, -20],
-         "material": {"type": "diffuse", "albedo": [ALBEDO] * 3}},
-        {"type": "quad", "corner": [-10, H_MIRROR, -10], "edge_u": [20, 0, 0], "edge_v": [0, 0, 20],
-         "material": {"type": "mirror", "reflectance": [RHO] * 3}},
-    ],
-    # edge_u x edge_v = z x x = +y: the light faces the mirror.
-    "lights": [{"corner": [-SIDE / 2, H_LIGHT, -SIDE / 2], "edge_u": [0, 0, SIDE], "edge_v": [SIDE, 0, 0],
-                "power": [POWER] * 3}],
-}
+from mirror_caustic import analytic_floor_radiance, mirror_scene  # noqa: E402  (tests/, via conftest)
 
-
-def analytic_floor_radiance(x: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """L = albedo/pi * E, E = rho * L_e * integral of c^2/(c^2 + d^2)^2 over the mirrored light."""
-    c = 2 * H_MIRROR - H_LIGHT
-    Le = POWER / (math.pi * SIDE * SIDE)       # Lambertian emitter: Phi = L * pi * A
-    n = 200
-    u = (np.arange(n) + 0.5) / n * SIDE - SIDE / 2
-    lu, lv = np.meshgrid(u, u)
-    d2 = (x[:, None, None] - lu) ** 2 + (z[:, None, None] - lv) ** 2
-    E = RHO * Le * (c * c / (c * c + d2) ** 2).sum((1, 2)) * (SIDE / n) ** 2
-    return ALBEDO / math.pi * E
+MIRROR_SCENE = mirror_scene(12)
 
 
 def _scene_file(tmp_path):

@@ -1,4 +1,4 @@
-"""The closed-form planar-mirror caustic (the same scene and formula as tests/test_gt_stage.py):
+"""The closed-form planar-mirror caustic shared by the gt-stage and evaluation tests:
 a light facing up under a large horizontal mirror, so the floor sees the mirrored light times the
 mirror's reflectance; the floor's tiny albedo makes floor -> mirror -> floor light negligible."""
 
