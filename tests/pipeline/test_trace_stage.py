@@ -8,7 +8,8 @@ import numpy as np
 from pipeline_helpers import run_cli
 from dpm_core.io.exr import read_exr
 from dpm_core.io.photons import read_photons
-from test_gt_stage import MIRROR_SCENE, POWER, RHO, _scene_file
+from mirror_caustic import POWER, RHO
+from test_gt_stage import MIRROR_SCENE, _scene_file
 
 pytestmark = pytest.mark.integration  # runs the real CLI in subprocesses
 
