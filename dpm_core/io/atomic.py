@@ -9,6 +9,8 @@ import tempfile
 from pathlib import Path
 from typing import Iterator
 
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)  # read once (os.umask can only be read by setting it)
 TMP_MARK = ".tmp-"  # hidden temporaries are named ``.<name>.tmp-<host>-<pid>-XXXX<suffix>``
 
 
@@ -30,6 +32,7 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     tmp = Path(tmp)
     try:
         yield tmp
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; a final file gets the usual mode
         os.replace(tmp, path)
     finally:
         if tmp.exists():
