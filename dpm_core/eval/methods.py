@@ -260,8 +260,15 @@ def _learned(predict: Callable, k: int, features: Callable | None, direct: bool)
         if direct:   # the callable returns the irradiance itself (it needs the albedo for its scale)
             E = _host(predict(feats, mask, albedo=b.points.albedo, **kw)).astype(np.float64).reshape(-1, 3)
         else:
-            w = np.where(_host(mask), _host(predict(feats, mask, **kw)).astype(np.float32), 0.0).astype(np.float32)
-            E = learned_estimate(w, flux.numpy(), nb.dist2.numpy(), b.n_paths)
+            w = predict(feats, mask, **kw)
+            if hasattr(w, "detach"):   # torch weights stay on their device: Eqn. 2 in float64 there
+                import torch
+
+                w = torch.where(torch.as_tensor(mask, device=w.device), w.float(), 0.0)
+                E = _host(learned_estimate(w, wp.to_torch(flux), wp.to_torch(nb.dist2), b.n_paths))
+            else:
+                w = np.where(_host(mask), np.asarray(w, np.float32), 0.0).astype(np.float32)
+                E = learned_estimate(w, flux.numpy(), nb.dist2.numpy(), b.n_paths)
         L = np.asarray(b.points.albedo, np.float64) / math.pi * np.asarray(E, np.float64)
         return Result(L, pm.n_photons, b.n_paths, t_trace, t_search, _sync(b.points.device) - t0, {"k": k})
     return run

@@ -131,3 +131,19 @@ def test_budgets_and_passes():
         M.select(["pm_gauss"], M.Settings())
     names = [m.name for m in M.select(["pm_cone", "appm", "pm_cone_k50"], M.Settings(ks=(50, 500)))]
     assert names == ["pm_cone_k50", "pm_cone_k500", "appm"]
+
+
+def test_torch_weights_stay_on_the_device_and_give_the_same_estimate(mirror):
+    """A network's torch weights take the on-device Eqn. 2 path; w = 1 is still uniform PM."""
+    import torch
+
+    ds, pts, _ = mirror
+    M.register_learned("unit_torch", lambda f, mask, **kw: torch.ones(mask.shape), k=16)
+    try:
+        settings = M.Settings(ks=(16,))
+        b = M.Budget(ds, pts, 40_000, seed=3, settings=settings)
+        methods = {m.name: m for m in M.select(["pm_uniform", "unit_torch"], settings)}
+        ref, got = methods["pm_uniform_k16"].run(b), methods["unit_torch"].run(b)
+    finally:
+        M.unregister_learned("unit_torch")
+    np.testing.assert_allclose(got.radiance, ref.radiance, rtol=1e-9, atol=1e-300)
