@@ -34,7 +34,7 @@ import warp as wp
 
 from dpm_core.density import (appm_pass, gather_neighbours, initial_radius, kernel_estimate, knn,
                               learned_estimate, ppm_pass, progressive_init, radiance, sppm_pass)
-from dpm_core.render import PhotonBuffers, trace_photons_device
+from dpm_core.render import DevicePhotons, PhotonBuffers, trace_photons_device
 
 KERNELS = ("uniform", "cone", "epanechnikov")
 PROGRESSIVE = ("ppm", "sppm", "appm")
@@ -69,16 +69,6 @@ class Points:
 
 
 @dataclass
-class PhotonMap:
-    position: wp.array
-    wi: wp.array
-    flux: wp.array
-    normal: wp.array
-    n_photons: int
-    n_emitted: int
-
-
-@dataclass
 class Result:
     """One method's estimate at one budget: radiance [Q, 3] (W m^-2 sr^-1), the stored photons it
     used, and the time split (seconds)."""
@@ -102,7 +92,7 @@ def _sync(device: str) -> float:
 
 
 def trace_map(dscene, n_paths: int, seed: int, chunk_paths: int, path_offset: int = 0,
-              buffers: PhotonBuffers | None = None, **trace_kw) -> PhotonMap:
+              buffers: PhotonBuffers | None = None, **trace_kw) -> DevicePhotons:
     """All photons of paths ``path_offset ..`` + ``n_paths`` of run ``seed``, in device memory,
     traced in launches of at most ``chunk_paths`` (the concatenation equals one launch). With
     caller-owned ``buffers`` (reused pass after pass), a one-launch map is a view into them that
@@ -116,7 +106,8 @@ def trace_map(dscene, n_paths: int, seed: int, chunk_paths: int, path_offset: in
         arrays = [dp.position, dp.wi, dp.flux, dp.normal]
         parts.append(arrays if n_paths <= chunk_paths else [wp.clone(a) for a in arrays])
     if len(parts) == 1:
-        return PhotonMap(*parts[0], n_photons=parts[0][0].shape[0], n_emitted=n_paths)
+        return DevicePhotons(*parts[0], n_photons=parts[0][0].shape[0], n_emitted=n_paths, seed=seed,
+                             path_offset=path_offset)
     n = sum(p[0].shape[0] for p in parts)
     out = [wp.empty(n, dtype=wp.vec3, device=dev) for _ in range(4)]
     off = 0
@@ -125,7 +116,7 @@ def trace_map(dscene, n_paths: int, seed: int, chunk_paths: int, path_offset: in
             if src.shape[0]:
                 wp.copy(dst, src, dest_offset=off, src_offset=0, count=src.shape[0])
         off += p[0].shape[0]
-    return PhotonMap(*out, n_photons=n, n_emitted=n_paths)
+    return DevicePhotons(*out, n_photons=n, n_emitted=n_paths, seed=seed, path_offset=path_offset)
 
 
 class Budget:
@@ -135,10 +126,10 @@ class Budget:
     def __init__(self, dscene, points: Points, n_paths: int, seed: int, settings: Settings):
         self.dscene, self.points, self.settings = dscene, points, settings
         self.n_paths, self.seed = int(n_paths), int(seed)
-        self._map: tuple[PhotonMap, float] | None = None
+        self._map: tuple[DevicePhotons, float] | None = None
         self._knn: dict[int, tuple] = {}
 
-    def photon_map(self) -> tuple[PhotonMap, float]:
+    def photon_map(self) -> tuple[DevicePhotons, float]:
         if self._map is None:
             t0 = _sync(self.points.device)
             pm = trace_map(self.dscene, self.n_paths, self.seed, self.settings.chunk_paths, **self.settings.trace_kw)
@@ -274,7 +265,7 @@ def _learned(predict: Callable, k: int, features: Callable | None, direct: bool)
     return run
 
 
-def network_features(points: Points, pm: PhotonMap, nb, seed: int = 0):
+def network_features(points: Points, pm: DevicePhotons, nb, seed: int = 0):
     """``(features [Q, K, 9], mask [Q, K], radius [Q])`` torch tensors on the points' device, made by
     :func:`dpm_core.nn.features.photon_features`: the preprocessing the training shards were made
     with (the tangent frames rotated by seeded random angles, as in the shard stage)."""
