@@ -19,6 +19,8 @@ and a mesh of non-zero total area. PLY bodies are decoded with numpy in bulk
 
 from __future__ import annotations
 
+import functools
+
 import os
 import struct
 from pathlib import Path
@@ -48,18 +50,34 @@ def load_mesh(path: str | os.PathLike, label: str | None = None) -> tuple[np.nda
         if suffix not in (".obj", ".ply"):
             raise _Bad(f"expected an .obj or .ply file, got suffix {suffix!r}")
         try:
-            with open(path, "rb") as fh:
-                raw = fh.read(MAX_MESH_BYTES + 1)
+            st = path.stat()
         except (OSError, ValueError) as e:  # ValueError: a NUL byte in the path
             raise _Bad(f"cannot read ({getattr(e, 'strerror', None) or e})") from None
-        if len(raw) > MAX_MESH_BYTES:
-            raise _Bad(f"larger than {MAX_MESH_BYTES} bytes")
-        if not raw.strip():
-            raise _Bad("empty file")
-        v, counts, flat, base = _parse_obj(raw) if suffix == ".obj" else _parse_ply(raw)
-        return _validate(v, counts, flat, base)
+        return _load(str(path.resolve()), st.st_mtime_ns, st.st_size)
     except _Bad as e:
         raise SceneError(f"{label}: {e}") from None
+
+
+@functools.lru_cache(maxsize=16)
+def _load(path: str, mtime_ns: int, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Parse and validate a mesh file, once per (file, modification time, size): a stage
+    validates a scene's meshes in ``load_scene`` and uploads them in ``build_device_scene``,
+    and a 150k-triangle mesh costs 0.1-1 s to read. The arrays are read-only (shared)."""
+    suffix = Path(path).suffix.lower()
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read(MAX_MESH_BYTES + 1)
+    except OSError as e:
+        raise _Bad(f"cannot read ({e.strerror or e})") from None
+    if len(raw) > MAX_MESH_BYTES:
+        raise _Bad(f"larger than {MAX_MESH_BYTES} bytes")
+    if not raw.strip():
+        raise _Bad("empty file")
+    v, counts, flat, base = _parse_obj(raw) if suffix == ".obj" else _parse_ply(raw)
+    v, f = _validate(v, counts, flat, base)
+    v.setflags(write=False)
+    f.setflags(write=False)
+    return v, f
 
 
 # ------------------------------------------------------------------ validation
