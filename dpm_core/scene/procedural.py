@@ -35,7 +35,7 @@ MAX_LIGHTS = 256
 class ProceduralConfig:
     """Settings of the procedural scene distribution. Invalid settings (a value of the
     wrong type, a probability outside [0, 1], an empty or inverted range) raise
-    ``ValueError("scenes.procedural.<field>: ...")`` here, before any scene is drawn."""
+    ``ValueError("procedural.<field>: ...")`` here, before any scene is drawn."""
 
     width: int = 64                # image width in pixels
     height: int = 64               # image height in pixels
@@ -59,14 +59,14 @@ class ProceduralConfig:
         _int("max_shapes", self.max_shapes, -2**63, MAX_SHAPES)
         _int("max_lights", self.max_lights, -2**63, MAX_LIGHTS)
         if self.min_shapes > self.max_shapes:
-            raise ValueError(f"scenes.procedural.max_shapes: must be >= min_shapes (scenes.min_shapes/max_shapes), "
+            raise ValueError(f"procedural.max_shapes: must be >= min_shapes (min_shapes/max_shapes), "
                              f"got {self.min_shapes}, {self.max_shapes}")
         if self.min_lights > self.max_lights:
-            raise ValueError(f"scenes.procedural.max_lights: must be >= min_lights (scenes.min_lights/max_lights), "
+            raise ValueError(f"procedural.max_lights: must be >= min_lights (min_lights/max_lights), "
                              f"got {self.min_lights}, {self.max_lights}")
         p = _float("p_specular", self.p_specular, 0.0, 1.0)
         if p == 0.0:  # every scene needs a specular shape: p = 0 would redraw forever
-            raise ValueError("scenes.procedural.p_specular: must be in (0, 1], got 0")
+            raise ValueError("procedural.p_specular: must be in (0, 1], got 0")
         _float("p_dielectric", self.p_dielectric, 0.0, 1.0)
         _float("p_bump", self.p_bump, 0.0, 1.0)
         _range("room_size", self.room_size, *ROOM_RANGE, " m")
@@ -75,27 +75,27 @@ class ProceduralConfig:
 
 def _int(name: str, v, lo: int, hi: int) -> int:
     if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
-        raise ValueError(f"scenes.procedural.{name}: expected an integer, got {excerpt(v)}")
+        raise ValueError(f"procedural.{name}: expected an integer, got {excerpt(v)}")
     if not lo <= v <= hi:
-        raise ValueError(f"scenes.procedural.{name}: must be in [{lo}, {hi}], got {v}")
+        raise ValueError(f"procedural.{name}: must be in [{lo}, {hi}], got {v}")
     return int(v)
 
 
 def _float(name: str, v, lo: float, hi: float, unit: str = "") -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
-        raise ValueError(f"scenes.procedural.{name}: expected a number, got {excerpt(v)}")
+        raise ValueError(f"procedural.{name}: expected a number, got {excerpt(v)}")
     if not (math.isfinite(v) and lo <= v <= hi):  # NaN fails both comparisons
-        raise ValueError(f"scenes.procedural.{name}: must be in [{lo:g}, {hi:g}]{unit}, got {excerpt(v)}")
+        raise ValueError(f"procedural.{name}: must be in [{lo:g}, {hi:g}]{unit}, got {excerpt(v)}")
     return float(v)
 
 
 def _range(name: str, v, lo: float, hi: float, unit: str) -> None:
     if not isinstance(v, (tuple, list)) or len(v) != 2:
-        raise ValueError(f"scenes.procedural.{name}: expected [min, max], got {excerpt(v)}")
+        raise ValueError(f"procedural.{name}: expected [min, max], got {excerpt(v)}")
     a = _float(f"{name}[0]", v[0], lo, hi, unit)
     b = _float(f"{name}[1]", v[1], lo, hi, unit)
     if a > b:
-        raise ValueError(f"scenes.procedural.{name}: min must be <= max, got {excerpt(list(v))}")
+        raise ValueError(f"procedural.{name}: min must be <= max, got {excerpt(list(v))}")
 
 
 def _r(x) -> float:
@@ -215,4 +215,4 @@ def random_scene(seed: int, index: int, cfg: ProceduralConfig = ProceduralConfig
         return m.Scene(camera=camera, shapes=tuple(_room(rng, size, height) + shapes),
                        lights=tuple(_lights(rng, cfg, size, height)), name=f"procedural_{seed}_{index}")
     raise RuntimeError(f"no scene with a specular shape in {cfg.max_attempts} draws "
-                       f"(scenes.p_specular={cfg.p_specular})")
+                       f"(procedural.p_specular={cfg.p_specular})")

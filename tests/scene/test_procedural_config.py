@@ -23,7 +23,7 @@ def test_rejects_unusable_settings(field, value):
     with pytest.raises(ValueError) as e:
         ProceduralConfig(**{field: value})
     msg = str(e.value)
-    assert msg.startswith(f"scenes.procedural.{field}"), msg
+    assert msg.startswith(f"procedural.{field}"), msg
     assert "\n" not in msg and len(msg) < 300
 
 
