@@ -28,9 +28,9 @@ def test_rejects_unusable_settings(field, value):
 
 
 def test_inverted_counts_name_the_pair():
-    with pytest.raises(ValueError, match=r"^scenes\.procedural\.max_shapes: must be >= min_shapes"):
+    with pytest.raises(ValueError, match=r"^procedural\.max_shapes: must be >= min_shapes"):
         ProceduralConfig(min_shapes=5, max_shapes=2)
-    with pytest.raises(ValueError, match=r"^scenes\.procedural\.max_lights: must be >= min_lights"):
+    with pytest.raises(ValueError, match=r"^procedural\.max_lights: must be >= min_lights"):
         ProceduralConfig(min_lights=3, max_lights=1)
 
 
