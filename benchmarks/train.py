@@ -9,6 +9,10 @@ difference of the radiance (the tolerance a compiled inference must meet: float3
 
     python benchmarks/train.py --device cpu --batch 256 --points 4096 --k 50 500
     python benchmarks/train.py --device cuda --batch 2000 --points 262144 --k 50 500 --amp
+    python benchmarks/train.py --device cuda --fused-only --precisions fp16 bf16 tf32 --tiles 4,64,4 1,64,8
+
+Fused rows (``dpm_core.nn.fused``, Triton) run where Triton can: CUDA, or the CPU interpreter
+(``TRITON_INTERPRET=1``, correctness only).
 """
 
 from __future__ import annotations
@@ -22,7 +26,8 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run from a checkout without install
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))  # run from a checkout without install
 
 from dpm_core.nn.models import build_model, estimate_irradiance, preset  # noqa: E402
 from dpm_core.nn.train import Trainer, TrainConfig, predict  # noqa: E402
@@ -46,6 +51,12 @@ class Batch:
 
     def to(self, device):
         return self
+
+    def rows(self, sl):
+        """The points ``sl`` of this batch."""
+        out = Batch.__new__(Batch)
+        out.__dict__ = {k: (v[sl] if torch.is_tensor(v) else v) for k, v in self.__dict__.items()}
+        return out
 
 
 def sync(device):
@@ -102,6 +113,57 @@ def bench_infer(arch, K, args):
     return rows
 
 
+def bench_fused(arch, K, args):
+    """The fused Triton kernel (dpm_core.nn.fused) per precision and tile: "fused" = kernel weights
+    then Eqn. 2 in torch (what the evaluation runs), "fused-sum" = the sum in the kernel too.
+    Errors of the radiance against the float32 eager model: the largest difference over the
+    image's peak, and the 99th percentile of the per-point relative difference (points below
+    1e-3 of the peak counted against 1e-3 of the peak)."""
+    from dpm_core.nn import fused
+    from dpm_core.nn.models import pm_scale
+
+    if not fused.supported(args.device):
+        return [{"what": "infer", "arch": arch, "k": K, "mode": "fused", "skipped": "no Triton on this device"}]
+    from dpm_core.nn.checkpoint import load_model
+
+    committed = ROOT / "data" / "models" / f"{arch}_k{K}" / "model.safetensors"
+    if committed.exists():   # trained weights: the precision error of a real network
+        model, source = load_model(committed, device=args.device)[0].eval(), committed.parent.name
+    else:                    # an untrained DPM is ~the uniform kernel: O(1) random weights instead
+        torch.manual_seed(0)
+        model, source = build_model(preset(arch)).to(args.device).eval(), "random"
+        with torch.no_grad():
+            for p in model.parameters():
+                p.add_(torch.randn_like(p) * 0.2 * math.sqrt(64 / max(64, p.shape[-1])))
+    b = Batch(args.points, K, args.device, seed=1)
+    with torch.no_grad():   # in chunks of 4M photon rows (DPM-L at K = 500 needs ~125 GB at once)
+        step = max(1, (1 << 22) // K)
+        ref = torch.cat([predict(model, b.rows(slice(i, i + step)))[0] for i in range(0, args.points, step)])
+    rows = []
+    tiles = [None] + [tuple(int(v) for v in t.split(",")) for t in args.tiles]
+    for precision in args.precisions:
+        for tile in tiles:
+            net = fused.FusedNetwork(model, precision, tile)
+
+            def summed():
+                _, s = net.kernel_sum(b.features, b.mask, b.flux, b.n_photons, K, store_w=False)
+                E = (s.double() * pm_scale(b.radius, b.n_emitted)[:, None]).float()
+                return b.albedo / math.pi * E
+
+            for mode, fn in (("fused", lambda: predict(net, b)[0]), ("fused-sum", summed)):
+                out = fn()
+                err = (out - ref).abs()
+                peak = float(ref.abs().max())
+                rel = (err / ref.abs().clamp_min(1e-3 * peak)).flatten()
+                rows.append({"what": "infer", "arch": arch, "k": K, "mode": mode, "precision": precision,
+                             "weights": source,
+                             "tile": list(tile or fused.default_tile(K, max(net.H1, net.H2, net.P1))),
+                             "points": args.points, "ms": 1e3 * timed(fn, args.device, args.repeat),
+                             "max_diff_over_peak": float(err.max()) / peak,
+                             "p99_rel_diff": float(rel.quantile(0.99)) if rel.numel() <= 1 << 24 else None})
+    return rows
+
+
 def bench_pm(K, args):
     b = Batch(args.points, K, args.device, seed=1)
     ones = torch.ones(args.points, K, device=args.device)
@@ -125,13 +187,20 @@ def main(argv=None):
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--amp", action="store_true", help="bfloat16 autocast (CUDA)")
     p.add_argument("--no-compile", dest="compile", action="store_false")
+    p.add_argument("--precisions", nargs="+", default=["fp16"], help="fused kernel: fp16 bf16 tf32 ieee")
+    p.add_argument("--tiles", nargs="*", default=[], help="fused kernel tiles besides the default, "
+                   "as points,rows,warps (e.g. 4,64,4 1,64,8)")
+    p.add_argument("--fused-only", action="store_true", help="only the PM and fused-kernel rows")
     args = p.parse_args(argv)
     print(f"# device {args.device}, torch {torch.__version__}, threads {torch.get_num_threads()}", flush=True)
     for K in args.k:
         rows = [bench_pm(K, args)]
         for arch in args.arch:
-            rows.append(bench_train(arch, K, args))
-            rows += bench_infer(arch, K, args)
+            if not args.fused_only:
+                rows.append(bench_train(arch, K, args))
+            if not args.fused_only:
+                rows += bench_infer(arch, K, args)
+            rows += bench_fused(arch, K, args)
         for r in rows:
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}), flush=True)
 

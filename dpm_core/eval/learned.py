@@ -26,26 +26,35 @@ def _sha(path: Path) -> str:
 
 
 def register_model(path: str | Path, ks: tuple[int, ...] = (50,), device: str = "cpu",
-                   name: str | None = None) -> list[str]:
+                   name: str | None = None, fused: bool | None = None) -> list[str]:
     """Register the network in ``path`` under ``name`` (default: its folder's name, e.g.
     ``dpm_k50``). A network trained for one K is registered at that K (from its header); a
-    one-network-for-every-K model once per K of ``ks`` (``<name>@k<K>``). Returns the names."""
+    one-network-for-every-K model once per K of ``ks`` (``<name>@k<K>``). Returns the names.
+
+    ``fused`` (default: on CUDA where Triton is installed) runs the network through the fused
+    Triton kernel (``dpm_core.nn.fused``, float16 tensor-core products, ~1e-4 of the image's
+    peak from the float32 eager model: docs/benchmarks.md) instead of layer by layer."""
     import torch
 
+    from dpm_core.nn import fused as fused_kernel
     from dpm_core.nn.checkpoint import load_model
     from dpm_core.nn.loss import inverse_mulaw
     from dpm_core.nn.models import direct_log_scale
 
     path = Path(path)
     model, header = load_model(path, device=device)
-    cfg, tag = model.cfg, _sha(path)
+    if fused is None:
+        fused = torch.device(device).type == "cuda" and fused_kernel.supported(device)
+    if fused:
+        model = fused_kernel.FusedNetwork(model)
+    cfg, tag = model.cfg, _sha(path) + ("-fused" if fused else "")
     name = name or path.parent.name
     trained_k = header.get("k")
 
     def chunks(Q: int, K: int):
         """Point ranges of at most CHUNK_ENTRIES photon rows: a 512x512 image at K = 500 through
-        DPM-L at once would need ~24 GB of activations."""
-        step = max(1, CHUNK_ENTRIES // max(K, 1))
+        DPM-L at once would need ~24 GB of activations (the fused kernel keeps none: one range)."""
+        step = Q if fused else max(1, CHUNK_ENTRIES // max(K, 1))
         return [slice(i, min(i + step, Q)) for i in range(0, Q, step)]
 
     @torch.no_grad()

@@ -120,7 +120,11 @@ class Direct(nn.Module):
 
     def forward(self, features, mask, n_photons, log_scale, k: int | None = None) -> torch.Tensor:
         _, ctx = self.context(features, mask)
-        s = scalar_inputs(n_photons, features.shape[1] if k is None else k, self.cfg.any_k, ctx)
+        return self.from_context(ctx, n_photons, log_scale, features.shape[1] if k is None else k)
+
+    def from_context(self, ctx, n_photons, log_scale, k: int) -> torch.Tensor:
+        """The head on the pooled context [B, 2C] (shared with ``dpm_core.nn.fused``)."""
+        s = scalar_inputs(n_photons, k, self.cfg.any_k, ctx)
         # log_scale spans ~+-50 (ln of 1/(N pi^2 r^2)): /10 keeps the input O(1).
         return F.softplus(self.head(torch.cat([ctx, s, log_scale.to(ctx) / 10.0], -1)))
 

@@ -1,0 +1,317 @@
+"""Fused inference of the DPM networks: one Triton kernel per network evaluation.
+
+The eager model (``dpm_core.nn.models``) runs six linear layers as six matrix products over all
+``B x K`` photon rows, so every hidden activation (``B x K x 64`` floats, 3.4 GB for a 512x512
+image at K = 50) goes through device memory several times: DPM K = 50 took 27 ms eager on an H100
+where the arithmetic needs ~0.3 ms. Here one program takes ``BQ`` shading points x ``CH`` photon
+rows at a time and keeps every activation in registers and shared memory: it reads the 9 input
+channels (and the flux, for Eqn. 2) once and writes one weight per photon.
+
+Per tile (``M = BQ * CH`` rows; every width padded with zero weights to a power of two >= 16)::
+
+    x  [M, 16]  features (9 channels, zero-padded; invalid rows read as 0, as the model's where())
+    f  = relu(relu(relu(x W1 + b1) W2 + b2) W3 + b3)                  [M, C]   the extractor
+    mx, mean over each point's valid rows (f >= 0: 0 is the max's neutral fill)  [BQ, C] each
+    h  = relu(f Wf + mx Wm + mean Wa + [s Ws + b])                     the predictor's first layer
+                                                                      without the concat ([..] once
+                                                                      per point)
+    w  = softplus(relu(h P2 + c2) p3 + c3),   0 on invalid rows       [M]
+    sum_i w_i Phi_i per point                                         [BQ, 3]  (Eqn. 2's sum)
+
+When K > CH the point's rows are taken in chunks: a first pass pools the context, a second
+recomputes the extractor chunk by chunk (cheaper than writing the features out and reading them
+back). The direct baseline uses the first pass only (its head works on the pooled context, per
+point, in torch).
+
+Precision: the matrix products run on tensor cores with ``precision`` operands ("fp16", default;
+"bf16"; "tf32"; "ieee" = exact float32, slow) and float32 accumulation; biases, pooling,
+softplus and the flux sum are float32. The tolerance against the float32 eager model is measured
+in ``tests/nn/test_fused.py`` and ``benchmarks/train.py`` (docs/benchmarks.md).
+
+Runs on CUDA devices with Triton installed, and on the CPU under Triton's interpreter
+(``TRITON_INTERPRET=1``, how the tests run it; slow, for correctness only). ``supported(device)``
+says whether it can run; callers fall back to the eager model otherwise.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import torch
+
+from dpm_core.nn.models import N_FEATURES, DPM, Direct, scalar_inputs
+
+PRECISIONS = ("fp16", "bf16", "tf32", "ieee")
+
+try:  # Triton ships with CUDA builds of torch; CPU installs may lack it
+    import triton
+    import triton.language as tl
+except ImportError:  # pragma: no cover - exercised where Triton is absent
+    triton = None
+
+
+def supported(device) -> bool:
+    """True where the fused kernel can run on ``device``: CUDA with Triton, or the CPU under
+    Triton's interpreter (``TRITON_INTERPRET=1`` set before Triton was imported)."""
+    if triton is None:
+        return False
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        return torch.cuda.is_available()
+    return dev.type == "cpu" and os.environ.get("TRITON_INTERPRET") == "1"
+
+
+def _pow2(n: int) -> int:
+    return max(16, 1 << (int(n) - 1).bit_length())
+
+
+if triton is not None:
+
+    @triton.jit
+    def _dense(x, w_ptr, b_ptr, IN: tl.constexpr, OUT: tl.constexpr, DT: tl.constexpr,
+               PREC: tl.constexpr, RELU: tl.constexpr):
+        """relu?(x @ W + b): x [M, IN] float32, W [IN, OUT] of DT row-major, b [OUT] float32."""
+        ri = tl.arange(0, IN)
+        ro = tl.arange(0, OUT)
+        w = tl.load(w_ptr + ri[:, None] * OUT + ro[None, :])
+        if PREC == "ieee" or PREC == "tf32":
+            y = tl.dot(x, w, input_precision=PREC)
+        else:
+            y = tl.dot(x.to(DT), w)
+        y = y + tl.load(b_ptr + ro)[None, :]
+        if RELU:
+            y = tl.maximum(y, 0.0)
+        return y
+
+    @triton.jit
+    def _rows(mask_ptr, pid, c, B, K, BQ: tl.constexpr, CH: tl.constexpr):
+        """The tile's photon rows of chunk ``c``: (flat row index [M] int64, valid [M], valid [BQ, CH])."""
+        q = (pid * BQ + tl.arange(0, BQ)).to(tl.int64)
+        i = (c * CH + tl.arange(0, CH)).to(tl.int64)
+        inside = (q[:, None] < B) & (i[None, :] < K)
+        row2 = q[:, None] * K + i[None, :]
+        m = tl.load(mask_ptr + row2, mask=inside, other=0) != 0
+        valid2 = inside & m
+        return tl.reshape(row2, (BQ * CH,)), tl.reshape(valid2, (BQ * CH,)), valid2, inside
+
+    @triton.jit
+    def _extract(feat_ptr, row, valid, w1, b1, w2, b2, w3, b3,
+                 H1: tl.constexpr, H2: tl.constexpr, C: tl.constexpr, DT: tl.constexpr, PREC: tl.constexpr):
+        """The per-photon feature f [M, C] (0 on invalid rows)."""
+        d = tl.arange(0, 16)
+        x = tl.load(feat_ptr + row[:, None] * 9 + d[None, :], mask=valid[:, None] & (d[None, :] < 9), other=0.0)
+        h = _dense(x, w1, b1, 16, H1, DT, PREC, True)
+        h = _dense(h, w2, b2, H1, H2, DT, PREC, True)
+        f = _dense(h, w3, b3, H2, C, DT, PREC, True)
+        return tl.where(valid[:, None], f, 0.0)
+
+    @triton.jit
+    def _per_rows(v, BQ: tl.constexpr, CH: tl.constexpr, N: tl.constexpr):
+        """[BQ, N] per point -> [BQ * CH, N] per photon row."""
+        return tl.reshape(tl.broadcast_to(v[:, None, :], (BQ, CH, N)), (BQ * CH, N))
+
+    @triton.jit
+    def _predict(f, mx, mean, sb, row, valid, valid2, inside, flux_ptr, w_out,
+                 wpf, wpm, wpa, wp2, bp2, wp3, bp3, zero_b,
+                 BQ: tl.constexpr, CH: tl.constexpr, C: tl.constexpr, P1: tl.constexpr,
+                 P2: tl.constexpr, DT: tl.constexpr, PREC: tl.constexpr, STORE_W: tl.constexpr,
+                 SUM: tl.constexpr):
+        """Kernel weights of one chunk (stored if STORE_W) and its sum_i w_i Phi_i [BQ, 4] (if SUM)."""
+        h = _dense(f, wpf, zero_b, C, P1, DT, PREC, False)
+        h += _dense(_per_rows(mx, BQ, CH, C), wpm, zero_b, C, P1, DT, PREC, False)
+        h += _dense(_per_rows(mean, BQ, CH, C), wpa, zero_b, C, P1, DT, PREC, False)
+        h = tl.maximum(h + _per_rows(sb, BQ, CH, P1), 0.0)
+        h = _dense(h, wp2, bp2, P1, P2, DT, PREC, True)
+        o = tl.sum(h * tl.load(wp3 + tl.arange(0, P2))[None, :], axis=1) + tl.load(bp3)
+        # softplus as torch's (threshold 20), written with exp of a non-positive argument
+        w = tl.maximum(o, 0.0) + tl.log(1.0 + tl.exp(-tl.abs(o)))
+        w = tl.where(o > 20.0, o, w)
+        w = tl.where(valid, w, 0.0)
+        if STORE_W:
+            tl.store(w_out + row, w, mask=tl.reshape(inside, (BQ * CH,)))
+        c4 = tl.arange(0, 4)
+        if SUM:
+            phi = tl.load(flux_ptr + row[:, None] * 3 + c4[None, :], mask=valid[:, None] & (c4[None, :] < 3),
+                          other=0.0)
+            return tl.sum(tl.reshape(w[:, None] * phi, (BQ, CH, 4)), axis=1)
+        return tl.zeros((BQ, 4), tl.float32)
+
+    @triton.jit
+    def _dpm_kernel(feat_ptr, mask_ptr, flux_ptr, s_ptr,
+                    w1, b1, w2, b2, w3, b3, wpf, wpm, wpa, wps, bp1, wp2, bp2, wp3, bp3, zero_b,
+                    w_out, e_out, ctx_out, B, K,
+                    NCH: tl.constexpr, BQ: tl.constexpr, CH: tl.constexpr, H1: tl.constexpr, H2: tl.constexpr,
+                    C: tl.constexpr, P1: tl.constexpr, P2: tl.constexpr, DT: tl.constexpr,
+                    PREC: tl.constexpr, SINGLE: tl.constexpr, PREDICT: tl.constexpr,
+                    STORE_W: tl.constexpr, SUM: tl.constexpr):
+        pid = tl.program_id(0)
+        q = (pid * BQ + tl.arange(0, BQ)).to(tl.int64)
+        qin = q < B
+        cc = tl.arange(0, C)
+        if SINGLE:
+            row, valid, valid2, inside = _rows(mask_ptr, pid, 0, B, K, BQ, CH)
+            f = _extract(feat_ptr, row, valid, w1, b1, w2, b2, w3, b3, H1, H2, C, DT, PREC)
+            f3 = tl.reshape(f, (BQ, CH, C))
+            mx = tl.max(f3, axis=1)
+            sm = tl.sum(f3, axis=1)
+            count = tl.sum(valid2.to(tl.float32), axis=1)
+        else:
+            mx = tl.zeros((BQ, C), tl.float32)
+            sm = tl.zeros((BQ, C), tl.float32)
+            count = tl.zeros((BQ,), tl.float32)
+            for c in range(0, NCH):
+                row, valid, valid2, inside = _rows(mask_ptr, pid, c, B, K, BQ, CH)
+                f = _extract(feat_ptr, row, valid, w1, b1, w2, b2, w3, b3, H1, H2, C, DT, PREC)
+                f3 = tl.reshape(f, (BQ, CH, C))
+                mx = tl.maximum(mx, tl.max(f3, axis=1))
+                sm += tl.sum(f3, axis=1)
+                count += tl.sum(valid2.to(tl.float32), axis=1)
+        mean = sm / tl.maximum(count, 1.0)[:, None]
+        if PREDICT:
+            # the scalars' part of the predictor's first layer and its bias, once per point
+            pp = tl.arange(0, P1)
+            sb = (tl.load(s_ptr + q * 2, mask=qin, other=0.0)[:, None] * tl.load(wps + pp)[None, :]
+                  + tl.load(s_ptr + q * 2 + 1, mask=qin, other=0.0)[:, None] * tl.load(wps + P1 + pp)[None, :]
+                  + tl.load(bp1 + pp)[None, :])
+            if SINGLE:
+                acc = _predict(f, mx, mean, sb, row, valid, valid2, inside, flux_ptr, w_out,
+                               wpf, wpm, wpa, wp2, bp2, wp3, bp3, zero_b, BQ, CH, C, P1, P2, DT, PREC, STORE_W, SUM)
+            else:
+                acc = tl.zeros((BQ, 4), tl.float32)
+                for c in range(0, NCH):
+                    row, valid, valid2, inside = _rows(mask_ptr, pid, c, B, K, BQ, CH)
+                    f = _extract(feat_ptr, row, valid, w1, b1, w2, b2, w3, b3, H1, H2, C, DT, PREC)
+                    acc += _predict(f, mx, mean, sb, row, valid, valid2, inside, flux_ptr, w_out,
+                                    wpf, wpm, wpa, wp2, bp2, wp3, bp3, zero_b, BQ, CH, C, P1, P2, DT, PREC, STORE_W, SUM)
+            c4 = tl.arange(0, 4)
+            if SUM:
+                tl.store(e_out + q[:, None] * 3 + c4[None, :], acc, mask=qin[:, None] & (c4[None, :] < 3))
+        else:
+            tl.store(ctx_out + q[:, None] * (2 * C) + cc[None, :], mx, mask=qin[:, None])
+            tl.store(ctx_out + q[:, None] * (2 * C) + C + cc[None, :], mean, mask=qin[:, None])
+
+
+def _pad(w: torch.Tensor, rows: int, cols: int, dtype) -> torch.Tensor:
+    out = torch.zeros(rows, cols, dtype=torch.float32, device=w.device)
+    out[: w.shape[0], : w.shape[1]] = w.float()
+    return out.to(dtype).contiguous()
+
+
+def _padv(b: torch.Tensor, n: int) -> torch.Tensor:
+    out = torch.zeros(n, dtype=torch.float32, device=b.device)
+    out[: b.shape[0]] = b.float()
+    return out
+
+
+def default_tile(k: int, width: int) -> tuple[int, int, int]:
+    """(points per program BQ, photon rows per chunk CH, warps) for K photons and a widest layer
+    of ``width`` (padded): ~128 rows a tile for DPM-sized layers, 64 for DPM-L's. Chosen on an
+    H100 (docs/benchmarks.md, ``benchmarks/train.py --tiles``)."""
+    rows = 128 if width <= 64 else 64
+    ch = min(_pow2(k), rows)
+    return max(1, rows // ch), ch, 4 if width <= 64 else 8
+
+
+class FusedNetwork:
+    """A trained ``DPM`` or ``Direct`` packed for the fused kernel; called like the model.
+
+    ``FusedNetwork(model)(features, mask, n_photons, k)`` -> w [B, K] for a DPM (as
+    ``DPM.forward``), ``(features, mask, n_photons, log_scale, k)`` -> tone-mapped radiance [B, 3]
+    for the direct baseline (as ``Direct.forward``). ``kernel_sum`` also returns Eqn. 2's sum.
+    The weights are copied at construction: a model trained further needs a new FusedNetwork.
+    ``tile`` = (points per program, rows per chunk, warps) overrides ``default_tile``.
+    """
+
+    def __init__(self, model: torch.nn.Module, precision: str = "fp16", tile: tuple[int, int, int] | None = None):
+        if triton is None:
+            raise RuntimeError("dpm_core.nn.fused needs Triton (it ships with CUDA builds of torch)")
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision: expected one of {list(PRECISIONS)}, got {precision!r}")
+        if not isinstance(model, (DPM, Direct)):
+            raise TypeError(f"FusedNetwork: expected a DPM or Direct model, got {type(model).__name__}")
+        self.model, self.cfg, self.precision, self.tile = model, model.cfg, precision, tile
+        self.direct = isinstance(model, Direct)
+        dt = {"fp16": torch.float16, "bf16": torch.bfloat16}.get(precision, torch.float32)
+        ext = [m for m in model.context.extractor if isinstance(m, torch.nn.Linear)]
+        self.H1, self.H2, self.C = dims = [_pow2(lin.out_features) for lin in ext]
+        self.ext = []
+        for lin, i, o in zip(ext, [16, self.H1, self.H2], dims):
+            self.ext += [_pad(lin.weight.detach().T, i, o, dt), _padv(lin.bias.detach(), o)]
+        c, dev = ext[-1].out_features, ext[0].weight.device
+        if self.direct:   # the kernel pools only; the head runs in torch on the context
+            self.P1 = self.P2 = 16
+            self.pred = [torch.zeros(16 * 16, dtype=torch.float32, device=dev)] * 9
+        else:
+            p1, p2, p3 = [m for m in model.predictor if isinstance(m, torch.nn.Linear)]
+            self.P1, self.P2 = _pow2(p1.out_features), _pow2(p2.out_features)
+            W = p1.weight.detach().T   # [c + 2c + n_scalars, p1]: rows f | max | mean | s
+            ws = torch.zeros(2, self.P1, device=dev)
+            ws[: self.cfg.n_scalars, : p1.out_features] = W[3 * c:].float()
+            self.pred = [_pad(W[:c], self.C, self.P1, dt), _pad(W[c:2 * c], self.C, self.P1, dt),
+                         _pad(W[2 * c:3 * c], self.C, self.P1, dt), ws.contiguous(),
+                         _padv(p1.bias.detach(), self.P1), _pad(p2.weight.detach().T, self.P1, self.P2, dt),
+                         _padv(p2.bias.detach(), self.P2), _padv(p3.weight.detach()[0], self.P2),
+                         p3.bias.detach().float().reshape(1).contiguous()]
+        self.zero_b = torch.zeros(max(self.P1, self.P2, *dims), dtype=torch.float32, device=dev)
+
+    def _launch(self, features, mask, flux, s, predict: bool, store_w: bool):
+        """One kernel launch: (w [B, K] | None, sum [B, 3] | None, context [B, 2C] | None)."""
+        B, K = mask.shape
+        if tuple(features.shape) != (B, K, N_FEATURES):
+            raise ValueError(f"features: expected shape {(B, K, N_FEATURES)}, got {tuple(features.shape)}")
+        dev = features.device
+        dummy = torch.zeros(1, dtype=torch.float32, device=dev)
+        w = torch.zeros(B, K, dtype=torch.float32, device=dev) if store_w else None
+        e = torch.zeros(B, 3, dtype=torch.float32, device=dev) if flux is not None else None
+        ctx = None if predict else torch.zeros(B, 2 * self.C, dtype=torch.float32, device=dev)
+        if B == 0 or K == 0:
+            return w, e, ctx
+        bq, ch, warps = self.tile or default_tile(K, max(self.H1, self.H2, self.P1))
+        nch = math.ceil(K / ch)
+        dt = {"fp16": tl.float16, "bf16": tl.bfloat16}.get(self.precision, tl.float32)
+        opt = lambda t: dummy if t is None else t  # noqa: E731
+        _dpm_kernel[(triton.cdiv(B, bq),)](
+            features.float().contiguous(), mask.to(torch.int8).contiguous(),
+            opt(flux if flux is None else flux.float().contiguous()), opt(s if s is None else s.float().contiguous()),
+            *self.ext, *self.pred, self.zero_b, opt(w), opt(e), opt(ctx), B, K,
+            NCH=nch, BQ=bq, CH=ch, H1=self.H1, H2=self.H2, C=self.C, P1=self.P1, P2=self.P2, DT=dt,
+            PREC=self.precision, SINGLE=nch == 1, PREDICT=predict, STORE_W=store_w,
+            SUM=flux is not None, num_warps=warps)
+        return w, e, ctx
+
+    def _scalars(self, n_photons, B: int, k: int, device) -> torch.Tensor:
+        """[B, 2] the network's scalar inputs (the second 0 unless any_k)."""
+        n = torch.as_tensor(n_photons, device=device).reshape(-1).expand(B)
+        s = scalar_inputs(n, k, self.cfg.any_k, torch.empty(0, device=device))
+        return torch.nn.functional.pad(s, (0, 2 - s.shape[1]))
+
+    @torch.no_grad()
+    def kernel_sum(self, features, mask, flux, n_photons, k: int | None = None, store_w: bool = True):
+        """(w [B, K] or None, sum_i w_i Phi_i [B, 3]) of a DPM, float32. The irradiance is the sum
+        times 1/(N pi r^2) (``dpm_core.nn.models.pm_scale``)."""
+        if self.direct:
+            raise TypeError("kernel_sum: the direct baseline predicts no kernel weights")
+        B, K = mask.shape
+        s = self._scalars(n_photons, B, K if k is None else k, features.device)
+        w, e, _ = self._launch(features, mask, flux, s, True, store_w)
+        return w, e
+
+    @torch.no_grad()
+    def context(self, features, mask) -> torch.Tensor:
+        """The pooled context [B, 2c] (masked max, then masked mean, of the per-photon features)."""
+        ctx = self._launch(features, mask, None, None, False, False)[2]
+        c = self.cfg.extractor[-1]
+        return torch.cat([ctx[:, :c], ctx[:, self.C:self.C + c]], -1) if c != self.C else ctx
+
+    @torch.no_grad()
+    def __call__(self, features, mask, n_photons, *rest):
+        B, K = mask.shape
+        if self.direct:
+            log_scale, k = (tuple(rest) + (None,))[:2]
+            ctx = self.context(features, mask)
+            n = torch.as_tensor(n_photons, device=ctx.device).reshape(-1).expand(B)
+            return self.model.from_context(ctx, n, log_scale, K if k is None else k)
+        k = rest[0] if rest else None
+        s = self._scalars(n_photons, B, K if k is None else k, features.device)
+        return self._launch(features, mask, None, s, True, True)[0]

@@ -1,0 +1,185 @@
+"""The fused Triton inference kernel (dpm_core.nn.fused) against the eager networks.
+
+On a machine without a GPU the kernel runs in Triton's interpreter (tests/conftest.py), so every
+case here checks the kernel's own arithmetic: tiling, chunking over K, masking, pooling, the
+predictor without the concat, softplus and the Eqn. 2 sum. "ieee" (float32 products) must match
+the eager float32 model to float32 rounding; the tensor-core precisions to their mantissa.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+fused = pytest.importorskip("dpm_core.nn.fused")
+if not fused.supported("cuda" if torch.cuda.is_available() else "cpu"):
+    pytest.skip("Triton is not installed (or not in interpreter mode on the CPU)", allow_module_level=True)
+
+from dpm_core.nn.checkpoint import load_model  # noqa: E402
+from dpm_core.nn.models import build_model, direct_log_scale, preset  # noqa: E402
+from dpm_core.nn.fused import FusedNetwork, default_tile  # noqa: E402
+
+DEV = "cuda" if torch.cuda.is_available() else "cpu"
+ROOT = __import__("pathlib").Path(__file__).resolve().parents[2]
+
+
+def perturbed(cfg, seed=0):
+    """A network with O(1) random weights (an untrained DPM is nearly the uniform kernel: the
+    predictor's last layer starts at 0.01 x its init, which would hide errors in the kernel)."""
+    torch.manual_seed(seed)
+    m = build_model(cfg).eval()
+    with torch.no_grad():
+        for p in m.parameters():
+            p.add_(torch.randn_like(p) * 0.2)
+    return m.to(DEV)
+
+
+def inputs(B, K, seed=0, counts=None):
+    g = torch.Generator().manual_seed(seed)
+    counts = torch.randint(0, K + 1, (B,), generator=g) if counts is None else torch.as_tensor(counts)
+    mask = torch.arange(K)[None, :] < counts[:, None]
+    x = torch.rand(B, K, 9, generator=g) * 2 - 1
+    x[~mask] = float("nan")                     # padding may hold anything
+    flux = torch.rand(B, K, 3, generator=g) * 1e-3
+    flux[~mask] = float("inf")
+    n = torch.full((B,), 3e4, dtype=torch.float64)
+    return x.to(DEV), mask.to(DEV), flux.to(DEV), n.to(DEV)
+
+
+def eager_sum(w, mask, flux):
+    return (torch.where(mask, w, 0.0)[..., None] * torch.where(mask[..., None], flux, 0.0)).sum(1)
+
+
+CASES = [("dpm", 1), ("dpm", 5), ("dpm", 16), ("dpm", 50), ("dpm", 130), ("dpm_l", 50), ("dpm_l", 70)]
+
+
+@pytest.mark.parametrize("arch,K", CASES)
+def test_ieee_matches_eager_float32(arch, K):
+    m = perturbed(preset(arch))
+    x, mask, flux, n = inputs(9, K, seed=K)
+    with torch.no_grad():
+        ref = m(x, mask, n)
+    net = FusedNetwork(m, "ieee")
+    w = net(x, mask, n)
+    assert torch.isfinite(w).all()
+    assert torch.equal(w[~mask], torch.zeros_like(w[~mask]))      # padding gets weight 0
+    tol = 1e-5 * float(ref.abs().max()) + 1e-6
+    assert float((w - ref).abs().max()) <= tol
+    w2, e = net.kernel_sum(x, mask, flux, n)
+    assert torch.equal(w2, w)
+    assert torch.allclose(e, eager_sum(ref, mask, flux), rtol=1e-5, atol=1e-9)
+
+
+def test_any_k_gets_its_k_and_photon_count():
+    m = perturbed(preset("dpm", any_k=True), seed=3)
+    x, mask, _, n = inputs(6, 40, seed=1)
+    net = FusedNetwork(m, "ieee")
+    for k in (8, 40, 500):
+        with torch.no_grad():
+            ref = m(x, mask, n, k)
+        assert float((net(x, mask, n, k) - ref).abs().max()) <= 1e-5 * float(ref.abs().max())
+    # the inputs matter: another K or photon count gives other weights
+    assert not torch.allclose(net(x, mask, n, 8), net(x, mask, n, 500))
+    assert not torch.allclose(net(x, mask, n, 40), net(x, mask, n * 100, 40))
+
+
+def test_direct_baseline_context_and_head():
+    m = perturbed(preset("direct"), seed=4)
+    x, mask, _, n = inputs(7, 50, seed=2, counts=[0, 1, 50, 20, 7, 49, 3])
+    ls = direct_log_scale(torch.rand(7, 3, device=DEV), torch.rand(7, device=DEV) * 0.1 + 0.01,
+                          torch.full((7,), 1e5, dtype=torch.float64, device=DEV))
+    with torch.no_grad():
+        ref = m(x, mask, n, ls)
+        _, ctx_ref = m.context(x, mask)
+    net = FusedNetwork(m, "ieee")
+    assert torch.allclose(net.context(x, mask), ctx_ref, rtol=1e-5, atol=1e-6)
+    assert torch.allclose(net(x, mask, n, ls), ref, rtol=1e-5, atol=1e-6)
+
+
+def test_permutation_and_padding_invariance():
+    m = perturbed(preset("dpm"), seed=5)
+    x, mask, flux, n = inputs(4, 50, seed=6, counts=[50, 50, 50, 50])
+    net = FusedNetwork(m, "ieee")
+    w, e = net.kernel_sum(x, mask, flux, n)
+    perm = torch.randperm(50, generator=torch.Generator().manual_seed(0)).to(DEV)
+    wp, ep = net.kernel_sum(x[:, perm], mask[:, perm], flux[:, perm], n)
+    assert torch.allclose(wp, w[:, perm], rtol=1e-5, atol=1e-7)
+    assert torch.allclose(ep, e, rtol=1e-5)
+    # 14 padded rows of garbage after the 50 real ones change nothing
+    pad = lambda t, v: torch.cat([t, torch.full((4, 14) + t.shape[2:], v, dtype=t.dtype, device=DEV)], 1)  # noqa: E731
+    w64, e64 = net.kernel_sum(pad(x, 7.0), pad(mask, False), pad(flux, 1e30), n)
+    assert torch.allclose(w64[:, :50], w, rtol=1e-5, atol=1e-7) and not w64[:, 50:].any()
+    assert torch.allclose(e64, e, rtol=1e-5)
+
+
+def test_empty_neighbourhoods_and_extreme_flux():
+    m = perturbed(preset("dpm"), seed=7)
+    x, mask, flux, n = inputs(5, 20, seed=8, counts=[0, 0, 1, 20, 20])
+    flux = flux.clone()
+    flux[3] = 1e20                     # HDR: the float32 sum of K weights x 1e20 stays finite
+    flux[4] = 1e-20
+    w, e = FusedNetwork(m, "ieee").kernel_sum(x, mask, flux, n)
+    assert torch.isfinite(e).all() and not w[:2].any() and not e[:2].any()
+    with torch.no_grad():
+        ref = eager_sum(m(x, mask, n), mask, flux)
+    assert torch.allclose(e, ref, rtol=1e-5, atol=0)
+
+
+INTERPRETED = DEV == "cpu"
+BF16 = pytest.param("bf16", 2e-2, marks=pytest.mark.skipif(
+    INTERPRETED, reason="Triton's CPU interpreter reads bfloat16 tensors as garbage (checked on the GPU)"))
+
+
+@pytest.mark.parametrize("precision,rtol", [("fp16", 2e-3), BF16, ("tf32", 2e-3)])
+def test_tensor_core_precisions_on_trained_weights(precision, rtol):
+    """The committed DPM K=50 on inputs in its range: the per-point Eqn. 2 sum within ``rtol``
+    (relative to its magnitude) of the float32 eager model; fp16 / tf32 keep 10 mantissa bits,
+    bf16 7."""
+    model, _ = load_model(ROOT / "data/models/dpm_k50/model.safetensors", device=DEV)
+    x, mask, flux, n = inputs(64, 50, seed=9, counts=torch.full((64,), 50))
+    x = x.clamp(-1, 1)
+    with torch.no_grad():
+        ref = eager_sum(model(x, mask, n), mask, flux)
+    _, e = FusedNetwork(model, precision).kernel_sum(x, mask, flux, n)
+    rel = ((e - ref).abs() / ref.abs()).max()
+    assert float(rel) <= rtol, float(rel)
+
+
+def test_tiles_cover_any_k_and_refuse_bad_shapes():
+    for k in (1, 7, 16, 33, 50, 64, 65, 500):
+        bq, ch, warps = default_tile(k, 64)
+        assert ch & (ch - 1) == 0 and ch >= 16 and bq >= 1 and bq * ch <= 128 and warps in (4, 8)
+    m = perturbed(preset("dpm"))
+    net = FusedNetwork(m, "fp16", tile=(1, 16, 4))      # a 3-chunk K on a forced small tile
+    x, mask, flux, n = inputs(3, 40, seed=10)
+    with torch.no_grad():
+        ref = eager_sum(m(x, mask, n), mask, flux)
+    assert torch.allclose(net.kernel_sum(x, mask, flux, n)[1], ref, rtol=2e-3, atol=1e-8)
+    with pytest.raises(ValueError, match="features: expected shape"):
+        net(x[:, :, :8], mask, n)
+    with pytest.raises(ValueError, match="precision"):
+        FusedNetwork(m, "fp8")
+    assert math.isfinite(float(net(x[:0], mask[:0], n[:0]).sum()))   # no points: empty output
+
+
+def test_evaluation_registers_the_fused_network():
+    """dpm_core.eval.learned runs a committed network through the kernel when asked (by default on
+    CUDA), under its own tag (its results are not the eager model's bit for bit)."""
+    from dpm_core.eval import methods
+    from dpm_core.eval.learned import register_model
+
+    path = ROOT / "data/models/dpm_k50/model.safetensors"
+    try:
+        (eager,) = register_model(path, device=DEV, name="t_eager", fused=False)
+        (fast,) = register_model(path, device=DEV, name="t_fused", fused=True)
+        x, mask, _, n = inputs(16, 50, seed=11)
+        kw = dict(radius=None, n_emitted=1e6, n_photons=float(n[0]), k=50)
+        w_e = methods._LEARNED[eager][0](x, mask, **kw)
+        w_f = methods._LEARNED[fast][0](x, mask, **kw)
+        assert methods._LEARNED[fast][3] == methods._LEARNED[eager][3] + "-fused"
+        assert torch.allclose(w_f, w_e, rtol=2e-3, atol=1e-4)
+    finally:
+        for name in ("t_eager", "t_fused"):
+            methods.unregister_learned(name)
