@@ -11,6 +11,7 @@ radiance, turned back into irradiance with the shading point's albedo.
 from __future__ import annotations
 
 import hashlib
+import logging
 import math
 from pathlib import Path
 
@@ -18,6 +19,7 @@ import numpy as np
 
 from dpm_core.eval.methods import register_learned
 
+log = logging.getLogger(__name__)
 CHUNK_ENTRIES = 1 << 22   # photon rows (points x K) per forward pass of a network
 
 
@@ -42,20 +44,35 @@ def register_model(path: str | Path, ks: tuple[int, ...] = (50,), device: str = 
     from dpm_core.nn.models import direct_log_scale
 
     path = Path(path)
-    model, header = load_model(path, device=device)
+    eager, header = load_model(path, device=device)
     if fused is None:
         fused = torch.device(device).type == "cuda" and fused_kernel.supported(device)
-    if fused:
-        model = fused_kernel.FusedNetwork(model)
-    cfg, tag = model.cfg, _sha(path) + ("-fused" if fused else "")
+    net = {"model": fused_kernel.FusedNetwork(eager) if fused else eager}
+    cfg, tag = eager.cfg, _sha(path) + ("-fused" if fused else "")
     name = name or path.parent.name
     trained_k = header.get("k")
 
     def chunks(Q: int, K: int):
         """Point ranges of at most CHUNK_ENTRIES photon rows: a 512x512 image at K = 500 through
         DPM-L at once would need ~24 GB of activations (the fused kernel keeps none: one range)."""
-        step = Q if fused else max(1, CHUNK_ENTRIES // max(K, 1))
+        step = Q if net["model"] is not eager else max(1, CHUNK_ENTRIES // max(K, 1))
         return [slice(i, min(i + step, Q)) for i in range(0, Q, step)]
+
+    def model(*args):
+        """The fused network, or the eager one where Triton cannot build the kernel for this card
+        (e.g. too little shared memory for DPM-L's tile): said once, then eager from there on."""
+        if net["model"] is not eager:
+            try:
+                return net["model"](*args)
+            except Exception as e:  # noqa: BLE001 - only Triton's own errors fall back
+                if not type(e).__module__.startswith("triton"):
+                    raise
+                log.warning("%s: the fused kernel failed on %s (%s: %s); eager from here on", name, device,
+                            type(e).__name__, str(e).splitlines()[0][:200])
+                net["model"] = eager
+                return torch.cat([eager(*(a[c] if torch.is_tensor(a) and a.dim() else a for a in args))
+                                  for c in chunks(*args[1].shape)])
+        return eager(*args)
 
     @torch.no_grad()
     def weights(features, mask, *, radius, n_emitted, n_photons, k):

@@ -183,3 +183,31 @@ def test_evaluation_registers_the_fused_network():
     finally:
         for name in ("t_eager", "t_fused"):
             methods.unregister_learned(name)
+
+
+def test_evaluation_falls_back_to_eager_where_triton_fails(monkeypatch, caplog):
+    """A card with too little shared memory for a tile: Triton's error is said once and the eager
+    network answers (the same weights as a plain eager registration)."""
+    from triton.runtime.errors import OutOfResources
+
+    from dpm_core.eval import methods
+    from dpm_core.eval.learned import register_model
+
+    def fail(self, *a):
+        raise OutOfResources(1016832, 232448, "shared memory")
+
+    monkeypatch.setattr(FusedNetwork, "__call__", fail)
+    path = ROOT / "data/models/dpm_k50/model.safetensors"
+    try:
+        (eager,) = register_model(path, device=DEV, name="t_eager", fused=False)
+        (fast,) = register_model(path, device=DEV, name="t_fused", fused=True)
+        x, mask, _, n = inputs(8, 50, seed=12)
+        kw = dict(radius=None, n_emitted=1e6, n_photons=float(n[0]), k=50)
+        with caplog.at_level("WARNING"):
+            w_f = methods._LEARNED[fast][0](x, mask, **kw)
+            w_f2 = methods._LEARNED[fast][0](x, mask, **kw)
+        assert torch.equal(w_f, methods._LEARNED[eager][0](x, mask, **kw)) and torch.equal(w_f2, w_f)
+        assert sum("eager from here on" in r.message for r in caplog.records) == 1
+    finally:
+        for name in ("t_eager", "t_fused"):
+            methods.unregister_learned(name)
