@@ -116,11 +116,12 @@ if triton is not None:
                  wpf, wpm, wpa, wp2, bp2, wp3, bp3, zero_b,
                  BQ: tl.constexpr, CH: tl.constexpr, C: tl.constexpr, P1: tl.constexpr,
                  P2: tl.constexpr, DT: tl.constexpr, PREC: tl.constexpr, STORE_W: tl.constexpr,
-                 SUM: tl.constexpr):
+                 SUM: tl.constexpr, PB16: tl.constexpr):
         """Kernel weights of one chunk (stored if STORE_W) and its sum_i w_i Phi_i [BQ, 4] (if SUM)."""
         h = _dense(f, wpf, zero_b, C, P1, DT, PREC, False)
-        h += _dense(_per_rows(mx, BQ, CH, C), wpm, zero_b, C, P1, DT, PREC, False)
-        h += _dense(_per_rows(mean, BQ, CH, C), wpa, zero_b, C, P1, DT, PREC, False)
+        if not PB16:   # the context's part per photon row (else it is in sb already)
+            h += _dense(_per_rows(mx, BQ, CH, C), wpm, zero_b, C, P1, DT, PREC, False)
+            h += _dense(_per_rows(mean, BQ, CH, C), wpa, zero_b, C, P1, DT, PREC, False)
         h = tl.maximum(h + _per_rows(sb, BQ, CH, P1), 0.0)
         h = _dense(h, wp2, bp2, P1, P2, DT, PREC, True)
         o = tl.sum(h * tl.load(wp3 + tl.arange(0, P2))[None, :], axis=1) + tl.load(bp3)
@@ -144,7 +145,7 @@ if triton is not None:
                     NCH: tl.constexpr, BQ: tl.constexpr, CH: tl.constexpr, H1: tl.constexpr, H2: tl.constexpr,
                     C: tl.constexpr, P1: tl.constexpr, P2: tl.constexpr, DT: tl.constexpr,
                     PREC: tl.constexpr, SINGLE: tl.constexpr, PREDICT: tl.constexpr,
-                    STORE_W: tl.constexpr, SUM: tl.constexpr):
+                    STORE_W: tl.constexpr, SUM: tl.constexpr, PB16: tl.constexpr, REP: tl.constexpr):
         pid = tl.program_id(0)
         q = (pid * BQ + tl.arange(0, BQ)).to(tl.int64)
         qin = q < B
@@ -174,16 +175,24 @@ if triton is not None:
             sb = (tl.load(s_ptr + q * 2, mask=qin, other=0.0)[:, None] * tl.load(wps + pp)[None, :]
                   + tl.load(s_ptr + q * 2 + 1, mask=qin, other=0.0)[:, None] * tl.load(wps + P1 + pp)[None, :]
                   + tl.load(bp1 + pp)[None, :])
+            if PB16:
+                # the context's part once per point, as one 16-row product: each point's context
+                # repeated REP = 16 / BQ times, and one copy of each result kept
+                mx16 = tl.reshape(tl.broadcast_to(mx[:, None, :], (BQ, REP, C)), (16, C))
+                me16 = tl.reshape(tl.broadcast_to(mean[:, None, :], (BQ, REP, C)), (16, C))
+                pb = _dense(mx16, wpm, zero_b, C, P1, DT, PREC, False)
+                pb += _dense(me16, wpa, zero_b, C, P1, DT, PREC, False)
+                sb += tl.max(tl.reshape(pb, (BQ, REP, P1)), axis=1)
             if SINGLE:
                 acc = _predict(f, mx, mean, sb, row, valid, valid2, inside, flux_ptr, w_out,
-                               wpf, wpm, wpa, wp2, bp2, wp3, bp3, zero_b, BQ, CH, C, P1, P2, DT, PREC, STORE_W, SUM)
+                               wpf, wpm, wpa, wp2, bp2, wp3, bp3, zero_b, BQ, CH, C, P1, P2, DT, PREC, STORE_W, SUM, PB16)
             else:
                 acc = tl.zeros((BQ, 4), tl.float32)
                 for c in range(0, NCH):
                     row, valid, valid2, inside = _rows(mask_ptr, pid, c, B, K, BQ, CH)
                     f = _extract(feat_ptr, row, valid, w1, b1, w2, b2, w3, b3, H1, H2, C, DT, PREC)
                     acc += _predict(f, mx, mean, sb, row, valid, valid2, inside, flux_ptr, w_out,
-                                    wpf, wpm, wpa, wp2, bp2, wp3, bp3, zero_b, BQ, CH, C, P1, P2, DT, PREC, STORE_W, SUM)
+                                    wpf, wpm, wpa, wp2, bp2, wp3, bp3, zero_b, BQ, CH, C, P1, P2, DT, PREC, STORE_W, SUM, PB16)
             c4 = tl.arange(0, 4)
             if SUM:
                 tl.store(e_out + q[:, None] * 3 + c4[None, :], acc, mask=qin[:, None] & (c4[None, :] < 3))
@@ -220,17 +229,20 @@ class FusedNetwork:
     ``DPM.forward``), ``(features, mask, n_photons, log_scale, k)`` -> tone-mapped radiance [B, 3]
     for the direct baseline (as ``Direct.forward``). ``kernel_sum`` also returns Eqn. 2's sum.
     The weights are copied at construction: a model trained further needs a new FusedNetwork.
-    ``tile`` = (points per program, rows per chunk, warps) overrides ``default_tile``.
+    ``tile`` = (points per program, rows per chunk, warps[, pb16]) overrides ``default_tile``;
+    ``pb16``: the context's part of the predictor's first layer once per point (a 16-row product)
+    instead of once per photon row.
     """
 
-    def __init__(self, model: torch.nn.Module, precision: str = "fp16", tile: tuple[int, int, int] | None = None):
+    def __init__(self, model: torch.nn.Module, precision: str = "fp16", tile: tuple | None = None,
+                 pb16: bool = False):
         if triton is None:
             raise RuntimeError("dpm_core.nn.fused needs Triton (it ships with CUDA builds of torch)")
         if precision not in PRECISIONS:
             raise ValueError(f"precision: expected one of {list(PRECISIONS)}, got {precision!r}")
         if not isinstance(model, (DPM, Direct)):
             raise TypeError(f"FusedNetwork: expected a DPM or Direct model, got {type(model).__name__}")
-        self.model, self.cfg, self.precision, self.tile = model, model.cfg, precision, tile
+        self.model, self.cfg, self.precision, self.tile, self.pb16 = model, model.cfg, precision, tile, bool(pb16)
         self.direct = isinstance(model, Direct)
         dt = {"fp16": torch.float16, "bf16": torch.bfloat16}.get(precision, torch.float32)
         ext = [m for m in model.context.extractor if isinstance(m, torch.nn.Linear)]
@@ -267,7 +279,8 @@ class FusedNetwork:
         ctx = None if predict else torch.zeros(B, 2 * self.C, dtype=torch.float32, device=dev)
         if B == 0 or K == 0:
             return w, e, ctx
-        bq, ch, warps = self.tile or default_tile(K, max(self.H1, self.H2, self.P1))
+        bq, ch, warps, pb16 = (tuple(self.tile) + (self.pb16,))[:4] if self.tile else (
+            *default_tile(K, max(self.H1, self.H2, self.P1)), self.pb16)
         nch = math.ceil(K / ch)
         dt = {"fp16": tl.float16, "bf16": tl.bfloat16}.get(self.precision, tl.float32)
         opt = lambda t: dummy if t is None else t  # noqa: E731
@@ -277,7 +290,7 @@ class FusedNetwork:
             *self.ext, *self.pred, self.zero_b, opt(w), opt(e), opt(ctx), B, K,
             NCH=nch, BQ=bq, CH=ch, H1=self.H1, H2=self.H2, C=self.C, P1=self.P1, P2=self.P2, DT=dt,
             PREC=self.precision, SINGLE=nch == 1, PREDICT=predict, STORE_W=store_w,
-            SUM=flux is not None, num_warps=warps)
+            SUM=flux is not None, PB16=pb16 and bq <= 16, REP=max(1, 16 // bq), num_warps=warps)
         return w, e, ctx
 
     def _scalars(self, n_photons, B: int, k: int, device) -> torch.Tensor:
