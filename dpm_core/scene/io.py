@@ -24,6 +24,10 @@ albedo / reflectance / transmittance    [0, 1] per channel
 light ``power`` (also from radiance)    [0, 1e12] W per channel; total >= 1e-6 W
 ``bump``                                amplitude [0, 10], frequency (0, 1e4] 1/m,
                                         seed integer in [0, 2^31 - 1]
+``bump_map``                            ``scale`` in [-1e6, 1e6]; ``filter`` bilinear |
+                                        nearest; ``wrap`` repeat | mirror | clamp;
+                                        ``file`` a PNG/EXR (:mod:`.texture`); only on
+                                        a sphere, quad or mesh with UVs, not with ``bump``
 ``name``, mesh ``file``                 printable strings of <= 256 characters
 =====================================  ==========================================
 
@@ -50,6 +54,8 @@ from . import limits as L
 from . import model as m
 from .limits import SceneError, excerpt
 from .meshfile import load_mesh
+from .meshuv import load_mesh_uv
+from .texture import load_height_map
 from .yamlfile import read_scene_yaml
 
 __all__ = ["SceneError", "parse_scene", "load_scene", "scene_to_dict", "dump_scene", "scene_hash"]
@@ -118,6 +124,9 @@ _CONSTRAINTS: dict[tuple[type, str], Any] = {
     (m.Bump, "amplitude"): _in(0.0, L.BUMP_AMPLITUDE_MAX),
     (m.Bump, "frequency"): _in(0.0, L.BUMP_FREQUENCY_MAX, " 1/m", lo_open=True),
     (m.Bump, "seed"): _in(0, L.SEED_MAX),
+    (m.BumpMap, "scale"): _in(-L.BUMP_SCALE_MAX, L.BUMP_SCALE_MAX),
+    (m.BumpMap, "filter"): lambda v: None if v in m.BUMP_FILTERS else f"expected one of {list(m.BUMP_FILTERS)}",
+    (m.BumpMap, "wrap"): lambda v: None if v in m.BUMP_WRAPS else f"expected one of {list(m.BUMP_WRAPS)}",
     (m.Sphere, "radius"): _size,
     (m.Box, "size"): _per(_size, "per component"),
     (m.Cylinder, "radius"): _size,
@@ -256,6 +265,14 @@ def _check_object(ctx: _Ctx, cls: type, v: dict, kwargs: dict, path: str) -> Non
                  f"got {kwargs['minor_radius']}")
     if cls is m.Mesh:
         _check_mesh(ctx, kwargs, path)
+    if cls is m.BumpMap and ctx.root is not None:
+        target = _scene_file(ctx, kwargs["file"], _join(path, "file"), (".png", ".exr"), "texture")
+        try:
+            load_height_map(target, label=kwargs["file"])
+        except SceneError as e:
+            ctx.fail(_join(path, "file"), str(e))
+    if kwargs.get("bump_map") is not None and kwargs.get("bump") is not None:
+        ctx.fail(_join(path, "bump_map"), "give bump (procedural) or bump_map (bitmap), not both")
     if cls in (m.Quad, m.QuadLight):
         for e in ("edge_u", "edge_v"):
             if _norm(kwargs[e]) < L.MIN_SIZE:
@@ -295,25 +312,33 @@ def _check_mesh(ctx: _Ctx, kwargs: dict, path: str) -> None:
     file, sub = kwargs["file"], _join(path, "file")
     if ctx.root is None:
         return
-    try:
-        root = ctx.root.resolve()
-        target = (root / file).resolve()
-        if os.path.isabs(file) or root not in target.parents:
-            ctx.fail(sub, f"must be a path inside the scene's folder (relative), got {excerpt(file)}")
-        if target.suffix.lower() not in (".obj", ".ply"):
-            ctx.fail(sub, f"expected an .obj or .ply file, got {excerpt(file)}")
-        if not target.is_file():
-            ctx.fail(sub, f"mesh file not found: {excerpt(file)}")
-    except OSError as e:  # e.g. a name too long for the file system
-        ctx.fail(sub, f"cannot use mesh path {excerpt(file)} ({e.strerror})")
+    target = _scene_file(ctx, file, sub, (".obj", ".ply"), "mesh")
     try:
         vertices, _ = load_mesh(target, label=file)
+        if kwargs.get("bump_map") is not None:
+            load_mesh_uv(target, label=file)
     except SceneError as e:
         ctx.fail(sub, str(e))
     reach = float(np.abs(vertices).max()) * kwargs.get("scale", 1.0) + max(map(abs, kwargs.get("translate", (0.0,))))
     if reach > L.MAX_COORD:
         ctx.fail(_join(path, "scale"), f"the mesh reaches {_g(reach)} m from the origin after scale and "
                  f"translate, must stay within {_g(L.MAX_COORD)} m")
+
+
+def _scene_file(ctx: _Ctx, file: str, sub: str, suffixes: tuple, what: str) -> Path:
+    """``file`` resolved inside the scene's folder, with one of ``suffixes``, existing."""
+    try:
+        root = ctx.root.resolve()
+        target = (root / file).resolve()
+        if os.path.isabs(file) or root not in target.parents:
+            ctx.fail(sub, f"must be a path inside the scene's folder (relative), got {excerpt(file)}")
+        if target.suffix.lower() not in suffixes:
+            ctx.fail(sub, f"expected an {' or '.join(suffixes)} file, got {excerpt(file)}")
+        if not target.is_file():
+            ctx.fail(sub, f"{what} file not found: {excerpt(file)}")
+    except OSError as e:  # e.g. a name too long for the file system
+        ctx.fail(sub, f"cannot use {what} path {excerpt(file)} ({e.strerror})")
+    return target
 
 
 def _norm(a) -> float:
@@ -350,17 +375,18 @@ def load_scene(path: str | os.PathLike, *, params: dict | None = None, lenient: 
     :mod:`.yamlfile`; mesh paths resolve against the file's folder) or Mitsuba 3 XML (``.xml``:
     :func:`dpm_core.scene.mitsuba.load_mitsuba` with ``params``/``lenient``). An XML scene whose
     shapes become triangle meshes needs ``mesh_dir``: the imported scene.yaml and its PLY meshes
-    are written there and the returned scene's root points at it."""
+    (and bump textures) are written there and the returned scene's root points at it."""
     path = Path(path)
     if path.suffix.lower() == ".xml":
         from .mitsuba import load_mitsuba, write_imported  # defusedxml only when XML is read
 
         ms = load_mitsuba(path, params=params, lenient=lenient)
-        if not ms.meshes:
+        if not ms.files:
             return ms.scene
         if mesh_dir is None:
-            raise SceneError(f"{path}: {len(ms.meshes)} shapes become triangle meshes: pass mesh_dir= "
-                             f"(or convert once with python -m pipeline.export_scene)")
+            raise SceneError(f"{path}: {len(ms.meshes)} shapes become triangle meshes and {len(ms.textures)} "
+                             f"bump-map textures: pass mesh_dir= (or convert once with python -m "
+                             f"pipeline.export_scene)")
         write_imported(ms, mesh_dir)
         return dataclasses.replace(ms.scene, root=str(mesh_dir))
     data = read_scene_yaml(path)
@@ -397,9 +423,11 @@ def dump_scene(scene: m.Scene) -> str:
 
 
 def scene_hash(scene: m.Scene) -> str:
-    """sha256 of the canonical YAML and of every referenced mesh file's bytes."""
+    """sha256 of the canonical YAML and of every referenced mesh and texture file's bytes."""
     h = hashlib.sha256(dump_scene(scene).encode())
     for s in scene.shapes:
         if isinstance(s, m.Mesh) and scene.root is not None:
             h.update((Path(scene.root) / s.file).read_bytes())
+        if getattr(s, "bump_map", None) is not None and scene.root is not None:
+            h.update((Path(scene.root) / s.bump_map.file).read_bytes())
     return h.hexdigest()[:16]

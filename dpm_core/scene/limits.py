@@ -51,6 +51,7 @@ MAX_RESOLUTION = 16384      # pixels per side
 MAX_PIXELS = 2**31 - 1      # width * height, int32 launch index
 BUMP_AMPLITUDE_MAX = 10.0
 BUMP_FREQUENCY_MAX = 1e4    # 1/m
+BUMP_SCALE_MAX = 1e6        # |scale| of a bitmap bump map (height per UV unit)
 SEED_MAX = 2**31 - 1
 ROTATION_MAX = 360.0        # degrees
 MAX_NAME = 256              # characters of a scene name or mesh path

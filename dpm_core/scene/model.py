@@ -63,6 +63,28 @@ class Bump:
     seed: int = 0
 
 
+@dataclass(frozen=True)
+class BumpMap:
+    """Bitmap bump map, Mitsuba 3's ``bumpmap`` over a ``bitmap`` texture: ``file`` (PNG or
+    EXR, relative to the scene's folder) is a height field h(u, v) over the shape's UV
+    parameterisation (texel row 0 at v = 0, column 0 at u = 0; PNG values are read raw,
+    i.e. 8-bit v / 255, RGB as luminance; EXR channel Y or the luminance of R, G, B). The
+    shading normal is ``normalize(cross(dp/du + n scale dh/du, dp/dv + n scale dh/dv))``
+    (facing the geometric normal), ``scale`` dimensionless (height units per UV unit become
+    metres along n). ``filter``: ``bilinear`` (h interpolated, gradient piecewise) or
+    ``nearest`` (gradient zero: no effect, as in Mitsuba); ``wrap``: ``repeat``, ``mirror``,
+    ``clamp`` outside [0, 1]. Only shapes with UVs take one: sphere, quad, mesh with UVs."""
+
+    file: str
+    scale: float = 1.0
+    filter: str = "bilinear"
+    wrap: str = "repeat"
+
+
+BUMP_FILTERS = ("bilinear", "nearest")
+BUMP_WRAPS = ("repeat", "mirror", "clamp")
+
+
 # ------------------------------------------------------------------- shapes
 # Every shape carries a material and an optional bump map. ``rotation`` is an
 # XYZ Euler rotation in degrees about the shape's own centre.
@@ -73,6 +95,10 @@ class Sphere:
     material: Material = Diffuse()
     bump: Optional[Bump] = None
     type: str = "sphere"
+    # The frame of the UV parameterisation (XYZ Euler, degrees; Mitsuba's: u = phi / 2 pi about
+    # local z from local x, v = theta / pi from local +z); only a bump_map sees it.
+    rotation: Vec3 = field(default=(0.0, 0.0, 0.0), metadata={"omit_default": True})
+    bump_map: Optional[BumpMap] = None
 
 
 @dataclass(frozen=True)
@@ -99,6 +125,7 @@ class Quad:
     material: Material = Diffuse()
     bump: Optional[Bump] = None
     type: str = "quad"
+    bump_map: Optional[BumpMap] = None   # UV = (u, v) of corner + u edge_u + v edge_v
 
 
 @dataclass(frozen=True)
@@ -141,6 +168,7 @@ class Mesh:
     material: Material = Diffuse()
     bump: Optional[Bump] = None
     type: str = "mesh"
+    bump_map: Optional[BumpMap] = None   # UVs from the file: OBJ vt, PLY u/v (s/t, texture_u/v)
 
 
 Shape = Union[Sphere, Box, Quad, Cylinder, Torus, Mesh]
