@@ -17,6 +17,7 @@ deterministic. The pixel's caustic radiance is then
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -26,7 +27,8 @@ import warp as wp
 from .materials import beer_lambert, interface_event, medium_after, mirror_direction
 from .records import MAT_DIELECTRIC, MAT_DIFFUSE, MAT_MIRROR, SceneData
 from .scene import DeviceScene
-from .surface import intersect_scene, spawn_origin
+from .bumpmap import bump_weight
+from .surface import scene_shading_normal, spawn_origin, surface_functions
 
 wp.set_module_options({"enable_backward": False})  # nothing is differentiated: half the generated code
 
@@ -79,53 +81,75 @@ def camera_ray(cam: PinholeCamera, row: int, col: int):
     return wp.normalize(cam.forward + x * cam.right + y * cam.up)
 
 
-@wp.kernel
-def gbuffer_kernel(scene: SceneData, cam: PinholeCamera, max_depth: int,
-                   position: wp.array(dtype=wp.vec3), normal: wp.array(dtype=wp.vec3),
-                   albedo: wp.array(dtype=wp.vec3), mask: wp.array(dtype=float)):
-    i = wp.tid()
-    row = i // cam.width
-    col = i - row * cam.width
-    o = cam.eye
-    d = camera_ray(cam, row, col)
-    beta = wp.vec3(1.0, 1.0, 1.0)
-    medium = int(-1)  # absorbing dielectric the ray is in (material index), -1: none
-    position[i] = wp.vec3(0.0, 0.0, 0.0)
-    normal[i] = wp.vec3(0.0, 0.0, 0.0)
-    albedo[i] = wp.vec3(0.0, 0.0, 0.0)
-    mask[i] = 0.0
-    for depth in range(max_depth):
-        hit = intersect_scene(scene, o, d)
-        if hit.prim < 0:
-            return
-        prim = scene.prims[hit.prim]
-        mat = scene.materials[prim.material]
-        if medium >= 0:
-            beta = beer_lambert(beta, scene.materials[medium].sigma, hit.t)
-        if mat.kind == MAT_DIFFUSE:
-            ns = hit.ns
-            if wp.dot(ns, d) > 0.0:
-                ns = -ns
-            position[i] = hit.p
-            normal[i] = ns
-            albedo[i] = wp.cw_mul(beta, mat.color)
-            mask[i] = 1.0
-            return
-        wi = d
-        if mat.kind == MAT_MIRROR:
-            wi = mirror_direction(d, hit.ng, hit.ns)
-            beta = wp.cw_mul(beta, mat.color)
-        elif mat.kind == MAT_DIELECTRIC:
-            F, wr, wt = interface_event(d, hit.ng, hit.ns, mat.ior, mat.ext_ior, prim.thin)
-            if F >= 0.5:
-                wi = wr
-                beta = beta * F
+@functools.cache
+def gbuffer_kernel_variant(bump_map: bool) -> wp.Kernel:
+    """The G-buffer kernel with (``bump_map=True``) or without bitmap bump maps: only scenes
+    that have them pay for their code (the photon tracer's precedent, :mod:`.photons`)."""
+    fns = surface_functions(True, bump_map)
+    intersect_scene = fns.intersect_scene
+    intersect_surface = fns.intersect_surface
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def gbuffer_kernel(scene: SceneData, cam: PinholeCamera, max_depth: int,
+                       position: wp.array(dtype=wp.vec3), normal: wp.array(dtype=wp.vec3),
+                       albedo: wp.array(dtype=wp.vec3), mask: wp.array(dtype=float)):
+        i = wp.tid()
+        row = i // cam.width
+        col = i - row * cam.width
+        o = cam.eye
+        d = camera_ray(cam, row, col)
+        beta = wp.vec3(1.0, 1.0, 1.0)
+        medium = int(-1)  # absorbing dielectric the ray is in (material index), -1: none
+        position[i] = wp.vec3(0.0, 0.0, 0.0)
+        normal[i] = wp.vec3(0.0, 0.0, 0.0)
+        albedo[i] = wp.vec3(0.0, 0.0, 0.0)
+        mask[i] = 0.0
+        for depth in range(max_depth):
+            if wp.static(bump_map):
+                hit = intersect_surface(scene, o, d)
+                ns0 = hit.ns  # unbumped: the bitmap bump's bounce weight needs it
+                if hit.prim >= 0:
+                    hit.ns = scene_shading_normal(scene, hit, d)
             else:
-                wi = wt
-                beta = wp.cw_mul(beta, mat.color) * (1.0 - F)
-            medium = medium_after(medium, prim.material, mat.absorbing, prim.thin, d, wi, hit.ng)
-        o = spawn_origin(scene, hit.p, hit.ng, wi)
-        d = wi
+                hit = intersect_scene(scene, o, d)
+            if hit.prim < 0:
+                return
+            prim = scene.prims[hit.prim]
+            mat = scene.materials[prim.material]
+            if medium >= 0:
+                beta = beer_lambert(beta, scene.materials[medium].sigma, hit.t)
+            if mat.kind == MAT_DIFFUSE:
+                ns = hit.ns
+                if wp.dot(ns, d) > 0.0:
+                    ns = -ns
+                position[i] = hit.p
+                normal[i] = ns
+                albedo[i] = wp.cw_mul(beta, mat.color)
+                mask[i] = 1.0
+                return
+            wi = d
+            if mat.kind == MAT_MIRROR:
+                wi = mirror_direction(d, hit.ng, hit.ns)
+                beta = wp.cw_mul(beta, mat.color)
+            elif mat.kind == MAT_DIELECTRIC:
+                F, wr, wt = interface_event(d, hit.ng, hit.ns, mat.ior, mat.ext_ior, prim.thin)
+                if F >= 0.5:
+                    wi = wr
+                    beta = beta * F
+                else:
+                    wi = wt
+                    beta = wp.cw_mul(beta, mat.color) * (1.0 - F)
+                medium = medium_after(medium, prim.material, mat.absorbing, prim.thin, d, wi, hit.ng)
+            if wp.static(bump_map):
+                if scene.prim_bump_map[hit.prim] >= 0:
+                    beta = beta * bump_weight(ns0, hit.ns, wi)
+            o = spawn_origin(scene, hit.p, hit.ng, wi)
+            d = wi
+
+    return gbuffer_kernel
+
+
+gbuffer_kernel = gbuffer_kernel_variant(False)
 
 
 def render_gbuffer(dscene: DeviceScene, max_depth: int = 16) -> GBuffer:
@@ -135,7 +159,7 @@ def render_gbuffer(dscene: DeviceScene, max_depth: int = 16) -> GBuffer:
     cam = camera_record(dscene.scene.camera)
     H, W, dev = cam.height, cam.width, dscene.device
     outs = [wp.empty(H * W, dtype=wp.vec3, device=dev) for _ in range(3)] + [wp.empty(H * W, dtype=float, device=dev)]
-    wp.launch(gbuffer_kernel, dim=H * W, device=dev, inputs=[dscene.data, cam, int(max_depth)], outputs=outs)
+    wp.launch(gbuffer_kernel_variant(dscene.has_bump_map), dim=H * W, device=dev, inputs=[dscene.data, cam, int(max_depth)], outputs=outs)
     p, n, a, msk = (x.numpy() for x in outs)
     return GBuffer(position=p.reshape(H, W, 3), normal=n.reshape(H, W, 3), albedo=a.reshape(H, W, 3),
                    mask=msk.reshape(H, W))

@@ -39,7 +39,8 @@ from .materials import beer_lambert, interface_event, medium_after, mirror_direc
 from .records import MAT_DIFFUSE, MAT_MIRROR, Hit, SceneData
 from .sampling import rand_uniform, sample_cosine_hemisphere, seed_key
 from .scene import DeviceScene
-from .surface import shading_normal, spawn_origin, surface_functions
+from .bumpmap import bump_weight
+from .surface import scene_shading_normal, shading_normal, spawn_origin, surface_functions
 
 wp.set_module_options({"enable_backward": False})  # nothing is differentiated: half the generated code
 
@@ -98,95 +99,112 @@ def start_path(scene: SceneData, key: wp.uint32, path_base: wp.uint32, k: int, n
     return st
 
 
-@wp.func
-def advance(scene: SceneData, key: wp.uint32, path_base: wp.uint32, n_paths: int, stride: int,
-            max_depth: int, max_stored: int, rr_depth: int, st: PathState, hit: Hit,
-            slot_position: wp.array(dtype=wp.vec3), slot_wi: wp.array(dtype=wp.vec3),
-            slot_flux: wp.array(dtype=wp.vec3), slot_normal: wp.array(dtype=wp.vec3),
-            count: wp.array(dtype=wp.int32)):
-    """One bounce of path ``st`` at ``hit`` (``intersect_surface`` of its ray): store a photon
-    at a diffuse hit after a specular bounce, sample the next direction, roulette. When the path
-    ends, its photon count goes to ``count[k]`` and the slot starts path ``k + stride``."""
-    end = False
-    k = st.k
-    path = path_base + wp.uint32(k)
-    d = st.d
-    wi = d
-    beta = st.beta
-    medium = st.medium
-    if hit.prim < 0:
-        end = True
-    else:
-        prim = scene.prims[hit.prim]
-        mat = scene.materials[prim.material]
-        dim = _DIMS_EMIT + _DIMS_BOUNCE * st.depth
-        if medium >= 0:  # Beer-Lambert over the segment just travelled (never taken without absorption)
-            beta = beer_lambert(beta, scene.materials[medium].sigma, hit.t)
-        ns = hit.ns
-        if mat.kind != MAT_DIFFUSE:
-            ns = shading_normal(prim, hit)  # one call site: bump noise only at specular hits
-        if mat.kind == MAT_DIFFUSE:
-            if st.specular == 0:
-                end = True
-            else:
-                ng = hit.ng
-                if wp.dot(ng, d) > 0.0:
-                    ng = -ng
-                slot = k * max_stored + st.n_stored
-                slot_position[slot] = hit.p
-                slot_wi[slot] = -d
-                slot_flux[slot] = wp.cw_mul(st.Phi, beta)
-                slot_normal[slot] = ng
-                st.n_stored = st.n_stored + 1
-                if st.n_stored >= max_stored:
-                    end = True
-                wi = sample_cosine_hemisphere(ng, rand_uniform(key, path, dim), rand_uniform(key, path, dim + 1))
-                beta = wp.cw_mul(beta, mat.color)
-        elif mat.kind == MAT_MIRROR:
-            wi = mirror_direction(d, hit.ng, ns)
-            beta = wp.cw_mul(beta, mat.color)
-            st.specular = 1
-        else:  # MAT_DIELECTRIC
-            F, wr, wt = interface_event(d, hit.ng, ns, mat.ior, mat.ext_ior, prim.thin)
-            if rand_uniform(key, path, dim + 2) < F:
-                wi = wr
-            else:
-                wi = wt
-                beta = wp.cw_mul(beta, mat.color)
-            medium = medium_after(medium, prim.material, mat.absorbing, prim.thin, d, wi, hit.ng)
-            st.specular = 1
-        if not end:
-            b_max = wp.max(beta[0], wp.max(beta[1], beta[2]))
-            if b_max <= 0.0:
-                end = True  # e.g. a black diffuse surface: nothing left to carry
-            elif st.depth + 1 >= rr_depth:
-                q = wp.min(1.0, b_max)
-                if rand_uniform(key, path, dim + 3) >= q:
+@functools.cache
+def advance_function(bump_map: bool = False) -> wp.Function:
+    """:func:`advance` compiled with (``bump_map=True``) or without bitmap bump maps."""
+
+    @wp.func
+    def advance(scene: SceneData, key: wp.uint32, path_base: wp.uint32, n_paths: int, stride: int,
+                max_depth: int, max_stored: int, rr_depth: int, st: PathState, hit: Hit,
+                slot_position: wp.array(dtype=wp.vec3), slot_wi: wp.array(dtype=wp.vec3),
+                slot_flux: wp.array(dtype=wp.vec3), slot_normal: wp.array(dtype=wp.vec3),
+                count: wp.array(dtype=wp.int32)):
+        """One bounce of path ``st`` at ``hit`` (``intersect_surface`` of its ray): store a photon
+        at a diffuse hit after a specular bounce, sample the next direction, roulette. When the path
+        ends, its photon count goes to ``count[k]`` and the slot starts path ``k + stride``."""
+        end = False
+        k = st.k
+        path = path_base + wp.uint32(k)
+        d = st.d
+        wi = d
+        beta = st.beta
+        medium = st.medium
+        if hit.prim < 0:
+            end = True
+        else:
+            prim = scene.prims[hit.prim]
+            mat = scene.materials[prim.material]
+            dim = _DIMS_EMIT + _DIMS_BOUNCE * st.depth
+            if medium >= 0:  # Beer-Lambert over the segment just travelled (never taken without absorption)
+                beta = beer_lambert(beta, scene.materials[medium].sigma, hit.t)
+            ns = hit.ns
+            if mat.kind != MAT_DIFFUSE:
+                if wp.static(bump_map):
+                    ns = scene_shading_normal(scene, hit, d)  # procedural and bitmap bump maps
+                else:
+                    ns = shading_normal(prim, hit)  # one call site: bump noise only at specular hits
+            if mat.kind == MAT_DIFFUSE:
+                if st.specular == 0:
                     end = True
                 else:
-                    beta = beta / q
-            if st.depth + 1 >= max_depth:
-                end = True
+                    ng = hit.ng
+                    if wp.dot(ng, d) > 0.0:
+                        ng = -ng
+                    slot = k * max_stored + st.n_stored
+                    slot_position[slot] = hit.p
+                    slot_wi[slot] = -d
+                    slot_flux[slot] = wp.cw_mul(st.Phi, beta)
+                    slot_normal[slot] = ng
+                    st.n_stored = st.n_stored + 1
+                    if st.n_stored >= max_stored:
+                        end = True
+                    wi = sample_cosine_hemisphere(ng, rand_uniform(key, path, dim), rand_uniform(key, path, dim + 1))
+                    beta = wp.cw_mul(beta, mat.color)
+            elif mat.kind == MAT_MIRROR:
+                wi = mirror_direction(d, hit.ng, ns)
+                beta = wp.cw_mul(beta, mat.color)
+                st.specular = 1
+            else:  # MAT_DIELECTRIC
+                F, wr, wt = interface_event(d, hit.ng, ns, mat.ior, mat.ext_ior, prim.thin)
+                if rand_uniform(key, path, dim + 2) < F:
+                    wi = wr
+                else:
+                    wi = wt
+                    beta = wp.cw_mul(beta, mat.color)
+                medium = medium_after(medium, prim.material, mat.absorbing, prim.thin, d, wi, hit.ng)
+                st.specular = 1
+            if wp.static(bump_map):
+                if mat.kind != MAT_DIFFUSE and scene.prim_bump_map[hit.prim] >= 0:
+                    beta = beta * bump_weight(hit.ns, ns, wi)  # Mitsuba's bumpmap sample weight
             if not end:
-                st.o = spawn_origin(scene, hit.p, hit.ng, wi)
-                st.d = wi
-                st.beta = beta
-                st.medium = medium
-                st.depth = st.depth + 1
-    if end:
-        count[k] = st.n_stored
-        st = start_path(scene, key, path_base, k + stride, n_paths)
-    return st
+                b_max = wp.max(beta[0], wp.max(beta[1], beta[2]))
+                if b_max <= 0.0:
+                    end = True  # e.g. a black diffuse surface: nothing left to carry
+                elif st.depth + 1 >= rr_depth:
+                    q = wp.min(1.0, b_max)
+                    if rand_uniform(key, path, dim + 3) >= q:
+                        end = True
+                    else:
+                        beta = beta / q
+                if st.depth + 1 >= max_depth:
+                    end = True
+                if not end:
+                    st.o = spawn_origin(scene, hit.p, hit.ng, wi)
+                    st.d = wi
+                    st.beta = beta
+                    st.medium = medium
+                    st.depth = st.depth + 1
+        if end:
+            count[k] = st.n_stored
+            st = start_path(scene, key, path_base, k + stride, n_paths)
+        return st
+
+    return advance
+
+
+advance = advance_function(False)
 
 
 @functools.cache
-def trace_photons_kernel(torus: bool, max_registers: int = 0) -> wp.Kernel:
-    """The megakernel for scenes with (``torus=True``) or without tori, with at most
+def trace_photons_kernel(torus: bool, max_registers: int = 0, bump_map: bool = False) -> wp.Kernel:
+    """The megakernel for scenes with (``torus=True``) or without tori and with or without
+    bitmap bump maps (``bump_map``: UV parameterisations and texture lookups), with at most
     ``max_registers`` registers per thread on CUDA (0: as many as the compiler wants). The
     torus's float64 solver takes registers from every thread of the kernel it is compiled into
     (:func:`.surface.surface_functions`); a cap trades spills to local memory for resident warps
     (:func:`launch_config`). Each variant is a Warp module of its own, compiled once."""
     intersect_surface = surface_functions(torus).intersect_surface
+    advance = advance_function(bump_map)
 
     @wp.kernel(enable_backward=False, module="unique")
     def trace_photons_kernel(scene: SceneData, seed: wp.uint32, path_base: wp.uint32, n_paths: int,
@@ -372,7 +390,8 @@ def trace_photons_device(dscene: DeviceScene, n_paths: int, seed: int, *, path_o
     if tuning.max_registers is not None and dev.startswith("cuda"):  # no cap on the CPU: no recompile
         cap = int(tuning.max_registers)
     T = max(1, min(n_paths, int(tuning.threads or default_threads)))
-    wp.launch(trace_photons_kernel(dscene.has_torus, cap), dim=T, device=dev, block_dim=int(tuning.block_dim),
+    kernel = trace_photons_kernel(dscene.has_torus, cap, dscene.has_bump_map)
+    wp.launch(kernel, dim=T, device=dev, block_dim=int(tuning.block_dim),
               inputs=[dscene.data, key, wp.uint32(path_offset), int(n_paths), T, int(max_depth), int(max_stored),
                       int(rr_depth), *slot, count])
     wp.utils.array_scan(count, offset, inclusive=False)

@@ -78,6 +78,27 @@ class Light:
     Phi: wp.vec3
 
 
+WRAP_REPEAT = wp.constant(0)
+WRAP_MIRROR = wp.constant(1)
+WRAP_CLAMP = wp.constant(2)
+FILTER_BILINEAR = wp.constant(0)
+FILTER_NEAREST = wp.constant(1)
+
+
+@wp.struct
+class BumpTexture:
+    """A bitmap bump map's height texture: ``width`` x ``height`` texels at
+    ``SceneData.texels[offset:]``, row-major, row 0 at v = 0; ``scale`` multiplies the UV
+    gradient; ``filter`` FILTER_*, ``wrap`` WRAP_*."""
+
+    offset: int
+    width: int
+    height: int
+    scale: float
+    filter: int
+    wrap: int
+
+
 @wp.struct
 class SceneData:
     prims: wp.array(dtype=Prim)
@@ -92,6 +113,14 @@ class SceneData:
     light_cdf: wp.array(dtype=float)        # inclusive CDF of light selection
     n_lights: int
     eps: float                              # ray-origin offset along ng, metres
+    # Bitmap bump maps; read only by the kernel variants built for them (dummies otherwise,
+    # prim_bump_map all -1): prim -> bump_maps index or -1, the texels, and for meshes the world vertices
+    # (barycentrics of a hit) and the UV of every triangle corner (3 per face).
+    prim_bump_map: wp.array(dtype=wp.int32)
+    bump_maps: wp.array(dtype=BumpTexture)
+    texels: wp.array(dtype=float)
+    mesh_points: wp.array(dtype=wp.vec3)
+    mesh_uvs: wp.array(dtype=wp.vec2)
 
 
 @wp.struct

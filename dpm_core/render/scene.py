@@ -20,10 +20,13 @@ from ..errors import InputError
 from ..scene import model as m
 from ..scene.io import scene_hash
 from ..scene.meshfile import load_mesh
+from ..scene.meshuv import load_mesh_uv
+from ..scene.texture import load_height_map
 from . import geometry as geo
 from .bvh import build_bvh, empty_bvh, upload_bvh
-from .records import (MAT_DIELECTRIC, MAT_DIFFUSE, MAT_MIRROR, PRIM_BOX, PRIM_CYLINDER, PRIM_MESH,
-                      PRIM_QUAD, PRIM_SPHERE, PRIM_TORUS, Light, Material, Prim, SceneData)
+from .records import (FILTER_BILINEAR, FILTER_NEAREST, MAT_DIELECTRIC, MAT_DIFFUSE, MAT_MIRROR, PRIM_BOX,
+                      PRIM_CYLINDER, PRIM_MESH, PRIM_QUAD, PRIM_SPHERE, PRIM_TORUS, WRAP_CLAMP, WRAP_MIRROR,
+                      WRAP_REPEAT, BumpTexture, Light, Material, Prim, SceneData)
 
 
 @dataclass
@@ -39,6 +42,7 @@ class DeviceScene:
     total_power: np.ndarray          # RGB W, sum over lights
     eps: float                       # ray-origin offset, metres
     has_torus: bool = False          # selects the photon tracer's kernel variant
+    has_bump_map: bool = False       # a bitmap bump map: selects the kernel variants with UVs
     scene_hash: str = ""
     _keep: list = field(default_factory=list, repr=False)
 
@@ -171,7 +175,8 @@ def _analytic_record(s: m.Shape, mi: int) -> tuple[Prim, np.ndarray] | None:
     """The analytic :class:`Prim` of a sphere/quad/box/cylinder/torus and points (world, m) that
     bound it; None for a triangle mesh."""
     if isinstance(s, m.Sphere):
-        return (_prim(PRIM_SPHERE, s.center, np.eye(3), mi, s.bump, (s.radius, 0, 0)),
+        R = geo.euler_xyz_matrix(s.rotation) if s.rotation != (0.0, 0.0, 0.0) else np.eye(3)  # UV frame only
+        return (_prim(PRIM_SPHERE, s.center, R, mi, s.bump, (s.radius, 0, 0)),
                 np.asarray(s.center) + np.array([[-1.0] * 3, [1.0] * 3]) * s.radius)
     if isinstance(s, m.Quad):
         eu, ev = np.asarray(s.edge_u, np.float64), np.asarray(s.edge_v, np.float64)
@@ -205,6 +210,22 @@ class _Triangles:
     faces: list = field(default_factory=list)
     normals: list = field(default_factory=list)
     face_prim: list = field(default_factory=list)
+    uvs: list = field(default_factory=list)          # [F, 3, 2] per shape (bitmap bump scenes only)
+
+
+def _corner_uvs(shape: m.Shape, root: str | None, faces: np.ndarray) -> np.ndarray:
+    """UVs [F, 3, 2] of the corners of ``faces`` (as :func:`_mesh_shape_local` returned them):
+    the file's for a bump-mapped mesh (a winding flip applied to them too), zeros otherwise."""
+    if not isinstance(shape, m.Mesh) or shape.bump_map is None:
+        if getattr(shape, "bump_map", None) is not None:
+            raise ValueError(f"a bump_map on a {shape.type} needs its analytic shape "
+                             f"(SceneBuildOptions(analytic=True)): a tessellated one has no UVs")
+        return np.zeros((len(faces), 3, 2), np.float32)
+    path = Path(root) / shape.file if root is not None else Path(shape.file)
+    uv = load_mesh_uv(path, label=shape.file)
+    if not np.array_equal(faces, load_mesh(path)[1]):
+        uv = uv[:, [0, 2, 1]]  # _mesh_shape_local reversed the winding
+    return uv
 
 
 def _triangles(scene: m.Scene, meshed: list, first_prim: int, torus_segments: int) -> _Triangles:
@@ -224,8 +245,41 @@ def _triangles(scene: m.Scene, meshed: list, first_prim: int, torus_segments: in
         tris.verts.append(world)
         tris.normals.append(n @ R.T)
         tris.faces.append(f + n_verts)
+        if _has_bump_map(scene):
+            tris.uvs.append(_corner_uvs(s, scene.root, f))
         n_verts += len(v)
     return tris
+
+
+def _has_bump_map(scene: m.Scene) -> bool:
+    return any(getattr(s, "bump_map", None) is not None for s in scene.shapes)
+
+
+_FILTER = {"bilinear": FILTER_BILINEAR, "nearest": FILTER_NEAREST}
+_WRAP = {"repeat": WRAP_REPEAT, "mirror": WRAP_MIRROR, "clamp": WRAP_CLAMP}
+
+
+def _bump_maps(scene: m.Scene, prim_shapes: list) -> tuple[np.ndarray, list, np.ndarray]:
+    """Per prim the index of its :class:`BumpTexture` (-1: none), the records and the texels
+    (float32, every texture row-major one after another)."""
+    index, records, texels, offset = [], [], [], 0
+    for s in prim_shapes:
+        bm = getattr(s, "bump_map", None)
+        if bm is None:
+            index.append(-1)
+            continue
+        path = Path(scene.root) / bm.file if scene.root is not None else Path(bm.file)
+        h = load_height_map(path, label=bm.file)
+        rec = BumpTexture()
+        rec.offset, rec.height, rec.width = offset, int(h.shape[0]), int(h.shape[1])
+        rec.scale, rec.filter, rec.wrap = float(bm.scale), _FILTER[bm.filter], _WRAP[bm.wrap]
+        index.append(len(records))
+        records.append(rec)
+        texels.append(h.ravel())
+        offset += h.size
+    if offset >= 2 ** 31:
+        raise ValueError(f"scene {scene.name!r}: {offset} texels in all, at most 2^31 - 1 (int32 indices)")
+    return np.asarray(index, np.int32), records, (np.concatenate(texels) if texels else np.zeros(1, np.float32))
 
 
 def _light_records(scene: m.Scene) -> tuple[list[Light], np.ndarray, list[np.ndarray]]:
@@ -274,6 +328,7 @@ def build_device_scene(scene: m.Scene, device: str = "cpu", *, eps: float | None
     mat_index: dict = {}
     analytic_prims: list[Prim] = []
     meshed: list[tuple[int, m.Shape, int]] = []
+    analytic_shapes: list[m.Shape] = []
     points = [np.zeros((0, 3))]
     for i, s in enumerate(scene.shapes):
         if s.material not in mat_index:
@@ -283,6 +338,7 @@ def build_device_scene(scene: m.Scene, device: str = "cpu", *, eps: float | None
         rec = _analytic_record(s, mi) if options.analytic else None
         if rec is not None:
             analytic_prims.append(rec[0])
+            analytic_shapes.append(s)
             points.append(rec[1])
         else:
             meshed.append((i, s, mi))
@@ -295,8 +351,9 @@ def build_device_scene(scene: m.Scene, device: str = "cpu", *, eps: float | None
     diag = float(np.linalg.norm(pts.max(0) - pts.min(0)))
     if eps is None:
         eps = max(1e-5 * diag, 1e-6)
+    bumps = _bump_maps(scene, analytic_shapes + [s for _, s, _ in meshed]) if _has_bump_map(scene) else None
     d, keep, n_tri = _upload(analytic_prims + tris.prims, len(analytic_prims), materials, lights, cdf, tris,
-                             float(eps), options.bvh_leaf_size, device)
+                             float(eps), options.bvh_leaf_size, device, bumps)
     total_rgb = np.sum([l.power for l in scene.lights], axis=0).astype(np.float64)
     try:
         h = scene_hash(scene)
@@ -304,12 +361,13 @@ def build_device_scene(scene: m.Scene, device: str = "cpu", *, eps: float | None
         h = ""
     return DeviceScene(scene=scene, device=str(device), data=d, n_analytic=len(analytic_prims), n_triangles=n_tri,
                        total_power=total_rgb, eps=float(eps), scene_hash=h, _keep=keep,
-                       has_torus=any(p.kind == PRIM_TORUS for p in analytic_prims))
+                       has_torus=any(p.kind == PRIM_TORUS for p in analytic_prims), has_bump_map=bumps is not None)
 
 
 def _upload(prims: list, n_analytic: int, materials: list, lights: list, cdf: np.ndarray, tris: _Triangles,
-            eps: float, leaf_size: int, dev: str) -> tuple[SceneData, list, int]:
-    """The :class:`SceneData` struct on ``dev``, the arrays that keep it alive, the triangle count."""
+            eps: float, leaf_size: int, dev: str, bumps: tuple | None = None) -> tuple[SceneData, list, int]:
+    """The :class:`SceneData` struct on ``dev``, the arrays that keep it alive, the triangle count.
+    ``bumps``: :func:`_bump_maps`' arrays, None for a scene without bitmap bump maps (dummies)."""
     keep: list = []
 
     def arr(data, dtype):
@@ -343,4 +401,19 @@ def _upload(prims: list, n_analytic: int, materials: list, lights: list, cdf: np
         d.mesh_indices = arr(np.zeros(3, np.int32), wp.int32)
         d.mesh_normals = arr(np.zeros((1, 3), np.float32), wp.vec3)
         d.face_prim = arr(np.zeros(1, np.int32), wp.int32)
+    if bumps is not None:
+        index, records, texels = bumps
+        d.prim_bump_map = arr(index, wp.int32)
+        d.bump_maps = arr(records, BumpTexture)
+        d.texels = arr(np.ascontiguousarray(texels, np.float32), float)
+    else:
+        d.prim_bump_map = arr(np.full(max(len(prims), 1), -1, np.int32), wp.int32)  # any variant can run
+        d.bump_maps = arr([BumpTexture()], BumpTexture)
+        d.texels = arr(np.zeros(1, np.float32), float)
+    if bumps is not None and tris.verts:
+        d.mesh_points = arr(V, wp.vec3)
+        d.mesh_uvs = arr(np.ascontiguousarray(np.concatenate(tris.uvs).reshape(-1, 2), np.float32), wp.vec2)
+    else:
+        d.mesh_points = arr(np.zeros((1, 3), np.float32), wp.vec3)
+        d.mesh_uvs = arr(np.zeros((1, 2), np.float32), wp.vec2)
     return d, keep, n_tri

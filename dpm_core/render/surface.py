@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import warp as wp
 
 from .bump import bump_normal
+from .bumpmap import bitmap_bump_normal
 from .bvh import bvh_closest
 from .primitives import intersect_box, intersect_cylinder, intersect_quad, intersect_sphere, prim_normal
 from .records import (PRIM_BOX, PRIM_CYLINDER, PRIM_QUAD, PRIM_SPHERE, PRIM_TORUS, T_MAX, TORUS_T_MIN_EPS, Hit, Prim,
@@ -89,6 +90,17 @@ def shading_normal(prim: Prim, hit: Hit):
     return hit.ns
 
 
+@wp.func
+def scene_shading_normal(scene: SceneData, hit: Hit, d: wp.vec3):
+    """``shading_normal`` plus the primitive's bitmap bump map (:mod:`.bumpmap`) for a ray
+    arriving along ``d``; only kernels built for scenes with bitmap bump maps call it."""
+    ns = shading_normal(scene.prims[hit.prim], hit)
+    bi = scene.prim_bump_map[hit.prim]
+    if bi >= 0:
+        ns = bitmap_bump_normal(scene, scene.bump_maps[bi], scene.prims[hit.prim], hit, d)
+    return ns
+
+
 @dataclass(frozen=True)
 class SurfaceFunctions:
     """The scene-intersection functions of one kernel variant (see :func:`surface_functions`)."""
@@ -98,14 +110,16 @@ class SurfaceFunctions:
 
 
 @functools.cache
-def surface_functions(torus: bool) -> SurfaceFunctions:
+def surface_functions(torus: bool, bump_map: bool = False) -> SurfaceFunctions:
     """The scene-intersection functions (``intersect_prim`` and ``closest_analytic`` are
     internal to them), compiled with (``torus=True``: any scene) or without the torus's float64
     root finder. Registers are allocated per kernel for its worst path, and that solver alone
     takes a large share of the photon tracer's registers, i.e. of its resident warps per SM
     (``benchmarks/regs.py``; measured in docs/benchmarks.md). A kernel for a scene without tori
     calls the ``torus=False`` set (the photon tracer does); the module-level names below are
-    the ``torus=True`` set. Cached: one set of Warp functions per variant."""
+    the ``torus=True`` set. ``bump_map=True``: ``intersect_scene`` applies bitmap bump maps too
+    (:func:`scene_shading_normal`); without it no bitmap code is compiled in. Cached: one set
+    of Warp functions per variant."""
 
     @wp.func
     def intersect_prim(prim: Prim, o: wp.vec3, d: wp.vec3, t_min: float):
@@ -159,7 +173,10 @@ def surface_functions(torus: bool) -> SurfaceFunctions:
         """``intersect_surface`` with the bump-mapped shading normal in ``ns``."""
         hit = intersect_surface(scene, o, d)
         if hit.prim >= 0:
-            hit.ns = shading_normal(scene.prims[hit.prim], hit)
+            if wp.static(bump_map):
+                hit.ns = scene_shading_normal(scene, hit, d)
+            else:
+                hit.ns = shading_normal(scene.prims[hit.prim], hit)
         return hit
 
     return SurfaceFunctions(intersect_surface, intersect_scene)
