@@ -99,7 +99,7 @@ def derive_seed(*parts: object) -> int:
 
 def import_user_scene(out: Path, src: Path, params: dict | None = None,
                       lenient: bool = False) -> tuple[str, list[str]]:
-    """Copy a user scene file (validated) and its meshes into ``out/scenes/<stem>/``.
+    """Copy a user scene file (validated), its meshes and bump textures into ``out/scenes/<stem>/``.
 
     Returns ``(scene_id, written files)``. Files are rewritten only when their
     bytes change, so downstream input hashes stay put on a rerun. A Mitsuba 3 XML file is
@@ -117,15 +117,20 @@ def import_user_scene(out: Path, src: Path, params: dict | None = None,
         return scene_id, write_imported(ms, out_dir)
     scene = load_scene(src)  # validates: errors name the file and the key path
     outputs, shapes = ["scene.yaml"], []
+    def copy(rel: str, name: str) -> str:
+        data = (Path(scene.root) / rel).read_bytes()
+        if not (out_dir / name).is_file() or (out_dir / name).read_bytes() != data:
+            with artifacts.atomic_path(out_dir / name) as tmp:
+                tmp.write_bytes(data)
+        outputs.append(name)
+        return name
+
     for i, s in enumerate(scene.shapes):
         if isinstance(s, Mesh):
-            name = f"meshes/{i:03d}_{Path(s.file).name}"
-            data = (Path(scene.root) / s.file).read_bytes()
-            if not (out_dir / name).is_file() or (out_dir / name).read_bytes() != data:
-                with artifacts.atomic_path(out_dir / name) as tmp:
-                    tmp.write_bytes(data)
-            outputs.append(name)
-            s = dataclasses.replace(s, file=name)
+            s = dataclasses.replace(s, file=copy(s.file, f"meshes/{i:03d}_{Path(s.file).name}"))
+        if getattr(s, "bump_map", None) is not None:  # a bitmap bump map's texture, beside the meshes
+            name = copy(s.bump_map.file, f"textures/{i:03d}_{Path(s.bump_map.file).name}")
+            s = dataclasses.replace(s, bump_map=dataclasses.replace(s.bump_map, file=name))
         shapes.append(s)
     text = dump_scene(dataclasses.replace(scene, shapes=tuple(shapes)))
     target = out_dir / "scene.yaml"
