@@ -1,9 +1,10 @@
-"""Export a Mitsuba 3 scene XML as the project's scene YAML plus PLY meshes.
+"""Export a Mitsuba 3 scene XML as the project's scene YAML plus PLY meshes and EXR textures.
 
     python -m pipeline.export_scene scene.xml out_dir/ [--param name=value ...] [--lenient]
 
-Writes ``out_dir/scene.yaml`` and ``out_dir/meshes/*.ply`` (world-space meshes baked by the
-importer), so what was understood can be read, edited and loaded with ``scenes.file=``.
+Writes ``out_dir/scene.yaml``, ``out_dir/meshes/*.ply`` (world-space meshes baked by the
+importer, with per-vertex u, v where a bump map needs them) and ``out_dir/textures/*.exr`` (bump
+maps' height textures as Mitsuba reads them: sRGB-decoded unless raw, luminance), so what was understood can be read, edited and loaded with ``scenes.file=``.
 Bad input: ``error: <one line>`` on stderr, exit 2, nothing written (the whole scene is
 imported before the first file is written).
 """
@@ -37,7 +38,7 @@ def main(argv: list[str] | None = None) -> None:
         ms = load_mitsuba(args.scene, params=params, lenient=args.lenient)
         written = write_imported(ms, args.out_dir)
         print(f"{args.scene}: {len(ms.scene.shapes)} shapes, {len(ms.scene.lights)} lights, "
-              f"{len(ms.meshes)} meshes, {len(ms.warnings)} warnings -> {args.out_dir} "
+              f"{len(ms.meshes)} meshes, {len(ms.textures)} textures, {len(ms.warnings)} warnings -> {args.out_dir} "
               f"({len(written)} files)", file=sys.stderr)
 
 

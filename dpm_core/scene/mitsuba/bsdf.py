@@ -12,6 +12,10 @@ Mapping (also the README table):
   ``transmittance``; ``specular_reflectance`` must be 1. ``thindielectric`` only on a
   rectangle (the project's quads are thin panes with exactly Mitsuba's slab reflectance
   ``2R / (1 + R)``).
+* ``bumpmap`` over a ``bitmap`` texture: the nested BSDF plus a :class:`BumpSpec` (``scale``,
+  the bitmap's ``filename``, ``filter_type``, ``wrap_mode``, ``raw``); the shape mapping bakes
+  the texture (:mod:`.convert`). ``flip_invalid_normals`` and ``use_shadowing_function`` must
+  keep their default (true: what the renderer does); a bitmap ``to_uv`` is refused.
 * ``conductor``, ``roughconductor`` with ``alpha <= MIRROR_ALPHA_MAX`` -> ``Mirror`` whose
   reflectance is ``specular_reflectance`` times the normal-incidence reflectance
   ``((n-1)^2 + k^2) / ((n+1)^2 + k^2)`` of the given ``eta``/``k``, or of a named material
@@ -27,6 +31,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from .. import model as m
+from ..limits import BUMP_SCALE_MAX
 from .values import Props, number, numbers
 from .xmltree import Node, fail
 
@@ -47,18 +52,35 @@ CONDUCTOR_F0 = {
     "none": (1.0, 1.0, 1.0), "Ag": (0.972, 0.960, 0.915), "Al": (0.913, 0.922, 0.924),
     "Au": (1.000, 0.766, 0.336), "Cu": (0.955, 0.638, 0.538), "Cr": (0.549, 0.556, 0.554),
 }
-SUPPORTED = "diffuse, twosided, dielectric, thindielectric, conductor, roughconductor (alpha <= 0.01)"
+SUPPORTED = ("diffuse, twosided, dielectric, thindielectric, conductor, roughconductor (alpha <= 0.01), "
+             "bumpmap (bitmap)")
+
+
+@dataclass(frozen=True)
+class BumpSpec:
+    """A ``bumpmap``'s bitmap: ``node`` (the ``<texture>``, for messages), ``filename`` as
+    written, ``scale``, ``filter`` / ``wrap`` (the model's names) and ``raw`` (false: an
+    8/16-bit PNG is sRGB-decoded first, as Mitsuba does)."""
+
+    node: Node
+    filename: str
+    scale: float
+    filter: str
+    wrap: str
+    raw: bool
 
 
 @dataclass(frozen=True)
 class MatSpec:
     """A mapped material plus what the shape mapping must know: ``thin`` (thindielectric:
-    only a rectangle can carry it) and ``inside_out`` (int_ior < ext_ior: the mesh's
-    winding is reversed and ``ior`` inverted, exact for meshes only)."""
+    only a rectangle can carry it), ``inside_out`` (int_ior < ext_ior: the mesh's
+    winding is reversed and ``ior`` inverted, exact for meshes only) and ``bump`` (a bitmap
+    bump map over it, or None)."""
 
     material: m.Material
     thin: bool = False
     inside_out: bool = False
+    bump: Optional[BumpSpec] = None
 
 
 Unsupported = Callable[[Node, str, str], None]
@@ -119,9 +141,7 @@ def map_bsdf(node: Node, unsupported: Unsupported, warn: Callable[[str], None]) 
             return None
         return map_bsdf(inner[0], unsupported, warn)
     if kind == "bumpmap":
-        inner = [c for c in node.children if c.tag == "bsdf"]
-        unsupported(node, "bumpmap (the renderer has no UV bump maps yet)", "the nested BSDF without the bump")
-        return map_bsdf(inner[0], unsupported, warn) if len(inner) == 1 else None
+        return _bumpmap(node, props, unsupported, warn)
     if kind == "diffuse":
         c = color(node, props, "reflectance", 0.5, unsupported)
         return None if c is None else MatSpec(m.Diffuse(_unit(node, c, "reflectance")))
@@ -133,6 +153,44 @@ def map_bsdf(node: Node, unsupported: Unsupported, warn: Callable[[str], None]) 
                "roughdiffuse": "diffuse", "principled": "diffuse or conductor"}.get(kind, "diffuse")
     unsupported(node, f"BSDF type {kind!r}", f"{nearest} (supported: {SUPPORTED})")
     return None
+
+
+def _bumpmap(node: Node, props: Props, unsupported: Unsupported, warn) -> Optional[MatSpec]:
+    inner = [c for c in node.children if c.tag == "bsdf"]
+    textures = [c for c in node.children if c.tag == "texture"]
+    if len(inner) != 1 or len(textures) != 1:
+        fail(node, f"a bumpmap takes one nested <bsdf> and one <texture>, got {len(inner)} and {len(textures)}")
+    spec = map_bsdf(inner[0], unsupported, warn)
+    if spec is None:
+        return None
+    if spec.bump is not None:
+        unsupported(inner[0], "a bumpmap inside a bumpmap", "one bumpmap")
+        return spec
+    for flag in ("flip_invalid_normals", "use_shadowing_function"):
+        if not props.bool(flag, True):
+            unsupported(props.node_of(flag), f"bumpmap {flag} = false", f"{flag} = true (the default)")
+            return spec
+    tex = textures[0]
+    if tex.get("type") != "bitmap":
+        unsupported(tex, f"a <texture type={tex.get('type')!r}> bump map", "a bitmap texture")
+        return spec
+    tp = Props(tex)
+    if tp.has("to_uv"):
+        unsupported(tp.node_of("to_uv"), "a bitmap to_uv transform", "the shape's own UVs (no to_uv)")
+        return spec
+    if tp.has("data") or not tp.has("filename"):
+        fail(tex, "a bitmap bump map needs <string name=\"filename\"> (a PNG or EXR file)")
+    filt = tp.string("filter_type", "bilinear")
+    wrap = tp.string("wrap_mode", "repeat")
+    if filt not in m.BUMP_FILTERS:
+        fail(tp.node_of("filter_type"), f"expected one of {list(m.BUMP_FILTERS)}, got {filt!r}")
+    if wrap not in m.BUMP_WRAPS:
+        fail(tp.node_of("wrap_mode"), f"expected one of {list(m.BUMP_WRAPS)}, got {wrap!r}")
+    scale = props.float("scale", 1.0)
+    if abs(scale) > BUMP_SCALE_MAX:
+        fail(props.node_of("scale"), f"must be within +-{BUMP_SCALE_MAX:g}, got {scale}")
+    bump = BumpSpec(tex, tp.string("filename"), scale, filt, wrap, tp.bool("raw", False))
+    return MatSpec(spec.material, spec.thin, spec.inside_out, bump)
 
 
 def _dielectric(node, props, kind, unsupported, warn) -> Optional[MatSpec]:

@@ -17,6 +17,8 @@ import numpy as np
 from .. import model as m
 from ..io import SceneError
 from ..meshfile import load_mesh
+from ..meshuv import load_mesh_uv
+from ..texture import read_texels
 from . import bsdf as mb
 from . import transform as tf
 from .serialized import read_serialized
@@ -38,6 +40,8 @@ class Converter:
         self.warnings: list[str] = []
         self.ignored: list[str] = []
         self.meshes: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self.mesh_uvs: dict[str, np.ndarray] = {}     # mesh name -> per-vertex UVs [V, 2]
+        self.textures: dict[str, np.ndarray] = {}     # texture name -> float32 heights [H, W]
 
     # ----------------------------------------------------------- diagnostics
     def unsupported(self, node: Node, what: str, alternative: str) -> None:
@@ -202,7 +206,16 @@ class Converter:
             full = M @ tf.translate(p.point("center", (0, 0, 0))) @ tf.scale([radius] * 3)
             s = tf.orthogonal_scales(full[:3, :3])
             if s is not None and np.ptp(s) <= 1e-6 * s.max() and not inside_out:
-                return [m.Sphere(center=_t(full[:3, 3]), radius=float(s.mean()), material=mat)]
+                if spec.bump is None:
+                    return [m.Sphere(center=_t(full[:3, 3]), radius=float(s.mean()), material=mat)]
+                R = full[:3, :3] / s.mean()
+                if np.linalg.det(R) < 0:
+                    self.unsupported(spec.bump.node, "a bumpmap on a mirrored sphere (to_world with negative "
+                                     "determinant)", "a rotation + uniform scale")
+                    return [m.Sphere(center=_t(full[:3, 3]), radius=float(s.mean()), material=mat)]
+                return [m.Sphere(center=_t(full[:3, 3]), radius=float(s.mean()), material=mat,
+                                 rotation=tf.euler_xyz_from_matrix(R), bump_map=self.bump_map(spec.bump, k))]
+            self.no_bump(spec, "a tessellated sphere (non-uniform scale or inside-out dielectric)")
             v, f, _ = _geo().tessellate_sphere(1.0)
             why = "an inside-out dielectric" if inside_out else "a non-uniformly scaled sphere"
             self.warn(f"{node.file}: {node.path}: {why} cannot be the analytic sphere: tessellated "
@@ -210,6 +223,8 @@ class Converter:
             # Mitsuba's sphere normal is analytic (outward): undo a mirroring to_world's reversal.
             rev = bool(np.linalg.det(full[:3, :3]) < 0) ^ inside_out
             return [self.mesh(node, k, "sphere", v, _outward(v, f), full, rev, mat)]
+        if kind in ("cube", "disk", "cylinder"):
+            self.no_bump(spec, f"a {kind}")
         if kind == "cube":
             s = tf.orthogonal_scales(M[:3, :3])
             if s is not None and not inside_out:
@@ -221,16 +236,20 @@ class Converter:
             v, f, _ = _geo().tessellate_box(np.ones(3))
             return [self.mesh(node, k, "cube", v, _outward(v, f), M, inside_out, mat)]
         if kind == "rectangle":
-            corner, eu, ev, n = _rectangle(M, flip)
+            corner, eu, ev, n, swapped = _rectangle(M, flip)
             if dielectric and not spec.thin:
                 # A solid dielectric interface (Mitsuba's meaning): a quad would be a thin pane.
                 v = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], np.float64)
                 f = np.array([[0, 1, 2], [0, 2, 3]])
-                return [self.mesh(node, k, "rectangle", v, f, M, (np.linalg.det(M[:3, :3]) < 0) != inside_out, mat)]
+                uv = (v[:, :2] + 1) / 2 if spec.bump is not None else None  # Mitsuba's rectangle UVs
+                return [self.mesh(node, k, "rectangle", v, f, M, (np.linalg.det(M[:3, :3]) < 0) != inside_out, mat,
+                                  uv, spec)]
             if spec.inside_out:
                 self.unsupported(node, "thindielectric with int_ior < ext_ior", "int_ior > ext_ior")
                 mat = m.Diffuse((0.5, 0.5, 0.5))
-            return [m.Quad(corner=_t(corner), edge_u=_t(eu), edge_v=_t(ev), material=mat)]
+            # With the edges swapped (flip_normals) the quad's u is Mitsuba's v: transpose the texture.
+            bump = self.bump_map(spec.bump, k, transpose=swapped) if spec.bump is not None else None
+            return [m.Quad(corner=_t(corner), edge_u=_t(eu), edge_v=_t(ev), material=mat, bump_map=bump)]
         if kind in ("disk", "cylinder"):
             p0, p1 = p.point("p0", (0, 0, 0)), p.point("p1", (0, 0, 1))
             r = p.float("radius", 1.0)
@@ -246,35 +265,86 @@ class Converter:
             # mirroring to_world would reverse the baked winding, so reverse it back.
             rev = bool(np.linalg.det(full[:3, :3]) < 0) ^ flip ^ spec.inside_out
             return [self.mesh(node, k, kind, v, f, full, rev, mat)]
+        if kind == "serialized":
+            self.no_bump(spec, "a serialized mesh")
         v, f, label = self.load_file_mesh(node, p, kind)
-        return [self.mesh(node, k, label, v, f, M, flip != spec.inside_out, mat)]
+        uv = None
+        if spec.bump is not None:
+            v, f, uv = self.file_mesh_uv(node, p, kind, v, f)
+        return [self.mesh(node, k, label, v, f, M, flip != spec.inside_out, mat, uv, spec)]
 
-    def mesh(self, node, k, label, v, f, M, reverse: bool, mat) -> m.Mesh:
-        """Bake ``M`` into a triangle mesh, reverse its winding if asked, register it."""
+    def mesh(self, node, k, label, v, f, M, reverse: bool, mat, uv=None, spec=None) -> m.Mesh:
+        """Bake ``M`` into a triangle mesh, reverse its winding if asked, register it (with its
+        per-vertex ``uv`` and the bump map of ``spec`` when given)."""
         verts = tf.apply_point(M, v)
         faces = np.asarray(f, np.int64)[:, [0, 2, 1]] if reverse else np.asarray(f, np.int64)
         if not np.isfinite(verts).all():
             fail(node, "transformed vertices are not finite")
         name = f"meshes/{k:03d}_{re.sub(r'[^A-Za-z0-9_.-]', '_', label)}.ply"
         self.meshes[name] = (verts.astype(np.float32), faces.astype(np.int32))
-        return m.Mesh(file=name, material=mat)
+        bump = None
+        if uv is not None and spec is not None and spec.bump is not None:
+            self.mesh_uvs[name] = np.asarray(uv, np.float32)
+            bump = self.bump_map(spec.bump, k)
+        return m.Mesh(file=name, material=mat, bump_map=bump)
+
+    # ----------------------------------------------------------- bump maps
+    def no_bump(self, spec: mb.MatSpec, what: str) -> None:
+        if spec.bump is not None:
+            self.unsupported(spec.bump.node, f"a bumpmap on {what} (no UV parameterisation here)",
+                             "a bumpmap on a sphere, rectangle, obj or ply")
+
+    def bump_map(self, b: mb.BumpSpec, k: int, transpose: bool = False) -> m.BumpMap:
+        """Read the bitmap as Mitsuba would (sRGB-decoded unless ``raw`` or EXR, luminance) and
+        register it as ``textures/<k>_<stem>.exr``; ``transpose`` swaps u and v."""
+        fp = Props(b.node)
+        target = self.resolve(b.node, fp.node_of("filename"), b.filename, "texture")
+        try:
+            h = read_texels(target, srgb=not b.raw and target.suffix.lower() == ".png")
+        except SceneError as e:
+            raise SceneError(f"{b.node.file}: {fp.node_of('filename').path}: {e}") from None
+        name = f"textures/{k:03d}_{re.sub(r'[^A-Za-z0-9_.-]', '_', target.stem)}.exr"
+        self.textures[name] = np.ascontiguousarray((h.T if transpose else h).astype(np.float32))
+        return m.BumpMap(file=name, scale=float(b.scale), filter=b.filter, wrap=b.wrap)
+
+    def file_mesh_uv(self, node: Node, p: Props, kind: str, v, f):
+        """Split the file mesh's vertices by UV (Mitsuba keeps one UV per vertex): vertices,
+        faces and per-vertex UVs, v flipped per ``flip_tex_coords`` (OBJ default true, PLY false)."""
+        target = self.resolve(node, p.node_of("filename"), p.string("filename"), "mesh")
+        try:
+            uv = np.array(load_mesh_uv(target), np.float64)  # OBJ: v already 1 - vt_v
+        except SceneError as e:
+            raise SceneError(f"{node.file}: {node.path}: {e}") from None
+        if p.bool("flip_tex_coords", kind == "obj") != (kind == "obj"):
+            uv[..., 1] = 1.0 - uv[..., 1]
+        keys = np.concatenate([np.asarray(f, np.float64).reshape(-1, 1), uv.reshape(-1, 2)], axis=1)
+        uniq, inverse = np.unique(keys, axis=0, return_inverse=True)
+        return v[uniq[:, 0].astype(np.int64)], inverse.reshape(-1, 3), uniq[:, 1:]
+
+    def resolve(self, node: Node, fnode: Node | None, fname: str | None, what: str) -> Path:
+        """``fname`` (of property node ``fnode``) relative to ``node``'s file, else the scene's
+        folder; never outside the scene's folder."""
+        if not fname:
+            fail(node, f"needs <string name=\"filename\"> (the {what} file)")
+        here = Path(node.file).resolve().parent
+        for base in (here, self.top_dir):  # the including file's folder, then the scene's
+            try:
+                cand = (base / fname).resolve()
+                inside = not Path(fname).is_absolute() and self.top_dir in cand.parents
+                found = inside and cand.is_file()
+            except (OSError, ValueError) as e:
+                fail(fnode or node, f"cannot use {what} path {fname!r} ({getattr(e, 'strerror', None) or e})")
+            if not inside:
+                fail(fnode or node, f"must be a path inside the scene's folder {self.top_dir}, got {fname!r}")
+            if found:
+                return cand
+        fail(fnode or node, f"{what} file not found: {fname!r}")
 
     def load_file_mesh(self, node: Node, p: Props, kind: str):
         fname = p.string("filename")
         if not fname:
             fail(node, f"a {kind} shape needs <string name=\"filename\">")
-        here = Path(node.file).resolve().parent
-        target = None
-        for base in (here, self.top_dir):  # the including file's folder, then the scene's
-            cand = (base / fname).resolve()
-            if Path(fname).is_absolute() or self.top_dir not in cand.parents:
-                fail(p.node_of("filename"), f"must be a path inside the scene's folder {self.top_dir}, "
-                     f"got {fname!r}")
-            if cand.is_file():
-                target = cand
-                break
-        if target is None:
-            fail(p.node_of("filename"), f"mesh file not found: {fname!r}")
+        target = self.resolve(node, p.node_of("filename"), fname, "mesh")
         try:
             if kind == "serialized":
                 index = p.int("shape_index", 0, 0, 1 << 30)
@@ -304,7 +374,7 @@ class Converter:
             return None
         if min(L) < 0:
             fail(p.node_of("radiance"), f"must be >= 0 per channel, got {list(L)}")
-        corner, eu, ev, _ = _rectangle(M, flip)
+        corner, eu, ev, _, _ = _rectangle(M, flip)
         area = float(np.linalg.norm(np.cross(eu, ev)))
         # One-sided, emitting along Mitsuba's normal: _rectangle orders the edges so that
         # cross(edge_u, edge_v) is that normal, the side a QuadLight emits into.
@@ -314,14 +384,16 @@ class Converter:
 
 def _rectangle(M, flip: bool):
     """Corner, edges and unit normal of Mitsuba's rectangle [-1,1]^2 x {0} (normal +z, or -z
-    with flip_normals) under ``M``; edges ordered so that cross(edge_u, edge_v) is along n."""
+    with flip_normals) under ``M``; edges ordered so that cross(edge_u, edge_v) is along n, and
+    whether they were swapped for that (then edge_u runs along Mitsuba's v)."""
     corner = tf.apply_point(M, [-1.0, -1.0, 0.0])
     eu, ev = M[:3, :3] @ [2.0, 0, 0], M[:3, :3] @ [0, 2.0, 0]
     n = np.linalg.inv(M[:3, :3]).T @ [0, 0, -1.0 if flip else 1.0]
     n /= np.linalg.norm(n)
-    if np.cross(eu, ev) @ n < 0:
+    swapped = bool(np.cross(eu, ev) @ n < 0)
+    if swapped:
         eu, ev = ev, eu
-    return corner, eu, ev, n
+    return corner, eu, ev, n, swapped
 
 
 def _disk():
