@@ -60,6 +60,8 @@ def _load(path: str, mtime_ns: int, size: int, n_faces: int) -> np.ndarray:
 
 def _obj_uv(raw: bytes) -> np.ndarray:
     text = raw.decode("utf-8")  # load_mesh has checked it is UTF-8 without NUL
+    if not any(line.split()[:1] == ["vt"] for line in text.splitlines()):
+        raise _Bad("no texture coordinates ('vt' lines); a bump map needs UVs")
     vts: list[tuple[float, float]] = []
     corners: list[int] = []
     counts: list[int] = []
@@ -88,8 +90,6 @@ def _obj_uv(raw: bytes) -> np.ndarray:
                                f"(1..{len(vts)} here)")
                 corners.append(i)
             counts.append(len(parts) - 1)
-    if not vts:
-        raise _Bad("no texture coordinates ('vt' lines); a bump map needs UVs")
     table = np.asarray(vts, np.float64)
     flat = np.asarray(corners, np.int64)
     c = np.asarray(counts, np.int64)

@@ -41,19 +41,24 @@ def load_height_map(path: str | os.PathLike, label: str | None = None) -> np.nda
     path = Path(path)
     label = one_line(str(path) if label is None else label)
     try:
-        if path.suffix.lower() not in SUFFIXES:
-            raise _Bad(f"expected a .png or .exr file, got suffix {path.suffix.lower()!r}")
-        try:
-            st = path.stat()
-        except (OSError, ValueError) as e:
-            raise _Bad(f"cannot read ({getattr(e, 'strerror', None) or e})") from None
-        if not path.is_file():
-            raise _Bad("not a file")
-        if st.st_size > MAX_TEXTURE_BYTES:
-            raise _Bad(f"{st.st_size} bytes, at most {MAX_TEXTURE_BYTES} supported")
+        st = _check_file(path)
         return _load(str(path.resolve()), st.st_mtime_ns, st.st_size)
     except _Bad as e:
         raise SceneError(f"{label}: {e}") from None
+
+
+def _check_file(path: Path) -> os.stat_result:
+    if path.suffix.lower() not in SUFFIXES:
+        raise _Bad(f"expected a .png or .exr file, got suffix {path.suffix.lower()!r}")
+    try:
+        st = path.stat()
+    except (OSError, ValueError) as e:
+        raise _Bad(f"cannot read ({getattr(e, 'strerror', None) or e})") from None
+    if not path.is_file():
+        raise _Bad("not a file")
+    if st.st_size > MAX_TEXTURE_BYTES:
+        raise _Bad(f"{st.st_size} bytes, at most {MAX_TEXTURE_BYTES} supported")
+    return st
 
 
 def srgb_to_linear(x: np.ndarray) -> np.ndarray:
@@ -68,7 +73,11 @@ def read_texels(path: str | os.PathLike, srgb: bool = False) -> np.ndarray:
     luminance), as Mitsuba's bitmap does unless ``raw``. For the importer."""
     path = Path(path)
     try:
-        return _decode(str(path), srgb)
+        _check_file(path)
+        a = _decode(str(path), srgb)
+        if not np.isfinite(a.astype(np.float32)).all():
+            raise _Bad("values must be finite in float32")
+        return a
     except _Bad as e:
         raise SceneError(f"{one_line(str(path))}: {e}") from None
 

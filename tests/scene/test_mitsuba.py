@@ -230,8 +230,9 @@ def test_twosided_diffuse_spectrum_and_default(tmp_path):
     ("""<shape type="sphere"><bsdf type="diffuse"><texture name="reflectance" type="bitmap">
         <string name="filename" value="a.png"/></texture></bsdf></shape>""",
      "scene/shape[0]/bsdf/texture", "constant <rgb"),
-    ("""<shape type="sphere"><bsdf type="bumpmap"><texture type="bitmap"><string name="filename"
-        value="h.png"/></texture><bsdf type="diffuse"/></bsdf></shape>""", "scene/shape[0]/bsdf", "without the bump"),
+    ("""<shape type="cube"><bsdf type="bumpmap"><texture type="bitmap"><string name="filename"
+        value="h.png"/></texture><bsdf type="diffuse"/></bsdf></shape>""", "scene/shape[0]/bsdf/texture",
+     "sphere, rectangle, obj or ply"),
     ("""<shape type="sphere"><bsdf type="roughdielectric"/></shape>""", "scene/shape[0]/bsdf", "dielectric"),
     ("""<shape type="sphere"><bsdf type="roughconductor"/></shape>""", "scene/shape[0]/bsdf", "conductor"),
     ("""<shape type="sphere"><bsdf type="diffuse"><spectrum name="reflectance" value="400:0.1, 700:0.5"/>
@@ -252,7 +253,7 @@ def test_unsupported_elements_error_or_lenient_skip(tmp_path, body, path, neares
 
 
 def test_lenient_bumpmap_keeps_the_nested_bsdf(tmp_path):
-    ms = load_mitsuba(xml(tmp_path, """<shape type="sphere"><bsdf type="bumpmap"><texture type="bitmap"/>
+    ms = load_mitsuba(xml(tmp_path, """<shape type="sphere"><bsdf type="bumpmap"><texture type="checkerboard"/>
         <bsdf type="diffuse"><rgb name="reflectance" value="0.3"/></bsdf></bsdf></shape>"""), lenient=True)
     assert ms.scene.shapes[0].material == Diffuse((0.3,) * 3)
 
@@ -535,7 +536,7 @@ def test_camera_rays_match_mitsuba(tmp_path, sensor):
     p.write_text(f"""<scene version="3.0.0"><sensor type="perspective">{sensor}<transform name="to_world">
       <lookat origin="1, 2, 3" target="-0.5, 0.2, 0" up="0.1, 1, 0"/><rotate z="1" angle="10"/></transform>
       <film type="hdrfilm"><integer name="width" value="9"/><integer name="height" value="5"/></film></sensor>
-      {LIGHT}</scene>""")
+      {LIGHT}{FLOOR}</scene>""")
     cam = load_mitsuba(p).scene.camera
     rec = camera_record(cam)
     f, r, u = (np.array([v[0], v[1], v[2]]) for v in (rec.forward, rec.right, rec.up))
@@ -562,9 +563,10 @@ def test_light_side_matches_mitsuba(tmp_path):
         <translate y="2"/></transform><emitter type="area"><rgb name="radiance" value="1"/></emitter></shape>
       <shape type="rectangle"><boolean name="flip_normals" value="true"/><transform name="to_world">
         <scale x="-1"/><rotate y="1" angle="30"/></transform>
-        <emitter type="area"><rgb name="radiance" value="1"/></emitter></shape></scene>""")
+        <emitter type="area"><rgb name="radiance" value="1"/></emitter></shape>{FLOOR}</scene>""")
     lights = load_mitsuba(p).scene.lights
-    found = [(shape, shape.sample_position(0.0, mi.Point2f(0.5, 0.5))) for shape in mi.load_file(str(p)).shapes()]
+    found = [(shape, shape.sample_position(0.0, mi.Point2f(0.5, 0.5))) for shape in mi.load_file(str(p)).shapes()
+             if shape.is_emitter()]
     assert len(found) == len(lights) == 2
     for light in lights:
         centre = np.add(light.corner, np.add(light.edge_u, light.edge_v) / 2)

@@ -16,6 +16,8 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 TETRA_OBJ = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n"
 MESH_SHAPE = "- type: mesh\n  file: meshes/t.obj\n  scale: 0.3\n  translate: [0.0, 0.2, 0.0]\n"
+BUMP_SHAPE = ("- type: quad\n  corner: [-0.5, 0.01, 0.5]\n  edge_u: [1.0, 0.0, 0.0]\n  edge_v: [0.0, 0.0, -1.0]\n"
+              "  material: {type: mirror}\n  bump_map: {file: tex/h.png, scale: 0.1}\n")
 
 
 def _scenes(src: Path, out: Path) -> subprocess.CompletedProcess:
@@ -32,16 +34,25 @@ def _snapshot(root: Path) -> dict[str, bytes]:
 
 @pytest.fixture(scope="module")
 def good_run(tmp_path_factory):
-    """A valid scene with a mesh (data/scenes/glass_ball.yaml plus a tetrahedron), imported once."""
+    """A valid scene with a mesh and a bitmap bump map (data/scenes/glass_ball.yaml plus a
+    tetrahedron and a bumped mirror quad), imported once."""
+    from PIL import Image
+
     base = tmp_path_factory.mktemp("good")
     src = base / "src"
     (src / "meshes").mkdir(parents=True)
+    (src / "tex").mkdir()
     (src / "meshes" / "t.obj").write_text(TETRA_OBJ)
-    text = (REPO / "data" / "scenes" / "glass_ball.yaml").read_text().replace("lights:", MESH_SHAPE + "lights:")
+    Image.new("L", (4, 3), 128).save(src / "tex" / "h.png")
+    text = (REPO / "data" / "scenes" / "glass_ball.yaml").read_text().replace("lights:",
+                                                                             MESH_SHAPE + BUMP_SHAPE + "lights:")
     (src / "room.yaml").write_text(text)
     proc = _scenes(src / "room.yaml", base / "out")
     assert proc.returncode == 0, proc.stderr
     assert (base / "out" / "scenes" / "room" / "meshes" / "007_t.obj").is_file()
+    copied = base / "out" / "scenes" / "room" / "textures" / "008_h.png"  # the texture travels with the scene
+    assert copied.read_bytes() == (src / "tex" / "h.png").read_bytes()
+    assert "file: textures/008_h.png" in (base / "out" / "scenes" / "room" / "scene.yaml").read_text()
     return base
 
 
@@ -54,6 +65,10 @@ def good_run(tmp_path_factory):
     ("power-1e300", lambda src: (src / "room.yaml").write_text(
         (src / "room.yaml").read_text().replace("power: [60.0, 60.0, 60.0]", "power: [1.0e+300, 60.0, 60.0]")),
      "room.yaml: lights[0].power: must be <= 1e+12 W per channel"),
+    ("texture-garbage", lambda src: (src / "tex" / "h.png").write_bytes(b"\x89PNG\r\n\x1a\nnot really"),
+     "room.yaml: shapes[8].bump_map.file: tex/h.png: cannot decode PNG"),
+    ("texture-missing", lambda src: (src / "tex" / "h.png").unlink(),
+     "room.yaml: shapes[8].bump_map.file: texture file not found: 'tex/h.png'"),
 ])
 def test_cli_bad_scene_leaves_the_run_folder_alone(tmp_path, good_run, case, damage, expect):
     shutil.copytree(good_run / "src", tmp_path / "src")
