@@ -10,9 +10,14 @@ Rows (all in one run, same device, same paths):
 * ``mesh-150k``         a procedural room plus a ~150k-triangle glass blob loaded from OBJ
 * ``mesh-150k-leaf<l>``  the same with at most ``l`` triangles per BVH leaf, for each ``--leaf l``
                         (the default row: 4)
+* ``primitives-bumpmap`` the ``primitives`` room with a bitmap bump map (a 256 x 256 EXR height
+                        texture) instead of the procedural one on every specular sphere and quad:
+                        the tracer's kernel variant for bitmap bump maps (UVs, texture lookups)
 * ``primitives-host``   ``trace_photons`` (device trace + copy of the photons to host numpy)
 * ``<row>+tk``          with ``--torus-kernel``: a torus-free row traced with the kernel
                         compiled for tori (what every scene used before the two variants)
+* ``<row>+bk``          with ``--bump-kernel``: a row without bitmap bump maps traced with the
+                        kernel compiled for them (what that scene would pay if there were no variant)
 
 Timings include the prefix-sum compaction of the photons in device memory and
 exclude compilation (one warm-up launch per row). Example:
@@ -22,6 +27,7 @@ exclude compilation (one warm-up launch per row). Example:
     .venv/bin/python benchmarks/trace.py --device cuda --rows mesh --leaf 1 2 8
     .venv/bin/python benchmarks/trace.py --device cuda --rows mesh --threads 50688 --block-dim 128
     .venv/bin/python benchmarks/trace.py --device cuda --torus-kernel --max-registers 0 --threads 33792
+    .venv/bin/python benchmarks/trace.py --device cuda --rows primitives --bump-kernel
 
 Each row's register cap and launch size come from ``photons.launch_config``; ``--max-registers``
 replaces the cap in every row, ``--threads`` and ``--block-dim`` add rows at those launch sizes
@@ -39,10 +45,12 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import warp as wp
 from bvh import blob  # benchmarks/bvh.py (this script's directory is on sys.path)
 
 from dpm_core.device import resolve_device
+from dpm_core.io.exr import write_exr
 from dpm_core.render import (PhotonBuffers, SceneBuildOptions, TraceTuning, build_device_scene, trace_photons,
                              trace_photons_device)
 from dpm_core.scene import model as m
@@ -67,6 +75,19 @@ def mesh_scene(base: m.Scene, root: Path) -> m.Scene:
     mirror = m.Sphere(center=(0.25 * size, 0.1 * size, 0.1 * size), radius=0.1 * size, material=m.Mirror())
     sc = dataclasses.replace(base, shapes=tuple(room) + (blob, mirror), name=f"mesh_{n_faces}", root=str(root))
     return sc
+
+
+def bumpmap_scene(base: m.Scene, root: Path) -> m.Scene:
+    """``base`` with a bitmap bump map (a seeded 256 x 256 EXR of smooth random heights) instead
+    of the procedural bump on every specular sphere and quad."""
+    rng = np.random.default_rng(0)
+    h = np.cumsum(np.cumsum(rng.normal(size=(256, 256)), 0), 1)
+    write_exr(root / "height.exr", {"Y": ((h - h.mean()) / (np.abs(h).max() + 1e-9)).astype(np.float32)})
+    bm = m.BumpMap(file="height.exr", scale=0.02)
+    shapes = tuple(dataclasses.replace(s, bump=None, bump_map=bm)
+                   if isinstance(s, (m.Sphere, m.Quad)) and not isinstance(s.material, m.Diffuse) else s
+                   for s in base.shapes)
+    return dataclasses.replace(base, shapes=shapes, name=f"{base.name}_bumpmap", root=str(root))
 
 
 def time_device(ds, n_paths: int, seed: int, repeat: int, tuning: TraceTuning = TraceTuning()):
@@ -117,6 +138,9 @@ def main() -> None:
                          "launch_config's per scene; spills to local memory beyond it)")
     ap.add_argument("--torus-kernel", action="store_true",
                     help="also time every torus-free row with the tracer compiled for tori (row name+tk)")
+    ap.add_argument("--bump-kernel", action="store_true",
+                    help="also time every row without bitmap bump maps with the tracer compiled for them "
+                         "(row name+bk)")
     ap.add_argument("--profile", action="store_true",
                     help="CUDA: device time per kernel of one launch of each row (wp.timing_begin)")
     ap.add_argument("--rows", nargs="*", default=None,
@@ -129,7 +153,9 @@ def main() -> None:
     rows, profiles = [], []
     with tempfile.TemporaryDirectory() as tmp:
         mesh = mesh_scene(base, Path(tmp))
+        bumped = bumpmap_scene(base, Path(tmp))
         builders = [("primitives", lambda: build_device_scene(base, device)),
+                    ("primitives-bumpmap", lambda: build_device_scene(bumped, device)),
                     ("primitives-torus", lambda: build_device_scene(random_scene(args.seed, 0), device)),
                     ("primitives-tess",
                      lambda: build_device_scene(base, device, options=SceneBuildOptions(analytic=False))),
@@ -146,6 +172,8 @@ def main() -> None:
             variants = [("", ds)]
             if args.torus_kernel and not ds.has_torus:
                 variants.append(("+tk", dataclasses.replace(ds, has_torus=True)))
+            if args.bump_kernel and not ds.has_bump_map:
+                variants.append(("+bk", dataclasses.replace(ds, has_bump_map=True)))
             for tag, dsv in variants:
                 for threads in [None, *args.threads]:
                     for bd in [None, *args.block_dim]:
