@@ -511,7 +511,9 @@ def test_against_mitsuba_itself(tmp_path):
         for c in range(W):
             ray, _ = sensor.sample_ray(0.0, 0.5, mi.Point2f((c + 0.5) / W, (r + 0.5) / H), mi.Point2f(0.5, 0.5))
             si = msc.ray_intersect(ray)
-            if si.is_valid() and not si.shape.is_emitter():
+            while si.is_valid() and si.shape.is_emitter():  # the project's lights are not surfaces
+                si = msc.ray_intersect(si.spawn_ray(ray.d))
+            if si.is_valid():
                 hit[r, c] = True
                 pos[r, c] = np.array(si.p)
                 n = np.array(si.n)
