@@ -138,3 +138,16 @@ def test_huge_textures_are_refused_from_the_header(tmp_path, monkeypatch):
     for f in ("big.png", "big.exr"):
         with pytest.raises(SceneError, match=rf"{f}: 40 x 30 texels, at most 16384 per side and 1000 in all"):
             T.load_height_map(tmp_path / f)
+
+
+def test_a_texture_too_large_on_disk_or_not_a_file_is_refused_unread(tmp_path, monkeypatch):
+    import dpm_core.scene.texture as T
+
+    Image.new("L", (8, 8)).save(tmp_path / "h.png")
+    (tmp_path / "d.png").mkdir()
+    monkeypatch.setattr(T, "MAX_TEXTURE_BYTES", 16)
+    size = (tmp_path / "h.png").stat().st_size
+    with pytest.raises(SceneError, match=rf"h.png: {size} bytes, at most 16 supported"):
+        T.load_height_map(tmp_path / "h.png")
+    with pytest.raises(SceneError, match=r"d.png: not a file"):
+        T.load_height_map(tmp_path / "d.png")
