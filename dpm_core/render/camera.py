@@ -24,10 +24,10 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from .bumpmap import bump_weight
 from .materials import beer_lambert, interface_event, medium_after, mirror_direction
 from .records import MAT_DIELECTRIC, MAT_DIFFUSE, MAT_MIRROR, SceneData
 from .scene import DeviceScene
-from .bumpmap import bump_weight
 from .surface import scene_shading_normal, spawn_origin, surface_functions
 
 wp.set_module_options({"enable_backward": False})  # nothing is differentiated: half the generated code
@@ -159,7 +159,8 @@ def render_gbuffer(dscene: DeviceScene, max_depth: int = 16) -> GBuffer:
     cam = camera_record(dscene.scene.camera)
     H, W, dev = cam.height, cam.width, dscene.device
     outs = [wp.empty(H * W, dtype=wp.vec3, device=dev) for _ in range(3)] + [wp.empty(H * W, dtype=float, device=dev)]
-    wp.launch(gbuffer_kernel_variant(dscene.has_bump_map), dim=H * W, device=dev, inputs=[dscene.data, cam, int(max_depth)], outputs=outs)
+    wp.launch(gbuffer_kernel_variant(dscene.has_bump_map), dim=H * W, device=dev,
+              inputs=[dscene.data, cam, int(max_depth)], outputs=outs)
     p, n, a, msk = (x.numpy() for x in outs)
     return GBuffer(position=p.reshape(H, W, 3), normal=n.reshape(H, W, 3), albedo=a.reshape(H, W, 3),
                    mask=msk.reshape(H, W))

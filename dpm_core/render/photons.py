@@ -35,11 +35,11 @@ import numpy as np
 import warp as wp
 
 from ..photons import PhotonSet
+from .bumpmap import bump_weight
 from .materials import beer_lambert, interface_event, medium_after, mirror_direction
 from .records import MAT_DIFFUSE, MAT_MIRROR, Hit, SceneData
 from .sampling import rand_uniform, sample_cosine_hemisphere, seed_key
 from .scene import DeviceScene
-from .bumpmap import bump_weight
 from .surface import scene_shading_normal, shading_normal, spawn_origin, surface_functions
 
 wp.set_module_options({"enable_backward": False})  # nothing is differentiated: half the generated code

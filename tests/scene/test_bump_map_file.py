@@ -81,7 +81,8 @@ def test_obj_and_ply_uvs_per_corner(tmp_path):
     uv = load_mesh_uv(tmp_path / "sq.obj")
     np.testing.assert_array_equal(uv, [[[0, 1], [1, 1], [1, 0]], [[0, 1], [1, 0], [0, 0]]])
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32)
-    (tmp_path / "t.ply").write_bytes(ply_bytes(v, np.array([[0, 1, 2]]), np.array([[0.1, 0.2], [0.3, 0.4], [0.5, 0.6]])))
+    uv = np.array([[0.1, 0.2], [0.3, 0.4], [0.5, 0.6]])
+    (tmp_path / "t.ply").write_bytes(ply_bytes(v, np.array([[0, 1, 2]]), uv))
     np.testing.assert_allclose(load_mesh_uv(tmp_path / "t.ply"), [[[0.1, 0.2], [0.3, 0.4], [0.5, 0.6]]], rtol=1e-6)
     (tmp_path / "a.ply").write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
                                     "property float z\nproperty float s\nproperty float t\nelement face 1\n"

@@ -225,7 +225,8 @@ def test_bumped_normals_match_mitsuba(tmp_path):
     (tmp_path / "patch.obj").write_text(obj)
     raw = RAW
     body = f"""
-      <shape type="sphere"><transform name="to_world"><scale value="0.6"/><rotate x="1" angle="50"/><rotate y="1" angle="30"/>
+      <shape type="sphere"><transform name="to_world"><scale value="0.6"/><rotate x="1" angle="50"/>
+        <rotate y="1" angle="30"/>
         <translate x="-1.2" y="0.3"/></transform>{bump(scale=0.05, extra=raw)}</shape>
       <shape type="rectangle"><transform name="to_world"><scale x="0.7" y="0.5"/><rotate y="1" angle="25"/>
         <translate x="1.1" y="0.6" z="0.2"/></transform>{bump(scale=0.2, extra=raw)}</shape>
