@@ -355,7 +355,8 @@ def read_row_group(f: pq.ParquetFile, info: ShardInfo, index: int, cols: tuple[s
     try:
         batches = list(f.iter_batches(batch_size=batch_rows, row_groups=[index], columns=list(cols),
                                       use_threads=use_threads))
-        table = pa.Table.from_batches(batches, schema=pa.schema([f.schema_arrow.field(c) for c in cols]))
+        arrow = f.schema_arrow                      # a property that rebuilds the schema per call
+        table = pa.Table.from_batches(batches, schema=pa.schema([arrow.field(c) for c in cols]))
     except (OSError, pa.ArrowException, ValueError) as e:
         raise ArtifactError(f"{info.path}: row group {index}: corrupt shard data ({e})") from None
     if len(table) != info.row_groups[index]:

@@ -19,14 +19,30 @@ the worker count, so a resumed run sees the same batches):
    of (seed, epoch, j): the same on every rank. After a resume at step p, DataLoader worker w
    plays stream (w + p) % W, so the first batch out is step p again.
 
+What a step gets: the dataset yields :class:`PackedBatch` -- the batch's rows as they are stored
+(the k nearest neighbour records, 28 bytes each, and the per-row columns) in ONE contiguous uint8
+buffer. ``PackedBatch.to(device)`` copies that buffer (one host-to-device copy, asynchronous when
+pinned) and unpacks it there into a :class:`ShardBatch`: float16 -> float32, r_k, rescaled
+positions and the float32 flux channels (``dpm_core.nn.features.retake_k``, the one preprocessing
+of shards, training and inference) run batched on the training device, not per worker on the host.
+A worker's per-batch work is the shuffle gather of stored bytes into the buffer, nothing else.
+
 :class:`ShardLoader` wraps a ``torch.utils.data.DataLoader`` and keeps the (epoch, position)
-bookkeeping that :meth:`ShardDataset.state_dict` returns.
+bookkeeping that :meth:`ShardDataset.state_dict` returns. With workers, each worker packs its
+batches into a ring of shared-memory slots allocated once by the loader, and only a small slot
+reference crosses the process boundary: moving a fresh multi-MB tensor through the DataLoader's
+queue costs a new shared-memory segment, a copy and page faults per batch (12-20 ms for 3.6 MB on
+the 2-core dev box, more than the whole batch's gather). The slot is copied out (into pinned
+memory when ``pin_memory``) by the DataLoader's pin thread or by the loader, then handed back
+to its worker through a shared counter.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
+import time
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -35,12 +51,32 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from ..errors import ArtifactError
-from ..io.shards import NEIGHBOUR_RECORD, ShardInfo, block_columns, neighbour_records, open_shard, read_row_group
-from .features import retake_k
+from ..io.shards import RECORD_BYTES, ShardInfo, block_columns, block_name, neighbour_blocks, open_shard, read_row_group
+from .features import record_fields, retake_k
 
 # per-row columns a batch needs; the neighbourhoods come from the block columns up to the largest K
 ROW_COLUMNS = ("valid", "radius", "n_emitted", "n_photons", "albedo", "gt", "weight")
-READ_COLUMNS = ROW_COLUMNS + ("neighbours",)   # keys of the row dicts below ("neighbours": uint8 [n, 28 k_hi])
+# their layout in a PackedBatch (8-byte types first): (name, dtype, values per row)
+PACKED_ROWS = (("n_emitted", np.int64, 1), ("n_photons", np.int64, 1), ("valid", np.int32, 1),
+               ("radius", np.float32, 1), ("weight", np.float32, 1), ("albedo", np.float32, 3),
+               ("gt", np.float32, 3))
+_ALIGN = 64
+
+
+def packed_layout(batch_size: int, k: int, k_max: int) -> tuple[dict[str, tuple[int, np.dtype, tuple]], int]:
+    """Sections of a :class:`PackedBatch` buffer: {name: (byte offset, dtype, shape)} and the
+    total bytes. The per-row columns of :data:`PACKED_ROWS`, then the neighbour records 0..k-1 as
+    one uint8 [B, 28 w] section per stored block (``nbr_<lo>_<hi>`` cut at k, w records each), so
+    each is filled by plain row gathers and the device concatenates them. Offsets are 64-byte
+    aligned (every dtype view of a section is aligned)."""
+    B, off, out = int(batch_size), 0, {}
+    sections = [(n, np.dtype(dt), (B,) if w == 1 else (B, w)) for n, dt, w in PACKED_ROWS]
+    sections += [(block_name(lo, hi), np.dtype(np.uint8), (B, (min(hi, k) - lo) * RECORD_BYTES))
+                 for lo, hi in neighbour_blocks(k_max) if lo < k]
+    for name, dt, shape in sections:
+        out[name] = (off, dt, shape)
+        off += -(-(dt.itemsize * math.prod(shape)) // _ALIGN) * _ALIGN
+    return out, off
 
 
 @dataclass
@@ -72,6 +108,98 @@ class ShardBatch:
 
     def __len__(self) -> int:
         return int(self.radius.shape[0])
+
+
+@dataclass
+class PackedBatch:
+    """One step's rows as stored, in one contiguous uint8 buffer ``data`` (layout:
+    :func:`packed_layout` of (``batch_size``, ``k``, ``k_max``)). ``to(device)`` / ``unpack``
+    give the training-ready :class:`ShardBatch` on ``device``; ``pin_memory`` (the DataLoader's pin
+    thread) pins the buffer so that the copy is asynchronous."""
+
+    data: torch.Tensor
+    batch_size: int
+    k: int
+    k_max: int
+
+    def section(self, name: str) -> torch.Tensor:
+        """One section of the buffer as a typed tensor view (on the buffer's device)."""
+        off, dt, shape = packed_layout(self.batch_size, self.k, self.k_max)[0][name]
+        n = dt.itemsize * math.prod(shape)
+        return self.data[off:off + n].view(torch.from_numpy(np.empty(0, dt)).dtype).view(shape)
+
+    @property
+    def radius(self) -> torch.Tensor:   # r at K_max, as stored (the loop counts points with it)
+        return self.section("radius")
+
+    def __len__(self) -> int:
+        return self.batch_size
+
+    def pin_memory(self) -> "PackedBatch":
+        return PackedBatch(self.data.pin_memory(), self.batch_size, self.k, self.k_max)
+
+    def unpack(self, device: str | torch.device | None = None, non_blocking: bool | None = None) -> ShardBatch:
+        """The :class:`ShardBatch` of these rows, computed on ``device`` (default: where the buffer
+        is): one copy of the buffer, then typed views of it and :func:`retake_k`. The copy is
+        asynchronous when the buffer is pinned (``non_blocking`` default); the caching allocators
+        keep the pinned source alive until it is done."""
+        data = self.data
+        if device is not None and torch.device(device) != data.device:
+            nb = data.is_pinned() if non_blocking is None else non_blocking
+            data = data.to(device, non_blocking=nb)
+        p = PackedBatch(data, self.batch_size, self.k, self.k_max)
+        B, k = self.batch_size, self.k
+        blocks = [p.section(block_name(lo, hi)).view(B, -1, RECORD_BYTES)
+                  for lo, hi in neighbour_blocks(self.k_max) if lo < k]
+        rec = blocks[0] if len(blocks) == 1 else torch.cat(blocks, 1)         # [B, k, 28] uint8
+        dist, flux, feats = record_fields(rec)
+        n_emitted = p.section("n_emitted").double()
+        radius_kmax = p.section("radius")
+        features, flux, mask, radius = retake_k(feats, flux, dist, p.section("valid"), radius_kmax, n_emitted, k)
+        return ShardBatch(features=features, flux=flux, mask=mask, radius=radius, n_emitted=n_emitted,
+                          n_photons=p.section("n_photons").double(), albedo=p.section("albedo"),
+                          gt=p.section("gt"), weight=p.section("weight"), k=k)
+
+    def to(self, device, non_blocking: bool | None = None) -> ShardBatch:
+        """:meth:`unpack` on ``device`` (what ``dpm_core.nn.train`` calls on every batch)."""
+        return self.unpack(device, non_blocking)
+
+
+class _SlotRef:
+    """What a worker sends instead of a PackedBatch: where in the loader's shared ring the batch
+    lies. Materialised in the main process (the DataLoader's pin thread calls ``pin_memory``)."""
+
+    __slots__ = ("ring", "worker", "slot", "batch_size", "k", "k_max", "nbytes")
+
+    def __init__(self, ring, worker, slot, batch_size, k, k_max, nbytes):
+        self.ring, self.worker, self.slot = ring, worker, slot
+        self.batch_size, self.k, self.k_max, self.nbytes = batch_size, k, k_max, nbytes
+
+    def __reduce__(self):
+        return (_SlotRef, (self.ring, self.worker, self.slot, self.batch_size, self.k, self.k_max, self.nbytes))
+
+    def materialize(self, pin: bool = False) -> PackedBatch:
+        """Copy the slot out into a fresh (pinned) buffer and hand the slot back to its worker."""
+        buf, done = _RINGS[self.ring]
+        data = torch.empty(self.nbytes, dtype=torch.uint8, pin_memory=pin)
+        data.copy_(buf[self.worker, self.slot, :self.nbytes])
+        done[self.worker] += 1                      # only after the copy: the worker may refill it
+        return PackedBatch(data, self.batch_size, self.k, self.k_max)
+
+    def pin_memory(self) -> PackedBatch:
+        return self.materialize(pin=True)
+
+
+_RINGS: dict[int, tuple] = {}   # ring id -> (slots uint8 [W,S,bytes] tensor, done int64 [W] numpy), main process
+_RING_IDS = itertools.count()
+
+
+def _shared_uint8(n: int) -> torch.Tensor:
+    """A uint8 tensor of n bytes allocated in shared memory (no copy of a private buffer)."""
+    try:
+        return torch.empty(0, dtype=torch.uint8).set_(torch.UntypedStorage._new_shared(n))
+    except (AttributeError, RuntimeError):
+        return torch.empty(n, dtype=torch.uint8).share_memory_()
 
 
 def _rng(*parts: int) -> np.random.Generator:
@@ -170,28 +298,30 @@ class ShardDataset(IterableDataset):
             out.append((int(p[i, 0]), int(p[i, 1]), int(max(lo, start[i]) - start[i]), int(min(hi, start[i + 1]) - start[i])))
         return out
 
-    def _read_piece(self, f, info: ShardInfo, g: int) -> dict:
-        """Row group ``g``: the per-row columns and the nearest k_hi (largest K drawn) neighbour
-        records as uint8 [n, 28 k_hi]. Only the block columns holding them are read: at K = 50
-        of K_max = 500, 64 of the 500 records per row."""
-        k = self.k_range[1]
-        cols = read_row_group(f, info, g, ROW_COLUMNS + block_columns(info.k_max, k))
-        rec = neighbour_records(cols, info.k_max, k)
-        return {**{c: cols[c] for c in ROW_COLUMNS}, "neighbours": rec.view(np.uint8).reshape(len(rec), -1)}
+    def _read_piece(self, f, info: ShardInfo, g: int, use_threads: bool) -> dict:
+        """Row group ``g``: the per-row columns and the block columns holding the nearest k_hi
+        (largest K drawn) neighbours, as zero-copy views of Arrow's buffers (uint8 [n, 28 w]
+        per block; never concatenated: a batch gathers from each block into its own section).
+        At K = 50 of K_max = 500 only ``nbr_0_16 .. nbr_32_64`` (64 of 500 records) are read."""
+        return read_row_group(f, info, g, ROW_COLUMNS + block_columns(info.k_max, self.k_range[1]),
+                              use_threads=use_threads)
 
-    def _windows(self, epoch: int, stream: int, first_batch: int, n_batches: int):
-        """Yield (batch index, rows dict) for this stream's batches from ``first_batch`` on.
+    def _windows(self, epoch: int, stream: int, first_batch: int, n_batches: int, use_threads: bool = True):
+        """Yield (batch index, pieces) for this stream's batches from ``first_batch`` on, where a
+        batch's rows are ``pieces``: a list of (window, window positions), usually one, two where
+        the batch straddles a window boundary.
 
         A window is never concatenated: the shuffle permutes row indices and each batch is one
         gather of its rows from the window's parts (views of the row groups read): one copy per
-        row served."""
+        row served, straight into the batch buffer (:meth:`_pack`)."""
         B, M = self.batch_size, (self.shuffle_rows if self.shuffle else self.batch_size)
         R = n_batches * B
         segs = self._segments(epoch, stream, R)
         seg_start = np.concatenate([[0], np.cumsum([hi - lo for _, _, lo, hi in segs])])
         files: dict[int, tuple] = {}
         cached: tuple | None = None                       # last row group read (windows share it)
-        carry: dict | None = None                         # < B rows left over from the last window
+        carry: list = []                                  # < B rows left over from the last window
+        n_carry = 0
         first_row = first_batch * B
         b = first_batch
         for w in range(first_row // M, math.ceil(R / M)):
@@ -202,7 +332,7 @@ class ShardDataset(IterableDataset):
                 if cached is None or cached[0] != (fi, g):
                     if fi not in files:
                         files[fi] = open_shard(self.files[fi])
-                    cached = ((fi, g), self._read_piece(*files[fi], g))
+                    cached = ((fi, g), self._read_piece(*files[fi], g, use_threads))
                 a = lo + max(w0 - seg_start[si], 0)
                 e = lo + min(w1, seg_start[si + 1]) - seg_start[si]
                 parts.append({c: v[a:e] for c, v in cached[1].items()})
@@ -212,83 +342,109 @@ class ShardDataset(IterableDataset):
             if w == first_row // M:                         # resuming mid-window: drop rows already served
                 order = order[first_row - w0:]
             p = 0
-            if carry is not None:
-                need = B - len(carry["radius"])
-                head = self._take(win, order[:need])
-                carry = {c: np.concatenate([carry[c], head[c]]) for c in READ_COLUMNS}
+            if carry:
+                need = B - n_carry
+                carry.append((win, order[:need]))
+                n_carry += min(need, len(order))
                 p = min(need, len(order))
-                if len(carry["radius"]) < B:
+                if n_carry < B:
                     continue
                 yield b, carry
                 b += 1
-                carry = None
+                carry, n_carry = [], 0
             while p + B <= len(order):
-                yield b, self._take(win, order[p:p + B])
+                yield b, [(win, order[p:p + B])]
                 b += 1
                 p += B
             if p < len(order):
-                carry = self._take(win, order[p:])
+                carry, n_carry = [(win, order[p:])], len(order) - p
 
     @staticmethod
-    def _take(win: tuple, idx: np.ndarray) -> dict:
-        """Rows ``idx`` (window positions) of a window (parts, part starts), gathered straight into
-        new arrays; rows are grouped by part (stable), so each part is one np.take into a slice."""
+    def _gather(win: tuple, idx: np.ndarray, out: dict[str, np.ndarray], row0: int) -> int:
+        """Rows ``idx`` (window positions) of a window (parts, part starts) into rows row0.. of the
+        ``out`` sections (block sections take the first ``out`` width bytes of each stored block);
+        rows are grouped by part (stable), so each part is one np.take per section into a
+        contiguous slice (mode 'wrap': 'raise' buffers the output, 2.7x slower). Returns the rows
+        written."""
         parts, starts = win
         if len(parts) == 1:
-            return {c: np.take(v, idx, axis=0) for c, v in parts[0].items()}
-        part = np.searchsorted(starts, idx, side="right") - 1
-        order = np.argsort(part, kind="stable")
-        idx, part = idx[order], part[order]
-        bounds = np.searchsorted(part, np.arange(len(parts) + 1))
-        out = {c: np.empty((len(idx),) + v.shape[1:], v.dtype) for c, v in parts[0].items()}
-        for j, p in enumerate(parts):
-            a, e = bounds[j], bounds[j + 1]
-            if e > a:
-                for c, v in p.items():
-                    np.take(v, idx[a:e] - starts[j], axis=0, out=out[c][a:e])
-        return out
+            groups = [(parts[0], idx, 0, len(idx))]
+        else:
+            part = np.searchsorted(starts, idx, side="right") - 1
+            order = np.argsort(part, kind="stable")
+            idx, part = idx[order], part[order]
+            bounds = np.searchsorted(part, np.arange(len(parts) + 1))
+            groups = [(p, idx[bounds[j]:bounds[j + 1]] - starts[j], bounds[j], bounds[j + 1])
+                      for j, p in enumerate(parts) if bounds[j + 1] > bounds[j]]
+        for src, ix, a, e in groups:
+            for c, dst in out.items():
+                v = src[c]
+                if v.ndim == 2 and v.shape[1] != dst.shape[1]:
+                    v = v[:, :dst.shape[1]]             # a block cut at this batch's k
+                np.take(v, ix, axis=0, out=dst[row0 + a:row0 + e], mode="wrap")
+        return len(idx)
 
-    def _batch(self, rows: dict, k: int) -> ShardBatch:
-        rec = rows["neighbours"].view(NEIGHBOUR_RECORD)               # [B, k_hi] records
-        t = {c: torch.from_numpy(np.ascontiguousarray(rows[c])) for c in ROW_COLUMNS}
-        n_emitted = t["n_emitted"].double()
-        # strided field views (28-byte records) straight into torch: retake_k reads only [:, :k]
-        feats, flux, mask, radius = retake_k(torch.from_numpy(rec["features"]), torch.from_numpy(rec["flux"]),
-                                             torch.from_numpy(rec["distance"]), t["valid"], t["radius"],
-                                             n_emitted, k)
-        return ShardBatch(features=feats, flux=flux, mask=mask, radius=radius, n_emitted=n_emitted,
-                          n_photons=t["n_photons"].double(), albedo=t["albedo"].float(), gt=t["gt"].float(),
-                          weight=t["weight"].float(), k=k)
+    def _pack(self, pieces: list, k: int, buf: np.ndarray) -> int:
+        """Gather a batch's rows into ``buf`` (uint8, at least :func:`packed_layout` bytes) and
+        return the bytes used."""
+        layout, nbytes = packed_layout(self.batch_size, k, self.k_max)
+        out = {name: buf[off:off + dt.itemsize * math.prod(shape)].view(dt).reshape(shape)
+               for name, (off, dt, shape) in layout.items()}
+        row = 0
+        for win, idx in pieces:
+            row += self._gather(win, idx, out, row)
+        assert row == self.batch_size, (row, self.batch_size)
+        return nbytes
 
     def __iter__(self):
-        """One epoch (``self.epoch``) from step ``self.position`` on, for this rank and worker."""
+        """One epoch (``self.epoch``) from step ``self.position`` on, for this rank and worker:
+        :class:`PackedBatch` items (or, in a :class:`ShardLoader` worker, references to the slot of
+        the loader's shared ring holding one)."""
         info = get_worker_info()
         W, w = (1, 0) if info is None else (info.num_workers, info.id)
         if info is not None and info.num_workers != max(self.num_workers, 1):
             raise ValueError(f"ShardDataset: built for num_workers={self.num_workers}, run with {info.num_workers} "
                              f"(pass num_workers to the dataset, or use ShardLoader)")
+        ring = getattr(self, "_ring", None) if info is not None else None
         n_b = self.batches_per_worker()
         p = self.position
         stream_local = (w + p) % W                       # so the DataLoader's first batch is step p
         first = max(0, -(-(p - stream_local) // W))      # first batch i with step l + W i >= p
         stream = self.rank * W + stream_local
-        for i, rows in self._windows(self.epoch, stream, first, n_b):
-            yield self._batch(rows, self.k_of_step(self.epoch, stream_local + W * i))
+        # a worker's row-group decode runs on its own core; threads help only the single process
+        for m, (i, pieces) in enumerate(self._windows(self.epoch, stream, first, n_b, use_threads=info is None)):
+            k = self.k_of_step(self.epoch, stream_local + W * i)
+            if ring is None:
+                buf = torch.empty(packed_layout(self.batch_size, k, self.k_max)[1], dtype=torch.uint8)
+                self._pack(pieces, k, buf.numpy())
+                yield PackedBatch(buf, self.batch_size, k, self.k_max)
+                continue
+            ring_id, slots, done, S = ring
+            while m - int(done[w]) >= S:                  # slot m % S still unread by the main process
+                time.sleep(2e-4)
+            nbytes = self._pack(pieces, k, slots[w, m % S])
+            yield _SlotRef(ring_id, w, m % S, self.batch_size, k, self.k_max, nbytes)
 
 
 class ShardLoader:
     """A DataLoader over a :class:`ShardDataset` that tracks (epoch, position) in the main
     process: iterating gives the rest of the current epoch, then moves to the next one;
-    :meth:`state_dict` taken after n batches resumes at batch n + 1."""
+    :meth:`state_dict` taken after n batches resumes at batch n + 1.
 
-    def __init__(self, dataset: ShardDataset, num_workers: int | None = None, pin_memory: bool = False,
-                 prefetch_factor: int | None = None):
+    Yields :class:`PackedBatch` (CPU, pinned when ``pin_memory``; default: when CUDA is
+    available); ``batch.to(device)`` is the training-ready :class:`ShardBatch` there. With
+    ``device`` set, yields that ShardBatch directly. Workers fill a shared ring of
+    ``prefetch_factor + 2`` slots each (allocated on the first epoch, reused after)."""
+
+    def __init__(self, dataset: ShardDataset, num_workers: int | None = None, pin_memory: bool | None = None,
+                 prefetch_factor: int | None = None, device: str | torch.device | None = None):
         self.dataset = dataset
         self.num_workers = dataset.num_workers if num_workers is None else int(num_workers)
         dataset.num_workers = self.num_workers
-        self.kw = {"pin_memory": pin_memory}
-        if self.num_workers > 0 and prefetch_factor is not None:
-            self.kw["prefetch_factor"] = prefetch_factor
+        self.pin_memory = torch.cuda.is_available() if pin_memory is None else bool(pin_memory)
+        self.prefetch_factor = 2 if prefetch_factor is None else int(prefetch_factor)
+        self.device = device
+        self._ring = None
 
     def __len__(self) -> int:
         return len(self.dataset)
@@ -299,10 +455,43 @@ class ShardLoader:
     def load_state_dict(self, state: dict) -> None:
         self.dataset.load_state_dict(state)
 
+    def _ring_for(self, W: int):
+        """(ring id, slots uint8 [W, S, bytes] numpy, done int64 [W] numpy), shared memory, big
+        enough for the largest batch; kept across epochs."""
+        ds = self.dataset
+        S = self.prefetch_factor + 2
+        nbytes = packed_layout(ds.batch_size, ds.k_range[1], ds.k_max)[1]
+        if self._ring is None or self._ring[3] != (W, S, nbytes):
+            if self._ring is not None:
+                _RINGS.pop(self._ring[0], None)
+            slots = _shared_uint8(W * S * nbytes).view(W, S, nbytes)
+            done = _shared_uint8(8 * W).view(torch.int64)
+            rid = next(_RING_IDS)
+            _RINGS[rid] = (slots, done.numpy())
+            self._ring = (rid, slots, done, (W, S, nbytes))
+        rid, slots, done, (W, S, nbytes) = self._ring
+        done.zero_()
+        return rid, slots.numpy(), done.numpy(), S
+
     def __iter__(self):
         ds = self.dataset
-        dl = DataLoader(ds, batch_size=None, num_workers=self.num_workers, **self.kw)
-        for batch in dl:
-            ds.position += 1
-            yield batch
+        kw = {}
+        if self.num_workers > 0:
+            kw = {"prefetch_factor": self.prefetch_factor, "pin_memory": self.pin_memory}
+            ds._ring = self._ring_for(self.num_workers)
+        try:
+            dl = DataLoader(ds, batch_size=None, num_workers=self.num_workers, **kw)
+            for batch in dl:
+                if isinstance(batch, _SlotRef):       # no pin thread (pin_memory off, or no CUDA)
+                    batch = batch.materialize(pin=False)
+                elif self.num_workers == 0 and self.pin_memory:
+                    batch = batch.pin_memory()
+                ds.position += 1
+                yield batch if self.device is None else batch.to(self.device)
+        finally:
+            ds._ring = None
         ds.epoch, ds.position = ds.epoch + 1, 0
+
+    def __del__(self):
+        if getattr(self, "_ring", None) is not None:
+            _RINGS.pop(self._ring[0], None)

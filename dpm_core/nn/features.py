@@ -166,7 +166,9 @@ def retake_k(features: torch.Tensor, flux: torch.Tensor, dist: torch.Tensor, val
     s6 = torch.ones((B, 1, 6), dtype=torch.float32, device=features.device)
     s6[:, :, 0:3] = scale
     pw = features[:, :k, 0:6].contiguous().to(torch.float32, copy=True).mul_(s6).clamp_(-1.0, 1.0)
-    any_pad = bool(pad.any())      # full neighbourhoods (the common case) skip both masked fills
+    # full neighbourhoods (the common case) skip both masked fills on the CPU; on an accelerator
+    # the test would be a host sync per batch, and the fills cost less than it
+    any_pad = bool(pad.any()) if features.device.type == "cpu" else True
     fl = flux[:, :k].to(torch.float32, copy=True)
     if any_pad:
         fl.masked_fill_(pad, 0.0)
@@ -208,6 +210,17 @@ def pack_records(dist: torch.Tensor, flux: torch.Tensor, features: torch.Tensor)
     b = lambda a, dt: a.to(dt).contiguous().view(torch.uint8)  # noqa: E731
     return torch.cat([b(dist[..., None], torch.float32), b(flux, torch.float32),
                       b(features[..., :6], torch.float16)], -1)
+
+
+def record_fields(records: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The inverse of :func:`pack_records`: (distance [Q,K] float32, flux [Q,K,3] float32,
+    features [Q,K,6] float16) as zero-copy strided views of records uint8 [Q,K,28] (any device;
+    the last dimension contiguous). :func:`retake_k` takes them as they are."""
+    if records.dtype != torch.uint8 or records.dim() != 3 or records.shape[-1] != 28 or records.stride(-1) != 1:
+        raise ValueError(f"record_fields: expected contiguous uint8 records [Q,K,28], got {records.dtype} "
+                         f"{tuple(records.shape)}")
+    return (records[..., 0:4].view(torch.float32)[..., 0], records[..., 4:16].view(torch.float32),
+            records[..., 16:28].view(torch.float16))
 
 
 def _chunk_rows(k_max: int) -> int:

@@ -12,8 +12,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "io"))
 from test_shards import random_rows  # noqa: E402  (one row generator for both format and loader tests)
 
 from dpm_core.errors import ArtifactError
-from dpm_core.io.shards import ShardWriter
-from dpm_core.nn.data import ShardBatch, ShardDataset, ShardLoader
+from dpm_core.io.shards import ShardWriter, read_shard
+from dpm_core.nn.data import PackedBatch, ShardBatch, ShardDataset, ShardLoader, packed_layout
 from dpm_core.nn.features import retake_k
 
 K_MAX = 6
@@ -39,7 +39,7 @@ def _epoch(d, rank, world, workers, batch=8, epoch=0, **kw):
     ds = ShardDataset(d, batch, k=(2, K_MAX), seed=3, rank=rank, world_size=world, shuffle_rows=50, **kw)
     loader = ShardLoader(ds, num_workers=workers)
     ds.epoch = epoch
-    return list(loader), ds
+    return [b.to("cpu") for b in loader], ds
 
 
 def test_every_row_once_per_epoch_over_2_ranks_x_2_workers(shard_dir):
@@ -76,7 +76,7 @@ def test_save_restore_gives_the_identical_continuation(shard_dir, workers):
     loader = ShardLoader(ds, num_workers=workers)
     head = []
     for b in loader:
-        head.append(b)
+        head.append(b.to("cpu"))
         if len(head) == 7:
             break
     state = loader.state_dict()
@@ -84,7 +84,7 @@ def test_save_restore_gives_the_identical_continuation(shard_dir, workers):
     ds2 = ShardDataset(shard_dir, 8, k=(2, K_MAX), seed=3, rank=1, world_size=2, shuffle_rows=50)
     loader2 = ShardLoader(ds2, num_workers=workers)
     loader2.load_state_dict(state)
-    rest = list(loader2)
+    rest = [b.to("cpu") for b in loader2]
     assert len(head) + len(rest) == len(full)
     for got, want in zip(head + rest, full):
         assert got.k == want.k
@@ -95,7 +95,9 @@ def test_save_restore_gives_the_identical_continuation(shard_dir, workers):
 
 def test_batch_is_the_retaken_stored_rows(shard_dir):
     ds = ShardDataset(shard_dir / "part-0.parquet", 10, k=4, shuffle=False)
-    b = next(iter(ds))
+    packed = next(iter(ds))
+    assert isinstance(packed, PackedBatch) and packed.data.dtype == torch.uint8 and packed.data.dim() == 1
+    b = packed.to("cpu")
     rows = random_rows(100, K_MAX, seed=0)
     t = {c: torch.from_numpy(np.asarray(rows[c])[:10]) for c in ("features", "flux", "distance", "valid", "radius")}
     feats, flux, mask, r = retake_k(t["features"], t["flux"], t["distance"], t["valid"], t["radius"],
@@ -127,3 +129,47 @@ def test_bad_shards_name_the_file(shard_dir, tmp_path):
         ShardDataset([shard_dir / "part-1.parquet", tmp_path / "c.parquet"], 8)
     with pytest.raises(ValueError, match="K_max"):
         ShardDataset(shard_dir, 8, k=K_MAX + 1)
+
+
+def test_worker_ring_batches_carry_each_rows_own_bytes(shard_dir):
+    """Every row of every batch out of the shared slot ring (2 workers, 1 batch prefetched, 3
+    slots each, reused ~8 times) is that row's stored data: a slot refilled before it was copied
+    out would put another batch's rows under these ids."""
+    stored = {c: np.concatenate([read_shard(shard_dir / f"part-{i}.parquet")[c] for i in range(3)])
+              for c in ("distance", "flux", "features", "valid", "albedo", "gt")}
+    ds = ShardDataset(shard_dir, 8, k=(2, K_MAX), seed=3, shuffle_rows=50)
+    seen = []
+    for packed in ShardLoader(ds, num_workers=2, prefetch_factor=1, pin_memory=False):
+        assert isinstance(packed, PackedBatch)
+        b = packed.to("cpu")
+        i = b.n_photons.long().numpy()
+        seen += i.tolist()
+        k = b.k
+        np.testing.assert_array_equal(b.flux.numpy(), np.where(b.mask.numpy()[..., None], stored["flux"][i, :k], 0))
+        np.testing.assert_array_equal(b.albedo.numpy(), stored["albedo"][i].astype(np.float32))
+        np.testing.assert_array_equal(b.gt.numpy(), stored["gt"][i].astype(np.float32))
+        np.testing.assert_array_equal(b.mask.numpy(), np.arange(k)[None] < np.minimum(stored["valid"][i], k)[:, None])
+        full = stored["valid"][i] >= k
+        np.testing.assert_array_equal(b.radius.numpy()[full], stored["distance"][i, k - 1][full])
+    assert sorted(seen) == list(range(384))
+
+
+def test_packed_batch_holds_only_the_k_records_of_its_step(shard_dir):
+    ds = ShardDataset(shard_dir, 8, k=(2, K_MAX), seed=3, shuffle_rows=50)
+    sizes = {b.k: b.data.numel() for b in ds}
+    assert len(sizes) > 2
+    for k, n in sizes.items():
+        layout, total = packed_layout(8, k, K_MAX)
+        assert n == total
+        rec = sum(shape[1] for name, (_, _, shape) in layout.items() if name.startswith("nbr_"))
+        assert rec == 28 * k                                # 28 bytes per neighbour taken, no more
+
+
+def test_loader_with_a_device_yields_unpacked_batches(shard_dir):
+    ds = ShardDataset(shard_dir, 8, k=3, seed=3, shuffle_rows=50)
+    a = [b.to("cpu") for b in ShardLoader(ds)]
+    ds2 = ShardDataset(shard_dir, 8, k=3, seed=3, shuffle_rows=50)
+    b = list(ShardLoader(ds2, device="cpu"))
+    assert all(isinstance(x, ShardBatch) for x in b) and len(a) == len(b) == 48
+    for x, y in zip(a, b):
+        torch.testing.assert_close(x.features, y.features, atol=0, rtol=0)

@@ -75,7 +75,7 @@ def test_shard_stage_schema_counts_and_estimates(smoke_run, tmp_path):
     assert sum(manifest["rows_written"].values()) == total == 64 * SETS_PER_SCENE * len(scenes)
     # the loader streams the stage's output
     ds = ShardDataset(out / "shards" / files[0].parts[1], batch_size=32, k=(4, 16))
-    batches = list(ShardLoader(ds))
+    batches = list(ShardLoader(ds, device="cpu"))   # unpacked on the training device
     assert len(batches) == len(ds) > 0 and all(b.features.shape[1] == b.k for b in batches)
     again = run_cli("pipeline.shard", *SMOKE, f"paths.out={out}")
     assert f"0 sharded, {len(scenes)} up to date" in again.stdout
