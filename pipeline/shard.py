@@ -10,8 +10,9 @@ not finite are never drawn; their counts go to the scene manifest.
 
 Splits are by scene: ``train``/``val``/``test`` by a hash of (``shard.split.seed``, scene id)
 against the configured fractions; hand-authored scenes (ids other than ``p<seed>_<index>``) are
-always ``test``. Output: ``shards/<split>/part-<scene_id>-<n>.parquet`` (one scene's rows, cut
-into files of about ``shard.file_target_mb``), each written atomically, then recorded in the
+always ``test``. Output: ``shards/<split>/part-<scene_id>-<n>.parquet`` (one scene's rows, dealt
+by row group into files of about ``shard.file_target_mb``, all written at once by one thread
+each while the device computes the next chunk), each written atomically, then recorded in the
 scene's manifest: a killed run resumes at the first unrecorded scene and, since every draw is
 seeded, gives the same bytes. Files are per scene so that ``scenes.num_shards`` jobs never
 write the same file. Usage::
@@ -31,8 +32,8 @@ from omegaconf import DictConfig, OmegaConf
 from dpm_core.io import read_exr
 from dpm_core.io.atomic import TMP_MARK
 from dpm_core.io.photons import read_photons
-from dpm_core.io.shards import ShardWriter, columns, row_bytes
-from dpm_core.nn.features import neighbourhood_rows, sample_points
+from dpm_core.io.shards import ParallelShardWriter, row_bytes
+from dpm_core.nn.features import neighbourhood_chunks, sample_points
 from .artifacts import read_json
 from .errors import UserError
 from .stage import Stage, derive_seed, entry_point, for_each_scene, log, stage_device
@@ -96,36 +97,39 @@ def run(cfg: DictConfig) -> None:
         gt_complete = bool(((read_json(d / "_manifest.json") or {}).get("gt") or {}).get("complete", True))
         if not gt_complete:
             log(NAME, f"{scene_id}: warning: gt stopped at its time budget; its rows carry a noisier target")
-        cols: dict[str, list] = {c: [] for c in columns(k_max)}
+        sets = []
         for role, name in _photon_files(d, s.roles):
-            photons = read_photons(d / name)
             rng = np.random.default_rng(derive_seed(cfg.seed, scene_id, NAME, name))
             idx, weight = sample_points(valid, caustic, int(s.points_per_scene), float(s.caustic_fraction), rng)
             angle = rng.uniform(0.0, 2.0 * math.pi, len(idx)).astype(np.float32)
-            pos, nrm = flat(gb["position.XYZ"])[idx], flat(gb["normal.XYZ"])[idx]
-            rows = neighbourhood_rows(pos, nrm, photons, k_max, angle, search_radius=search, device=device)
-            n = len(idx)
-            rows.update(scene_id=np.full(n, scene_id), pixel=np.stack([idx // W, idx % W], 1),
-                        photon_set=np.full(n, name), role=np.full(n, role), n_emitted=np.full(n, photons.n_emitted),
-                        n_photons=np.full(n, len(photons)), albedo=flat(gb["albedo.RGB"])[idx], normal=nrm,
-                        position=pos, gt=L[idx], weight=weight, angle=angle)
-            for c in cols:
-                cols[c].append(rows[c])
-        n_rows = sum(len(v) for v in cols["radius"])
-        table = {c: np.concatenate(v) for c, v in cols.items()} if n_rows else {}
+            sets.append((role, name, idx, weight, angle))
+        n_rows = sum(len(x[2]) for x in sets)
         # this scene's files of an earlier config (other split or size) and temporaries of a killed
         # run; only this scene's: parallel jobs (scenes.num_shards) write other scenes' files
         mine = re.compile(rf"\.?part-{re.escape(scene_id)}-\d+\.parquet({re.escape(TMP_MARK)}.*)?")
         for old in shards.glob(f"*/*part-{scene_id}-*"):
             if mine.fullmatch(old.name):
                 old.unlink()
-        outputs = []
-        for part, lo in enumerate(range(0, n_rows, per_file)):   # no rows (no photon sets): no file
-            rel = f"shards/{split}/part-{scene_id}-{part}.parquet"
-            with ShardWriter(stage.out / rel, k_max, int(s.row_group_rows), search_radius=search,
-                             compression=str(s.compression), scene_id=scene_id, split=split) as w:
-                w.write({c: v[lo:lo + per_file] for c, v in table.items()})
-            outputs.append(f"../../{rel}")                               # manifest outputs are scene-relative
+        # files of about file_target_mb, each a whole number of row groups, all written at once
+        # (one thread each; row group i goes to file i % n_files) while the device computes
+        rg = int(s.row_group_rows)
+        n_files = min(math.ceil(n_rows / per_file), math.ceil(n_rows / rg)) if n_rows else 0
+        rels = [f"shards/{split}/part-{scene_id}-{part}.parquet" for part in range(n_files)]
+        if n_files:                                                    # no rows (no photon sets): no file
+            with ParallelShardWriter([stage.out / r for r in rels], k_max, rg, search_radius=search,
+                                     compression=str(s.compression), scene_id=scene_id, split=split) as w:
+                for role, name, idx, weight, angle in sets:
+                    photons = read_photons(d / name)
+                    pos, nrm = flat(gb["position.XYZ"])[idx], flat(gb["normal.XYZ"])[idx]
+                    per_row = dict(scene_id=np.full(len(idx), scene_id), pixel=np.stack([idx // W, idx % W], 1),
+                                   photon_set=np.full(len(idx), name), role=np.full(len(idx), role),
+                                   n_emitted=np.full(len(idx), photons.n_emitted),
+                                   n_photons=np.full(len(idx), len(photons)), albedo=flat(gb["albedo.RGB"])[idx],
+                                   normal=nrm, position=pos, gt=L[idx], weight=weight, angle=angle)
+                    for lo, hi, rows in neighbourhood_chunks(pos, nrm, photons, k_max, angle, search_radius=search,
+                                                             device=device):
+                        w.write({**rows, **{c: v[lo:hi] for c, v in per_row.items()}})
+        outputs = [f"../../{r}" for r in rels]                         # manifest outputs are scene-relative
         totals[split] += n_rows
         log(NAME, f"{scene_id} -> {split}: {n_rows} rows, {int((~mask).sum())} masked and "
                   f"{int((mask & ~finite).sum())} non-finite pixels skipped, {int(caustic.sum())} caustic")

@@ -62,6 +62,8 @@ from __future__ import annotations
 
 import math
 import os
+import queue
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -266,6 +268,97 @@ class ShardWriter:
         finally:
             self._writer.close()
         self._ctx.__exit__(exc_type, exc, tb)
+
+
+class ParallelShardWriter:
+    """Rows of one stream written to several shard files at once, one writer thread per file.
+
+    Parquet encoding of the neighbour blocks runs at ~0.6-1 GB/s per core (a memcpy and a CRC32
+    per page; pyarrow releases the GIL), so the ~3.7 GB of a 262k-point K = 500 stream needs
+    several cores. The stream is cut into row groups of ``row_group_rows`` (global row r belongs
+    to piece r // row_group_rows) and piece p goes to file p % len(paths): every file is written
+    concurrently and gets whole row groups, and the files' bytes depend only on the rows and
+    the file count, not on how :meth:`write` calls chunk them. Each file is a :class:`ShardWriter`
+    (temporary name, renamed on a clean close; an error anywhere leaves no file). ``write`` blocks
+    while a file's queue holds ``queue_pieces`` pieces (memory stays bounded); the caller may reuse
+    nothing it passed in (arrays are handed to Arrow without a copy).
+
+    >>> with ParallelShardWriter([p0, p1, p2], k_max=500, row_group_rows=2048) as w:
+    ...     for lo, hi, cols in chunks:
+    ...         w.write(cols)
+    """
+
+    _STOP, _ABORT = object(), object()
+
+    def __init__(self, paths, k_max: int, row_group_rows: int = 2048, queue_pieces: int = 4, **writer_kw):
+        if not paths:
+            raise ValueError("ParallelShardWriter: no paths")
+        self.paths, self.k_max, self.row_group_rows = [Path(p) for p in paths], int(k_max), int(row_group_rows)
+        self.writer_kw = writer_kw
+        self.rows = 0
+        self._queues = [queue.Queue(maxsize=max(1, int(queue_pieces))) for _ in self.paths]
+        self._errors: list[BaseException] = []
+        self._threads: list[threading.Thread] = []
+
+    def _run(self, i: int) -> None:
+        q = self._queues[i]
+        try:
+            with ShardWriter(self.paths[i], self.k_max, self.row_group_rows, **self.writer_kw) as w:
+                while True:
+                    item = q.get()
+                    if item is self._STOP:
+                        break
+                    if item is self._ABORT:
+                        raise RuntimeError("aborted")
+                    w.write(item)
+        except BaseException as e:   # reported by write/__exit__ in the caller's thread
+            if not (isinstance(e, RuntimeError) and str(e) == "aborted"):
+                self._errors.append(e)
+            while True:              # drain, so that a blocked producer wakes up
+                try:
+                    q.get_nowait()
+                except queue.Empty:
+                    break
+
+    def __enter__(self) -> "ParallelShardWriter":
+        self._threads = [threading.Thread(target=self._run, args=(i,), daemon=True, name=f"shard-writer-{i}")
+                         for i in range(len(self.paths))]
+        for t in self._threads:
+            t.start()
+        return self
+
+    def _put(self, i: int, item) -> None:
+        while True:
+            if self._errors:
+                raise self._errors[0]
+            try:
+                self._queues[i].put(item, timeout=0.1)
+                return
+            except queue.Full:
+                if not self._threads[i].is_alive():
+                    raise self._errors[0] if self._errors else RuntimeError(f"{self.paths[i]}: writer thread ended")
+
+    def write(self, cols: dict[str, np.ndarray]) -> None:
+        """Append rows (the columns :meth:`ShardWriter.write` takes, all of the same length)."""
+        n = len(cols["radius"])
+        a = 0
+        while a < n:
+            piece = self.rows // self.row_group_rows
+            m = min(n - a, (piece + 1) * self.row_group_rows - self.rows)
+            self._put(piece % len(self.paths), {c: v[a:a + m] for c, v in cols.items()})
+            a += m
+            self.rows += m
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        for i in range(len(self.paths)):
+            try:
+                self._put(i, self._STOP if exc_type is None and not self._errors else self._ABORT)
+            except BaseException:
+                pass
+        for t in self._threads:
+            t.join()
+        if exc_type is None and self._errors:
+            raise self._errors[0]
 
 
 @dataclass(frozen=True)

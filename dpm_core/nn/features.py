@@ -229,18 +229,18 @@ def _chunk_rows(k_max: int) -> int:
     return max(1, (1 << 24) // max(k_max, 1))
 
 
-def neighbourhood_rows(position, normal, photons, k_max: int, angle, *, search_radius: float = math.inf,
-                       device: str = "cpu") -> dict:
-    """kNN + preprocessing for Q shading points against one photon set, on ``device``.
+def neighbourhood_chunks(position, normal, photons, k_max: int, angle, *, search_radius: float = math.inf,
+                         device: str = "cpu", chunk_rows: int | None = None):
+    """kNN + preprocessing for Q shading points against one photon set, on ``device``, streamed to
+    the host: yields ``(lo, hi, columns)`` for query rows [lo, hi) in order, ``columns`` as
+    :func:`neighbourhood_rows` returns them for those rows.
 
-    ``position``, ``normal`` [Q,3] (world m, unit) and ``angle`` [Q] numpy; ``photons`` a
-    dpm_core.photons.PhotonSet. Returns numpy columns of the shard schema (dpm_core.io.shards):
-    ``valid`` [Q] int32, ``radius`` [Q] float32 (m), and the neighbour block columns
-    ``nbr_<lo>_<hi>`` uint8 [Q, 28 (hi - lo)] (records of distance (m, inf = pad), raw flux
-    (0 = pad) and channels 0..5 as float16; ``dpm_core.io.shards.neighbour_records`` unpacks).
-
-    Everything stays on ``device`` (photons uploaded once, one gather of a [P,6] table for wi and
-    flux, features in query chunks) until one device-to-host copy per column at the end.
+    The kNN runs once for all Q (photons uploaded once, one gather of a [P,6] table for wi and
+    flux); features and records are computed per chunk of ``chunk_rows`` queries (default ~2^22
+    neighbour entries: ~117 MB of records) and copied into fresh pinned host buffers on CUDA
+    (asynchronously; a chunk is yielded once its copy is done, while the next one computes), so
+    the host side (Parquet writer threads) overlaps the device and the copy runs at pinned speed
+    instead of a multi-GB pageable copy at the end. The yielded arrays are the consumer's to keep.
     """
     from dpm_core.density import knn
     from dpm_core.io.shards import block_name, neighbour_blocks
@@ -250,7 +250,6 @@ def neighbourhood_rows(position, normal, photons, k_max: int, angle, *, search_r
     x, n, ang = t(position), t(normal), t(angle)
     Q = x.shape[0]
     blocks = neighbour_blocks(k_max)
-    out = {block_name(lo, hi): torch.empty((Q, (hi - lo) * 28), dtype=torch.uint8, device=dev) for lo, hi in blocks}
     if len(photons) == 0 or Q == 0:
         index = torch.full((Q, k_max), -1, dtype=torch.int32, device=dev)
         d2, count = torch.full((Q, k_max), math.inf, device=dev), torch.zeros(Q, dtype=torch.int32, device=dev)
@@ -264,7 +263,11 @@ def neighbourhood_rows(position, normal, photons, k_max: int, angle, *, search_r
     dist = d2.float().sqrt()                                           # inf stays inf
     radius = neighbourhood_radius(dist, count, k_max, search_radius)
     n_emitted = torch.full((Q,), float(photons.n_emitted), dtype=torch.float64, device=dev)
-    step = _chunk_rows(k_max)
+    valid_h, radius_h = count.int().cpu().numpy(), radius.cpu().numpy()   # [Q] each: small
+    step = int(chunk_rows) if chunk_rows else max(1, (1 << 22) // max(k_max, 1))
+    step = min(step, _chunk_rows(k_max))                               # the temporaries' bound
+    pinned = dev.type == "cuda"
+    pending = None
     for a in range(0, Q, step):
         e = min(Q, a + step)
         safe = index[a:e].long().clamp_min(0)
@@ -274,7 +277,46 @@ def neighbourhood_rows(position, normal, photons, k_max: int, angle, *, search_r
         feats = photon_features(x[a:e], n[a:e], ppos[safe], pick[..., :3], flux, count[a:e], radius[a:e],
                                 ang[a:e], n_emitted[a:e])
         rec = pack_records(dist[a:e], flux, feats)                     # [C,K,28] uint8
+        if not pinned:                                                 # host memory already: one copy per block
+            yield a, e, {"valid": valid_h[a:e], "radius": radius_h[a:e],
+                         **{block_name(lo, hi): rec[:, lo:hi].reshape(e - a, -1).numpy() for lo, hi in blocks}}
+            continue
+        host = {}
         for lo, hi in blocks:
-            out[block_name(lo, hi)][a:e] = rec[:, lo:hi].reshape(e - a, -1)
-    return {"valid": count.int().cpu().numpy(), "radius": radius.cpu().numpy(),
-            **{c: v.cpu().numpy() for c, v in out.items()}}
+            blk = rec[:, lo:hi].reshape(e - a, -1)                     # contiguous on the device
+            host[block_name(lo, hi)] = torch.empty(blk.shape, dtype=torch.uint8, pin_memory=True)
+            host[block_name(lo, hi)].copy_(blk, non_blocking=True)
+        done = torch.cuda.Event()
+        done.record()
+        if pending is not None:                                        # the previous chunk, copied meanwhile
+            yield _finish(*pending)
+        pending = (a, e, host, done, valid_h, radius_h)
+    if pending is not None:
+        yield _finish(*pending)
+
+
+def _finish(a, e, host, done, valid_h, radius_h):
+    done.synchronize()
+    return a, e, {"valid": valid_h[a:e], "radius": radius_h[a:e], **{c: v.numpy() for c, v in host.items()}}
+
+
+def neighbourhood_rows(position, normal, photons, k_max: int, angle, *, search_radius: float = math.inf,
+                       device: str = "cpu") -> dict:
+    """kNN + preprocessing for Q shading points against one photon set, on ``device``.
+
+    ``position``, ``normal`` [Q,3] (world m, unit) and ``angle`` [Q] numpy; ``photons`` a
+    dpm_core.photons.PhotonSet. Returns numpy columns of the shard schema (dpm_core.io.shards):
+    ``valid`` [Q] int32, ``radius`` [Q] float32 (m), and the neighbour block columns
+    ``nbr_<lo>_<hi>`` uint8 [Q, 28 (hi - lo)] (records of distance (m, inf = pad), raw flux
+    (0 = pad) and channels 0..5 as float16; ``dpm_core.io.shards.neighbour_records`` unpacks).
+    All of it in host memory at once: the shard stage streams :func:`neighbourhood_chunks` instead.
+    """
+    parts = [c for _, _, c in neighbourhood_chunks(position, normal, photons, k_max, angle,
+                                                   search_radius=search_radius, device=device)]
+    if len(parts) == 1:
+        return parts[0]
+    if not parts:   # Q = 0
+        from dpm_core.io.shards import block_name, neighbour_blocks
+        return {"valid": np.zeros(0, np.int32), "radius": np.zeros(0, np.float32),
+                **{block_name(lo, hi): np.zeros((0, (hi - lo) * 28), np.uint8) for lo, hi in neighbour_blocks(k_max)}}
+    return {c: np.concatenate([p[c] for p in parts]) for c in parts[0]}
