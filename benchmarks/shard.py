@@ -1,16 +1,26 @@
-"""Shard writing and loading throughput, and the error float16 position storage adds.
+"""Shard writing and loading throughput against training consumption, and the float16 error.
 
-Writing: shading points per second through kNN + preprocessing (dpm_core.nn.features
-.neighbourhood_rows) + Parquet (ShardWriter, schema v2), on a synthetic photon set (photons
-uniform on a unit-square floor, lognormal flux spread over ~4 decades). ``Parquet MB/s`` is file
-bytes over the Parquet seconds (one writer thread per file: ``--writer-threads`` files are
-written in parallel, pyarrow releases the GIL). Loading: points per second out of ShardLoader at
-K = 50 and K = 500 from K_max = 500 shards, 1 and 4 DataLoader workers (a DPM training step takes
-2000 points). float16: p99 over neighbours of | |position| r / distance - 1 |, the error a
-distance recomputed from the stored float16 positions would have (why distance stays float32).
+Writing: shading points per second through kNN + preprocessing + Parquet, end to end as the shard
+stage runs it: ``dpm_core.nn.features.neighbourhood_chunks`` (kNN once, features and records per
+chunk, each chunk copied into pinned host memory asynchronously on CUDA) streamed into
+``ParallelShardWriter`` (``--writer-threads`` files, one thread each, row groups dealt round
+robin), on a synthetic photon set (photons uniform on a unit-square floor, lognormal flux spread
+over ~4 decades). Beside it, each part alone: kNN + features + copy (no writing), the pinned
+device-to-host copy of the record bytes (CUDA), and Parquet from host memory (``Parquet MB/s`` =
+file bytes / those seconds). Loading: points/s out of ShardLoader at K = 50 and K = 500 from
+K_max = 500 shards for each ``--workers`` count, steady state after the first batch (worker
+start-up and file opening shown apart), as PackedBatch ('packed') and after ``batch.to(device)``
+(the one host-to-device copy and the K retake on the device: what a training step receives).
+Training: points/s of ``dpm_core.nn.train.Trainer.train_step`` (DPM, batch ``--batch``) on a
+synthetic batch already on the device, and fed by ShardLoader with the most workers: the rate
+the loader must beat (3x is the issue's target). float16: p99 over neighbours of
+| |position| r / distance - 1 |, the error a distance recomputed from the stored float16
+positions would have (why distance stays float32).
 
     python benchmarks/shard.py --device cpu --photons 200000 --queries 4096 --rows 8192
     python benchmarks/shard.py --device cuda --photons 4000000 --queries 262144 --rows 65536
+    python benchmarks/shard.py --device cuda --photons 4000000 --queries 262144 --rows 262144 \
+        --workers 1 4 8 12 --writer-threads 8 --load-batches 400 --train-steps 200 --amp
 """
 
 from __future__ import annotations
@@ -20,7 +30,6 @@ import math
 import sys
 import tempfile
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -28,9 +37,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from dpm_core.io import shards  # noqa: E402
-from dpm_core.io.shards import ShardWriter, columns, neighbour_records  # noqa: E402
+from dpm_core.io.shards import ParallelShardWriter, ShardWriter, columns, neighbour_records  # noqa: E402
 from dpm_core.nn.data import ShardDataset, ShardLoader  # noqa: E402
-from dpm_core.nn.features import neighbourhood_rows  # noqa: E402
+from dpm_core.nn.features import neighbourhood_chunks, neighbourhood_rows  # noqa: E402
 from dpm_core.photons import PhotonSet  # noqa: E402
 
 
@@ -56,35 +65,61 @@ def other_columns(q: int, photons: PhotonSet, pos, nrm, angle) -> dict:
             "gt": np.ones((q, 3), np.float32), "weight": np.ones(q, np.float32), "angle": angle}
 
 
-def write_files(rows: dict, k: int, paths: list[Path], row_group_rows: int, compression: str) -> int:
-    """Rows split into len(paths) contiguous files written by parallel threads; total file bytes."""
+def write_files(rows: dict, k: int, paths: list[Path], row_group_rows: int, compression: str,
+                chunk_rows: int = 8192) -> int:
+    """Host rows through ParallelShardWriter (one thread per file, row groups dealt round robin),
+    handed over in chunks as the stage does; total file bytes."""
     n = len(rows["radius"])
-    cuts = np.linspace(0, n, len(paths) + 1).astype(int)
+    with ParallelShardWriter(paths, k, row_group_rows, compression=compression) as w:
+        for a in range(0, n, chunk_rows):
+            w.write({c: rows[c][a:a + chunk_rows] for c in columns(k)})
+    return sum(p.stat().st_size for p in paths)
 
-    def one(i):
-        with ShardWriter(paths[i], k, row_group_rows, compression=compression) as w:
-            w.write({c: rows[c][cuts[i]:cuts[i + 1]] for c in columns(k)})
-        return paths[i].stat().st_size
 
-    with ThreadPoolExecutor(len(paths)) as ex:
-        return sum(ex.map(one, range(len(paths))))
+def d2h_seconds(nbytes: int, device: str, chunk: int = 1 << 27) -> float:
+    """Device-to-host copy of nbytes into fresh pinned buffers in chunks (what neighbourhood_chunks
+    does), alone; 0 on the CPU."""
+    if not device.startswith("cuda"):
+        return 0.0
+    src = torch.empty(min(nbytes, chunk), dtype=torch.uint8, device=device)
+    torch.cuda.synchronize()
+    t0 = time.perf_counter()
+    left = nbytes
+    while left > 0:
+        m = min(left, chunk)
+        torch.empty(m, dtype=torch.uint8, pin_memory=True).copy_(src[:m], non_blocking=True)
+        left -= m
+    torch.cuda.synchronize()
+    return time.perf_counter() - t0
 
 
 def bench_write(photons, q, k, device, tmp, rng, row_group_rows, threads, compression, repeat):
+    """(points/s end to end, compute + copy s, D2H alone s, Parquet alone s, file bytes, rows):
+    end to end = neighbourhood_chunks streamed into ParallelShardWriter, best of ``repeat``."""
     pos, nrm, angle = queries(q, rng)
     neighbourhood_rows(pos[:64], nrm[:64], photons, k, angle[:64], device=device)   # compile / warm up
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-    t0 = time.perf_counter()
-    rows = neighbourhood_rows(pos, nrm, photons, k, angle, device=device)
-    t1 = time.perf_counter()
-    rows.update(other_columns(q, photons, pos, nrm, angle))
-    tw = math.inf
+    _sync(device)
+    other = other_columns(q, photons, pos, nrm, angle)
+    paths = [tmp / f"w{k}-{i}.parquet" for i in range(threads)]
+    tc = te = tw = math.inf
     for _ in range(repeat):    # best of `repeat`: a steady-state writer, not the first file's page faults
-        t2 = time.perf_counter()
-        size = write_files(rows, k, [tmp / f"w{k}-{i}.parquet" for i in range(threads)], row_group_rows, compression)
-        tw = min(tw, time.perf_counter() - t2)
-    return q / (t1 - t0 + tw), t1 - t0, tw, size, rows
+        t0 = time.perf_counter()
+        parts = [c for _, _, c in neighbourhood_chunks(pos, nrm, photons, k, angle, device=device)]
+        tc = min(tc, time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        with ParallelShardWriter(paths, k, row_group_rows, compression=compression) as w:
+            for lo, hi, c in neighbourhood_chunks(pos, nrm, photons, k, angle, device=device):
+                w.write({**c, **{n: v[lo:hi] for n, v in other.items()}})
+        te = min(te, time.perf_counter() - t0)
+    rows = {c: np.concatenate([p[c] for p in parts]) for c in parts[0]}
+    del parts
+    rows.update(other)
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        size = write_files(rows, k, paths, row_group_rows, compression)
+        tw = min(tw, time.perf_counter() - t0)
+    rec_bytes = sum(v.nbytes for c, v in rows.items() if c.startswith("nbr_"))
+    return q / te, tc, d2h_seconds(rec_bytes, device), tw, size, rows
 
 
 def fp16_distance_error(rows, k: int) -> float:
@@ -96,13 +131,75 @@ def fp16_distance_error(rows, k: int) -> float:
     return float(np.quantile(rel, 0.99)) if rel.size else 0.0
 
 
-def bench_load(directory, k, workers, batch):
-    ds = ShardDataset(directory, batch, k=k, seed=0, shuffle_rows=4 * batch)
+def _sync(device) -> None:
+    if str(device).startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def bench_load(directory, k, workers, batch, device, n_batches, unpack=True):
+    """Steady-state points/s out of ShardLoader over ``n_batches`` batches (epochs repeated as
+    needed), after the first batch (worker start-up and file opening, returned separately).
+    ``unpack``: each batch also goes through ``batch.to(device)`` (the one host-to-device copy and
+    the K retake on the device: what a training step receives), synchronised."""
+    ds = ShardDataset(directory, batch, k=k, seed=0, shuffle_rows=4 * batch, num_workers=workers)
     loader = ShardLoader(ds, num_workers=workers, prefetch_factor=2 if workers else None)
-    t0, n = time.perf_counter(), 0
-    for b in loader:
-        n += len(b)
-    return n / (time.perf_counter() - t0), n
+    t0 = time.perf_counter()
+    n, first, t1 = 0, None, None
+    while n < n_batches + 1:
+        for b in loader:
+            if unpack:
+                b = b.to(device)
+                _sync(device)
+            n += 1
+            if first is None:
+                first, t1 = time.perf_counter() - t0, time.perf_counter()
+            if n >= n_batches + 1:
+                break
+    return (n - 1) * batch / (time.perf_counter() - t1), first
+
+
+def bench_train_rate(device, k, batch, steps, amp):
+    """DPM training consumption: points/s of dpm_core.nn.train.Trainer.train_step on one synthetic
+    batch already on the device (what the loader has to keep up with)."""
+    from dpm_core.nn.models import build_model, preset
+    from dpm_core.nn.train import Trainer, TrainConfig
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from train import Batch   # benchmarks/train.py's synthetic ShardBatch
+
+    torch.manual_seed(0)
+    tr = Trainer(build_model(preset("dpm")).to(device), TrainConfig(amp=amp), device)
+    b = Batch(batch, k, device)
+    tr.train_step(b)
+    _sync(device)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        tr.train_step(b)
+    _sync(device)
+    return steps * batch / (time.perf_counter() - t0)
+
+
+def bench_train_from_shards(directory, device, k, batch, workers, steps, amp):
+    """The same training step fed by ShardLoader (PackedBatch.to(device) inside train_step)."""
+    from dpm_core.nn.models import build_model, preset
+    from dpm_core.nn.train import Trainer, TrainConfig
+
+    torch.manual_seed(0)
+    tr = Trainer(build_model(preset("dpm")).to(device), TrainConfig(amp=amp), device)
+    ds = ShardDataset(directory, batch, k=k, seed=0, shuffle_rows=4 * batch, num_workers=workers)
+    loader = ShardLoader(ds, num_workers=workers, prefetch_factor=2 if workers else None)
+    n, t1 = 0, None
+    while n < steps + 1:
+        for b in loader:
+            tr.train_step(b)
+            n += 1
+            if t1 is None:
+                _sync(device)
+                t1 = time.perf_counter()
+            if n >= steps + 1:
+                break
+    _sync(device)
+    return (n - 1) * batch / (time.perf_counter() - t1)
 
 
 def main() -> None:
@@ -114,9 +211,12 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=2000)
     ap.add_argument("--row-group-rows", type=int, default=2048)
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 4])
-    ap.add_argument("--writer-threads", type=int, default=1, help="files written in parallel (one thread each)")
+    ap.add_argument("--writer-threads", type=int, default=4, help="files written in parallel (one thread each)")
     ap.add_argument("--repeat", type=int, default=3, help="Parquet writes per K (the best is reported)")
     ap.add_argument("--compression", default=shards.DEFAULT_COMPRESSION, help="none | lz4 | zstd | snappy")
+    ap.add_argument("--load-batches", type=int, default=40, help="batches timed per loader row (after the first)")
+    ap.add_argument("--train-steps", type=int, default=20, help="steps timed for the training rates (0: skip)")
+    ap.add_argument("--amp", action="store_true", help="bfloat16 autocast in the training rates (CUDA)")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     photons = floor_photons(args.photons, rng)
@@ -125,14 +225,17 @@ def main() -> None:
     print(f"Parquet: schema v{shards.SCHEMA_VERSION}, compression {args.compression}, no dictionaries/statistics on "
           f"neighbour blocks, {shards.DATA_PAGE_BYTES >> 20} MiB pages with CRC32, row groups {args.row_group_rows}, "
           f"{args.writer_threads} writer thread(s), best of {args.repeat}")
-    print(f"{'K':>5} {'points/s written':>17} {'kNN+features s':>15} {'Parquet s':>10} {'Parquet MB/s':>13} "
-          f"{'bytes/row':>10} {'fp16 |p|r/d-1 p99':>18}")
+    print("end to end = neighbourhood_chunks (kNN + features + pinned copy per chunk) streamed into "
+          "ParallelShardWriter; the other columns are each part alone")
+    print(f"{'K':>5} {'points/s written':>17} {'kNN+feat+copy s':>16} {'D2H alone s':>12} {'Parquet s':>10} "
+          f"{'Parquet MB/s':>13} {'bytes/row':>10} {'fp16 |p|r/d-1 p99':>18}")
     for k in (50, 500):
-        rate, tk, tw, size, rows = bench_write(photons, args.queries, k, args.device, tmp, rng, args.row_group_rows,
-                                               args.writer_threads, args.compression, args.repeat)
+        rate, tc, td, tw, size, rows = bench_write(photons, args.queries, k, args.device, tmp, rng,
+                                                   args.row_group_rows, args.writer_threads, args.compression,
+                                                   args.repeat)
         err = fp16_distance_error(rows, k)
-        print(f"{k:>5} {rate:>17.4g} {tk:>15.3f} {tw:>10.3f} {size / tw / 1e6:>13.0f} {size / args.queries:>10.0f} "
-              f"{err:>18.2e}")
+        print(f"{k:>5} {rate:>17.4g} {tc:>16.3f} {td:>12.3f} {tw:>10.3f} {size / tw / 1e6:>13.0f} "
+              f"{size / args.queries:>10.0f} {err:>18.2e}")
     # loader: shards of K_max = 500 (rows copied from one write to reach --rows cheaply)
     load_dir = tmp / "load"
     load_dir.mkdir()
@@ -146,11 +249,22 @@ def main() -> None:
             w.write({c: rows[c] for c in columns(500)})
     print(f"\nloader: {reps * n_q} rows at K_max=500, batch {args.batch} "
           f"({(load_dir / 'part-0.parquet').stat().st_size / 2**20:.0f} MiB on disk)")
-    print(f"{'K':>5} {'workers':>8} {'points/s':>10} {'batches/s':>10}")
+    print(f"loader points/s, steady state after the first batch; 'packed' = PackedBatch out of ShardLoader, "
+          f"'+ to({args.device})' = with the copy and the K retake on the device (what a step gets)")
+    print(f"{'K':>5} {'workers':>8} {'packed':>10} {'+ to(dev)':>10} {'batches/s':>10} {'first batch s':>14}")
     for k in (50, 500):
         for wk in args.workers:
-            rate, n = bench_load(load_dir, k, wk, args.batch)
-            print(f"{k:>5} {wk:>8} {rate:>10.4g} {rate / args.batch:>10.3g}")
+            raw, _ = bench_load(load_dir, k, wk, args.batch, args.device, args.load_batches, unpack=False)
+            rate, first = bench_load(load_dir, k, wk, args.batch, args.device, args.load_batches)
+            print(f"{k:>5} {wk:>8} {raw:>10.4g} {rate:>10.4g} {rate / args.batch:>10.3g} {first:>14.2f}")
+    if args.train_steps:
+        print(f"\ntraining consumption (DPM, batch {args.batch}, {'bf16' if args.amp else 'fp32'}, {args.device}), "
+              f"points/s: synthetic batch on the device / fed by ShardLoader with {max(args.workers)} workers")
+        for k in (50, 500):
+            syn = bench_train_rate(args.device, k, args.batch, args.train_steps, args.amp)
+            fed = bench_train_from_shards(load_dir, args.device, k, args.batch, max(args.workers), args.train_steps,
+                                          args.amp)
+            print(f"{k:>5} {syn:>12.4g} {fed:>12.4g}   ({syn / args.batch:.3g} / {fed / args.batch:.3g} steps/s)")
 
 
 if __name__ == "__main__":
