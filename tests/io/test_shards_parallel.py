@@ -55,7 +55,11 @@ def test_an_error_in_any_file_leaves_no_file(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_streamed_neighbourhoods_equal_the_one_shot_rows():
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not __import__("torch").cuda.is_available(), reason="no CUDA device"))])
+def test_streamed_neighbourhoods_equal_the_one_shot_rows(device):
+    """Five chunks (on CUDA: five pinned asynchronous copies, each yielded after its event) give
+    the rows of one chunk."""
     from dpm_core.io.shards import block_columns
     from dpm_core.nn.features import neighbourhood_chunks, neighbourhood_rows
     from dpm_core.photons import PhotonSet
@@ -69,8 +73,8 @@ def test_streamed_neighbourhoods_equal_the_one_shot_rows():
     pos = np.stack([g.random(q), np.zeros(q), g.random(q)], 1).astype(np.float32)
     nrm = np.tile(np.float32([0, 1, 0]), (q, 1))
     ang = g.uniform(0, 2 * math.pi, q).astype(np.float32)
-    whole = neighbourhood_rows(pos, nrm, photons, 40, ang)
-    parts = list(neighbourhood_chunks(pos, nrm, photons, 40, ang, chunk_rows=70))
+    whole = neighbourhood_rows(pos, nrm, photons, 40, ang, device=device)
+    parts = list(neighbourhood_chunks(pos, nrm, photons, 40, ang, chunk_rows=70, device=device))
     assert [(a, b) for a, b, _ in parts] == [(0, 70), (70, 140), (140, 210), (210, 280), (280, 300)]
     for c in ("valid", "radius") + block_columns(40):
         np.testing.assert_array_equal(np.concatenate([p[c] for _, _, p in parts]), whole[c])

@@ -173,3 +173,14 @@ def test_loader_with_a_device_yields_unpacked_batches(shard_dir):
     assert all(isinstance(x, ShardBatch) for x in b) and len(a) == len(b) == 48
     for x, y in zip(a, b):
         torch.testing.assert_close(x.features, y.features, atol=0, rtol=0)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_pinned_batches_unpack_on_cuda_as_on_the_cpu(shard_dir):
+    ds = ShardDataset(shard_dir, 8, k=(2, K_MAX), seed=3, shuffle_rows=50, num_workers=2)
+    for packed in ShardLoader(ds, pin_memory=True):
+        assert packed.data.is_pinned()
+        want, got = packed.to("cpu"), packed.to("cuda")
+        assert got.features.is_cuda and got.k == want.k
+        for f in ("features", "flux", "mask", "radius", "n_emitted", "n_photons", "albedo", "gt", "weight"):
+            torch.testing.assert_close(getattr(got, f).cpu(), getattr(want, f), atol=0, rtol=0)
