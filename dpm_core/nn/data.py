@@ -419,7 +419,7 @@ class ShardDataset(IterableDataset):
                 self._pack(pieces, k, buf.numpy())
                 yield PackedBatch(buf, self.batch_size, k, self.k_max)
                 continue
-            ring_id, slots, done, S = ring
+            ring_id, slots, done, S = ring[0], ring[1].numpy(), ring[2].numpy(), ring[3]
             while m - int(done[w]) >= S:                  # slot m % S still unread by the main process
                 time.sleep(2e-4)
             nbytes = self._pack(pieces, k, slots[w, m % S])
@@ -456,8 +456,9 @@ class ShardLoader:
         self.dataset.load_state_dict(state)
 
     def _ring_for(self, W: int):
-        """(ring id, slots uint8 [W, S, bytes] numpy, done int64 [W] numpy), shared memory, big
-        enough for the largest batch; kept across epochs."""
+        """(ring id, slots uint8 [W, S, bytes], done int64 [W], S): shared-memory tensors (so a
+        spawned worker receives handles to them, not copies), big enough for the largest batch;
+        kept across epochs."""
         ds = self.dataset
         S = self.prefetch_factor + 2
         nbytes = packed_layout(ds.batch_size, ds.k_range[1], ds.k_max)[1]
@@ -471,7 +472,7 @@ class ShardLoader:
             self._ring = (rid, slots, done, (W, S, nbytes))
         rid, slots, done, (W, S, nbytes) = self._ring
         done.zero_()
-        return rid, slots.numpy(), done.numpy(), S
+        return rid, slots, done, S
 
     def __iter__(self):
         ds = self.dataset
