@@ -39,6 +39,7 @@ to its worker through a shared counter.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 import os
@@ -61,8 +62,11 @@ PACKED_ROWS = (("n_emitted", np.int64, 1), ("n_photons", np.int64, 1), ("valid",
                ("radius", np.float32, 1), ("weight", np.float32, 1), ("albedo", np.float32, 3),
                ("gt", np.float32, 3))
 _ALIGN = 64
+_TORCH_DTYPE = {np.dtype(np.int64): torch.int64, np.dtype(np.int32): torch.int32, np.dtype(np.float32): torch.float32,
+                np.dtype(np.uint8): torch.uint8}
 
 
+@functools.lru_cache(maxsize=4096)
 def packed_layout(batch_size: int, k: int, k_max: int) -> tuple[dict[str, tuple[int, np.dtype, tuple]], int]:
     """Sections of a :class:`PackedBatch` buffer: {name: (byte offset, dtype, shape)} and the
     total bytes. The per-row columns of :data:`PACKED_ROWS`, then the neighbour records 0..k-1 as
@@ -126,7 +130,7 @@ class PackedBatch:
         """One section of the buffer as a typed tensor view (on the buffer's device)."""
         off, dt, shape = packed_layout(self.batch_size, self.k, self.k_max)[0][name]
         n = dt.itemsize * math.prod(shape)
-        return self.data[off:off + n].view(torch.from_numpy(np.empty(0, dt)).dtype).view(shape)
+        return self.data[off:off + n].view(_TORCH_DTYPE[dt]).view(shape)
 
     @property
     def radius(self) -> torch.Tensor:   # r at K_max, as stored (the loop counts points with it)
