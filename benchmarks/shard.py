@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import shutil
 import sys
 import tempfile
 import time
@@ -221,6 +222,13 @@ def main() -> None:
     rng = np.random.default_rng(0)
     photons = floor_photons(args.photons, rng)
     tmp = Path(tempfile.mkdtemp(prefix="bench_shard_"))
+    try:
+        run(args, photons, tmp, rng)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)   # GBs of shards at GPU sizes
+
+
+def run(args, photons, tmp: Path, rng) -> None:
     print(f"device {args.device}, {args.photons} photons, {args.queries} queries, torch threads {torch.get_num_threads()}")
     print(f"Parquet: schema v{shards.SCHEMA_VERSION}, compression {args.compression}, no dictionaries/statistics on "
           f"neighbour blocks, {shards.DATA_PAGE_BYTES >> 20} MiB pages with CRC32, row groups {args.row_group_rows}, "
