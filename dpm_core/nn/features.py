@@ -166,7 +166,9 @@ def retake_k(features: torch.Tensor, flux: torch.Tensor, dist: torch.Tensor, val
     s6 = torch.ones((B, 1, 6), dtype=torch.float32, device=features.device)
     s6[:, :, 0:3] = scale
     pw = features[:, :k, 0:6].contiguous().to(torch.float32, copy=True).mul_(s6).clamp_(-1.0, 1.0)
-    any_pad = bool(pad.any())      # full neighbourhoods (the common case) skip both masked fills
+    # full neighbourhoods (the common case) skip both masked fills on the CPU; on an accelerator
+    # the test would be a host sync per batch, and the fills cost less than it
+    any_pad = bool(pad.any()) if features.device.type == "cpu" else True
     fl = flux[:, :k].to(torch.float32, copy=True)
     if any_pad:
         fl.masked_fill_(pad, 0.0)
@@ -210,24 +212,35 @@ def pack_records(dist: torch.Tensor, flux: torch.Tensor, features: torch.Tensor)
                       b(features[..., :6], torch.float16)], -1)
 
 
+def record_fields(records: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The inverse of :func:`pack_records`: (distance [Q,K] float32, flux [Q,K,3] float32,
+    features [Q,K,6] float16) as zero-copy strided views of records uint8 [Q,K,28] (any device;
+    the last dimension contiguous). :func:`retake_k` takes them as they are."""
+    if records.dtype != torch.uint8 or records.dim() != 3 or records.shape[-1] != 28 or records.stride(-1) != 1:
+        raise ValueError(f"record_fields: expected contiguous uint8 records [Q,K,28], got {records.dtype} "
+                         f"{tuple(records.shape)}")
+    return (records[..., 0:4].view(torch.float32)[..., 0], records[..., 4:16].view(torch.float32),
+            records[..., 16:28].view(torch.float16))
+
+
 def _chunk_rows(k_max: int) -> int:
     """Queries per chunk: ~2^24 neighbour entries, so the [chunk, K, 3] float32 temporaries of
     photon_features stay near 200 MB each whatever Q is."""
     return max(1, (1 << 24) // max(k_max, 1))
 
 
-def neighbourhood_rows(position, normal, photons, k_max: int, angle, *, search_radius: float = math.inf,
-                       device: str = "cpu") -> dict:
-    """kNN + preprocessing for Q shading points against one photon set, on ``device``.
+def neighbourhood_chunks(position, normal, photons, k_max: int, angle, *, search_radius: float = math.inf,
+                         device: str = "cpu", chunk_rows: int | None = None):
+    """kNN + preprocessing for Q shading points against one photon set, on ``device``, streamed to
+    the host: yields ``(lo, hi, columns)`` for query rows [lo, hi) in order, ``columns`` as
+    :func:`neighbourhood_rows` returns them for those rows.
 
-    ``position``, ``normal`` [Q,3] (world m, unit) and ``angle`` [Q] numpy; ``photons`` a
-    dpm_core.photons.PhotonSet. Returns numpy columns of the shard schema (dpm_core.io.shards):
-    ``valid`` [Q] int32, ``radius`` [Q] float32 (m), and the neighbour block columns
-    ``nbr_<lo>_<hi>`` uint8 [Q, 28 (hi - lo)] (records of distance (m, inf = pad), raw flux
-    (0 = pad) and channels 0..5 as float16; ``dpm_core.io.shards.neighbour_records`` unpacks).
-
-    Everything stays on ``device`` (photons uploaded once, one gather of a [P,6] table for wi and
-    flux, features in query chunks) until one device-to-host copy per column at the end.
+    The kNN runs once for all Q (photons uploaded once, one gather of a [P,6] table for wi and
+    flux); features and records are computed per chunk of ``chunk_rows`` queries (default ~2^22
+    neighbour entries: ~117 MB of records) and copied into fresh pinned host buffers on CUDA
+    (asynchronously; a chunk is yielded once its copy is done, while the next one computes), so
+    the host side (Parquet writer threads) overlaps the device and the copy runs at pinned speed
+    instead of a multi-GB pageable copy at the end. The yielded arrays are the consumer's to keep.
     """
     from dpm_core.density import knn
     from dpm_core.io.shards import block_name, neighbour_blocks
@@ -237,7 +250,6 @@ def neighbourhood_rows(position, normal, photons, k_max: int, angle, *, search_r
     x, n, ang = t(position), t(normal), t(angle)
     Q = x.shape[0]
     blocks = neighbour_blocks(k_max)
-    out = {block_name(lo, hi): torch.empty((Q, (hi - lo) * 28), dtype=torch.uint8, device=dev) for lo, hi in blocks}
     if len(photons) == 0 or Q == 0:
         index = torch.full((Q, k_max), -1, dtype=torch.int32, device=dev)
         d2, count = torch.full((Q, k_max), math.inf, device=dev), torch.zeros(Q, dtype=torch.int32, device=dev)
@@ -251,7 +263,11 @@ def neighbourhood_rows(position, normal, photons, k_max: int, angle, *, search_r
     dist = d2.float().sqrt()                                           # inf stays inf
     radius = neighbourhood_radius(dist, count, k_max, search_radius)
     n_emitted = torch.full((Q,), float(photons.n_emitted), dtype=torch.float64, device=dev)
-    step = _chunk_rows(k_max)
+    valid_h, radius_h = count.int().cpu().numpy(), radius.cpu().numpy()   # [Q] each: small
+    step = int(chunk_rows) if chunk_rows else max(1, (1 << 22) // max(k_max, 1))
+    step = min(step, _chunk_rows(k_max))                               # the temporaries' bound
+    pinned = dev.type == "cuda"
+    pending = None
     for a in range(0, Q, step):
         e = min(Q, a + step)
         safe = index[a:e].long().clamp_min(0)
@@ -261,7 +277,46 @@ def neighbourhood_rows(position, normal, photons, k_max: int, angle, *, search_r
         feats = photon_features(x[a:e], n[a:e], ppos[safe], pick[..., :3], flux, count[a:e], radius[a:e],
                                 ang[a:e], n_emitted[a:e])
         rec = pack_records(dist[a:e], flux, feats)                     # [C,K,28] uint8
+        if not pinned:                                                 # host memory already: one copy per block
+            yield a, e, {"valid": valid_h[a:e], "radius": radius_h[a:e],
+                         **{block_name(lo, hi): rec[:, lo:hi].reshape(e - a, -1).numpy() for lo, hi in blocks}}
+            continue
+        host = {}
         for lo, hi in blocks:
-            out[block_name(lo, hi)][a:e] = rec[:, lo:hi].reshape(e - a, -1)
-    return {"valid": count.int().cpu().numpy(), "radius": radius.cpu().numpy(),
-            **{c: v.cpu().numpy() for c, v in out.items()}}
+            blk = rec[:, lo:hi].reshape(e - a, -1)                     # contiguous on the device
+            host[block_name(lo, hi)] = torch.empty(blk.shape, dtype=torch.uint8, pin_memory=True)
+            host[block_name(lo, hi)].copy_(blk, non_blocking=True)
+        done = torch.cuda.Event()
+        done.record()
+        if pending is not None:                                        # the previous chunk, copied meanwhile
+            yield _finish(*pending)
+        pending = (a, e, host, done, valid_h, radius_h)
+    if pending is not None:
+        yield _finish(*pending)
+
+
+def _finish(a, e, host, done, valid_h, radius_h):
+    done.synchronize()
+    return a, e, {"valid": valid_h[a:e], "radius": radius_h[a:e], **{c: v.numpy() for c, v in host.items()}}
+
+
+def neighbourhood_rows(position, normal, photons, k_max: int, angle, *, search_radius: float = math.inf,
+                       device: str = "cpu") -> dict:
+    """kNN + preprocessing for Q shading points against one photon set, on ``device``.
+
+    ``position``, ``normal`` [Q,3] (world m, unit) and ``angle`` [Q] numpy; ``photons`` a
+    dpm_core.photons.PhotonSet. Returns numpy columns of the shard schema (dpm_core.io.shards):
+    ``valid`` [Q] int32, ``radius`` [Q] float32 (m), and the neighbour block columns
+    ``nbr_<lo>_<hi>`` uint8 [Q, 28 (hi - lo)] (records of distance (m, inf = pad), raw flux
+    (0 = pad) and channels 0..5 as float16; ``dpm_core.io.shards.neighbour_records`` unpacks).
+    All of it in host memory at once: the shard stage streams :func:`neighbourhood_chunks` instead.
+    """
+    parts = [c for _, _, c in neighbourhood_chunks(position, normal, photons, k_max, angle,
+                                                   search_radius=search_radius, device=device)]
+    if len(parts) == 1:
+        return parts[0]
+    if not parts:   # Q = 0
+        from dpm_core.io.shards import block_name, neighbour_blocks
+        return {"valid": np.zeros(0, np.int32), "radius": np.zeros(0, np.float32),
+                **{block_name(lo, hi): np.zeros((0, (hi - lo) * 28), np.uint8) for lo, hi in neighbour_blocks(k_max)}}
+    return {c: np.concatenate([p[c] for p in parts]) for c in parts[0]}
