@@ -8,12 +8,18 @@ networks, radiance). All work stays on the device; each part ends with a device 
 * ``pm_<kernel>_k<K>``: one photon map of the whole budget, the K nearest same-side photons,
   the uniform / cone / Epanechnikov kernel (kNN bandwidth). Methods of one budget share the map
   and the kNN of a K: each reports the shared costs as its own, since it would pay them alone.
-* ``ppm``, ``sppm``, ``appm``: the same light paths (same seed, consecutive path offsets) split
+* ``ppm``, ``sppm``, ``appm``: the budget's light paths (the PM map's: same seed, same paths) split
   into ``passes`` passes of fresh photons (at least 1, at most ``max_passes``, about
-  ``pass_paths`` paths each: the radius shrinks with passes, not with paths per pass). Their
-  gather fuses search and estimate and is timed as **search**; estimation is the final radiance.
-  ``sppm`` gathers at the G-buffer's fixed points each pass (the renderer has no jittered camera
-  pass yet), so it equals ``ppm`` up to float rounding.
+  ``pass_paths`` paths each: the radius shrinks with passes, not with paths per pass). The
+  budget is traced **once**: pass i's photons are the slice of the PM map that paths
+  ``offset_i .. offset_i + m_i`` stored (photons are compacted in path order, so the slice is
+  the photon set a separate trace of those paths gives, byte for byte), and every progressive
+  method reports that shared tracing time as its own, as PM's kernels do. Their gather fuses
+  search and estimate and is timed as **search**; estimation is the final radiance. ``sppm``
+  gathers at the G-buffer's fixed points each pass (the renderer has no jittered camera pass
+  yet): ``sppm_pass`` with the state's own points *is* ``ppm_pass`` (the same kernel on the same
+  inputs, bit for bit), so when both are evaluated SPPM takes PPM's result and times instead of
+  computing them twice (``info["same_as"] = "ppm"``).
 * learned methods (DPM networks) through :func:`register_learned`: kNN as for PM, features per
   the training contract, ``predict_weights(features, mask, **info) -> weights [Q, K]``, and the
   estimator ``E = 1/(N pi r^2) sum_i w_i Phi_i`` (:func:`dpm_core.density.learned_estimate`);
@@ -91,20 +97,54 @@ def _sync(device: str) -> float:
     return time.perf_counter()
 
 
+@wp.kernel
+def _take_int(src: wp.array(dtype=wp.int32), index: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    out[i] = src[index[i]]
+
+
 def trace_map(dscene, n_paths: int, seed: int, chunk_paths: int, path_offset: int = 0,
               buffers: PhotonBuffers | None = None, **trace_kw) -> DevicePhotons:
     """All photons of paths ``path_offset ..`` + ``n_paths`` of run ``seed``, in device memory,
     traced in launches of at most ``chunk_paths`` (the concatenation equals one launch). With
     caller-owned ``buffers`` (reused pass after pass), a one-launch map is a view into them that
     the next call overwrites."""
+    return _trace(dscene, n_paths, seed, chunk_paths, path_offset, buffers, None, trace_kw)[0]
+
+
+def trace_split(dscene, sizes: list[int], seed: int, chunk_paths: int, **trace_kw) -> tuple[DevicePhotons, list[int]]:
+    """The map of ``sum(sizes)`` paths (as :func:`trace_map`, one trace) and the photon index at
+    which each part's paths begin, plus the total: ``starts`` of length ``len(sizes) + 1``.
+    Photons are compacted in path order, so ``map[starts[i]:starts[i + 1]]`` is exactly the
+    photon set that tracing part i's paths on their own gives (tested)."""
+    bounds = np.concatenate([[0], np.cumsum(np.asarray(sizes, np.int64))])
+    return _trace(dscene, int(bounds[-1]), seed, chunk_paths, 0, None, bounds, trace_kw)
+
+
+def _trace(dscene, n_paths, seed, chunk_paths, path_offset, buffers, bounds, trace_kw):
     dev = dscene.device
     buffers = buffers if buffers is not None else PhotonBuffers(dev)
-    parts = []
+    bounds = np.zeros(0, np.int64) if bounds is None else np.asarray(bounds, np.int64)
+    parts, starts, base = [], np.zeros(bounds.size, np.int64), 0
     for start in range(0, n_paths, chunk_paths):
         m = min(chunk_paths, n_paths - start)
         dp = trace_photons_device(dscene, m, seed, path_offset=path_offset + start, buffers=buffers, **trace_kw)
+        inside = (bounds >= start) & (bounds < start + m)
+        if inside.any():   # the launch's exclusive scan of per-path counts holds the photon offsets
+            idx = wp.array((bounds[inside] - start).astype(np.int32), dtype=wp.int32, device=dev)
+            got = wp.empty(idx.shape[0], dtype=wp.int32, device=dev)
+            wp.launch(_take_int, dim=idx.shape[0], device=dev, inputs=[buffers.offset, idx, got])
+            starts[inside] = base + got.numpy()
+        base += dp.n_photons
         arrays = [dp.position, dp.wi, dp.flux, dp.normal]
         parts.append(arrays if n_paths <= chunk_paths else [wp.clone(a) for a in arrays])
+    starts[bounds >= n_paths] = base
+    return _assemble(parts, dev, n_paths, seed, path_offset), [int(x) for x in starts]
+
+
+def _assemble(parts: list, dev, n_paths: int, seed: int, path_offset: int) -> DevicePhotons:
+    if not parts:
+        parts = [[wp.empty(0, dtype=wp.vec3, device=dev) for _ in range(4)]]
     if len(parts) == 1:
         return DevicePhotons(*parts[0], n_photons=parts[0][0].shape[0], n_emitted=n_paths, seed=seed,
                              path_offset=path_offset)
@@ -120,20 +160,33 @@ def trace_map(dscene, n_paths: int, seed: int, chunk_paths: int, path_offset: in
 
 
 class Budget:
-    """One photon budget at one scene's shading points: traces the shared photon map and the
-    shared kNN of each K on first use, and remembers their times."""
+    """One photon budget at one scene's shading points: traces the shared photon map (once, with
+    the progressive passes' photon ranges), the shared kNN of each K and the progressive methods
+    of ``progressive`` (together, pass by pass) on first use, and remembers their times.
 
-    def __init__(self, dscene, points: Points, n_paths: int, seed: int, settings: Settings):
+    ``wall`` is what the budget really spent, each piece once (seconds): ``trace`` (the map),
+    ``search`` (kNN of each K, progressive gathers), ``estimate`` (every method's estimation,
+    added by the methods): the evaluate stage's per-phase split. A method's own ``Result`` times
+    count the shared pieces as its own instead (what it would pay alone)."""
+
+    def __init__(self, dscene, points: Points, n_paths: int, seed: int, settings: Settings,
+                 progressive: tuple[str, ...] = PROGRESSIVE):
         self.dscene, self.points, self.settings = dscene, points, settings
         self.n_paths, self.seed = int(n_paths), int(seed)
+        self.progressive_kinds = tuple(k for k in PROGRESSIVE if k in progressive)
+        self.wall = {"trace": 0.0, "search": 0.0, "estimate": 0.0}
         self._map: tuple[DevicePhotons, float] | None = None
+        self._starts: list[int] = []
         self._knn: dict[int, tuple] = {}
+        self._prog: dict[str, "Result"] = {}
 
     def photon_map(self) -> tuple[DevicePhotons, float]:
         if self._map is None:
             t0 = _sync(self.points.device)
-            pm = trace_map(self.dscene, self.n_paths, self.seed, self.settings.chunk_paths, **self.settings.trace_kw)
+            pm, self._starts = trace_split(self.dscene, self.passes(), self.seed, self.settings.chunk_paths,
+                                           **self.settings.trace_kw)
             self._map = (pm, _sync(self.points.device) - t0)
+            self.wall["trace"] += self._map[1]
         return self._map
 
     def neighbours(self, k: int):
@@ -145,6 +198,7 @@ class Budget:
             nb = knn(p.wp_position, p.wp_normal, pm.position, pm.normal, k)
             flux = gather_neighbours(nb.index, pm.flux)
             self._knn[k] = (nb, flux, _sync(p.device) - t0)
+            self.wall["search"] += self._knn[k][2]
         return self._knn[k]
 
     def passes(self) -> list[int]:
@@ -153,6 +207,46 @@ class Budget:
         n = max(1, min(s.max_passes, math.ceil(self.n_paths / s.pass_paths), self.n_paths))
         q, r = divmod(self.n_paths, n)
         return [q + (i < r) for i in range(n)]
+
+    def progressive(self, kind: str) -> "Result":
+        """The result of progressive method ``kind``; the first call runs every kind of
+        ``progressive_kinds`` (and ``kind``) over the same passes of the shared map."""
+        if kind not in self._prog:
+            self._run_progressive(tuple(k for k in PROGRESSIVE if k in self.progressive_kinds or k == kind))
+        return self._prog[kind]
+
+    def _run_progressive(self, kinds: tuple[str, ...]) -> None:
+        p, s = self.points, self.settings
+        pm, t_trace = self.photon_map()
+        starts, sizes = self._starts, self.passes()
+        # sppm at the state's fixed points is ppm (module doc): computed once when both are asked for
+        run = [k for k in kinds if not (k == "sppm" and "ppm" in kinds)]
+        r0 = initial_radius(p.camera, p.position, s.radius_px)
+        states = {k: progressive_init(p.position, p.normal, r0, alpha=s.alpha, device=p.device) for k in run}
+        gather = dict.fromkeys(run, 0.0)
+        for i, m in enumerate(sizes):
+            a, b = starts[i], starts[i + 1]
+            pos, flux, nrm = pm.position[a:b], pm.flux[a:b], pm.normal[a:b]
+            for k in run:
+                t0 = _sync(p.device)
+                if k == "appm":
+                    appm_pass(states[k], pos, flux, nrm, n_emitted=m)
+                elif k == "sppm":
+                    sppm_pass(states[k], p.wp_position, p.wp_normal, pos, flux, nrm, n_emitted=m)
+                else:
+                    ppm_pass(states[k], pos, flux, nrm, n_emitted=m)
+                gather[k] += _sync(p.device) - t0
+        for k in run:
+            t0 = _sync(p.device)
+            L = radiance(states[k], p.albedo)
+            t_est = _sync(p.device) - t0
+            self.wall["search"] += gather[k]
+            self.wall["estimate"] += t_est
+            self._prog[k] = Result(L, pm.n_photons, self.n_paths, t_trace, gather[k], t_est, {"passes": len(sizes)})
+        if "sppm" in kinds and "sppm" not in run:
+            r = self._prog["ppm"]
+            self._prog["sppm"] = Result(r.radiance, r.photons, r.paths, r.t_trace, r.t_search, r.t_estimate,
+                                        {**r.info, "same_as": "ppm"})
 
 
 @dataclass(frozen=True)
@@ -170,36 +264,14 @@ def _pm(kernel: str, k: int) -> Callable[[Budget], Result]:
         t0 = _sync(b.points.device)
         E = kernel_estimate(flux, nb.dist2, b.n_paths, kernel=kernel)
         L = np.asarray(b.points.albedo, np.float64) / math.pi * E.numpy()
-        return Result(L, pm.n_photons, b.n_paths, t_trace, t_search, _sync(b.points.device) - t0, {"k": k})
+        t_est = _sync(b.points.device) - t0
+        b.wall["estimate"] += t_est
+        return Result(L, pm.n_photons, b.n_paths, t_trace, t_search, t_est, {"k": k})
     return run
 
 
 def _progressive(kind: str) -> Callable[[Budget], Result]:
-    def run(b: Budget) -> Result:
-        p, s = b.points, b.settings
-        state = progressive_init(p.position, p.normal, initial_radius(p.camera, p.position, s.radius_px),
-                                 alpha=s.alpha, device=p.device)
-        t_trace = t_search = 0.0
-        photons = offset = 0
-        sizes = b.passes()
-        buffers = PhotonBuffers(p.device)   # device memory reused by every pass, as the gt stage does
-        for m in sizes:
-            t0 = _sync(p.device)
-            pm = trace_map(b.dscene, m, b.seed, s.chunk_paths, path_offset=offset, buffers=buffers, **s.trace_kw)
-            t1 = _sync(p.device)
-            if kind == "appm":
-                appm_pass(state, pm.position, pm.flux, pm.normal, n_emitted=m)
-            elif kind == "sppm":
-                sppm_pass(state, p.wp_position, p.wp_normal, pm.position, pm.flux, pm.normal, n_emitted=m)
-            else:
-                ppm_pass(state, pm.position, pm.flux, pm.normal, n_emitted=m)
-            t2 = _sync(p.device)
-            t_trace, t_search = t_trace + t1 - t0, t_search + t2 - t1
-            photons, offset = photons + pm.n_photons, offset + m
-        t0 = _sync(p.device)
-        L = radiance(state, p.albedo)
-        return Result(L, photons, b.n_paths, t_trace, t_search, _sync(p.device) - t0, {"passes": len(sizes)})
-    return run
+    return lambda b: b.progressive(kind)
 
 
 def classical_methods(settings: Settings) -> dict[str, Method]:
@@ -261,7 +333,9 @@ def _learned(predict: Callable, k: int, features: Callable | None, direct: bool)
                 w = np.where(_host(mask), np.asarray(w, np.float32), 0.0).astype(np.float32)
                 E = learned_estimate(w, flux.numpy(), nb.dist2.numpy(), b.n_paths)
         L = np.asarray(b.points.albedo, np.float64) / math.pi * np.asarray(E, np.float64)
-        return Result(L, pm.n_photons, b.n_paths, t_trace, t_search, _sync(b.points.device) - t0, {"k": k})
+        t_est = _sync(b.points.device) - t0
+        b.wall["estimate"] += t_est
+        return Result(L, pm.n_photons, b.n_paths, t_trace, t_search, t_est, {"k": k})
     return run
 
 
@@ -311,10 +385,15 @@ def select(names, settings: Settings) -> list[Method]:
 # ------------------------------------------------------------------------- budgets, running
 
 
+def progressive_of(methods: list[Method]) -> tuple[str, ...]:
+    """The progressive kinds among ``methods`` (a budget runs them together)."""
+    return tuple(m.name for m in methods if m.family == "progressive")
+
+
 def warm_up(dscene, points: Points, methods: list[Method], settings: Settings, paths: int = 2048) -> None:
     """Run every method once on a tiny budget, untimed: Warp compiles its kernels on first use
     (seconds), which must not land in any method's measured time."""
-    b = Budget(dscene, points, paths, 0x7EA, settings)
+    b = Budget(dscene, points, paths, 0x7EA, settings, progressive_of(methods))
     for m in methods:
         m.run(b)
 

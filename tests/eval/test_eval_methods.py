@@ -54,7 +54,6 @@ def test_every_classical_method_converges_to_the_mirror_caustic(mirror):
     for name, e in errs.items():
         assert e[1] < 0.75 * e[0] and e[2] < 0.75 * e[1], (name, e)
         assert e[2] < 0.25 * e[0], (name, e)
-    np.testing.assert_allclose(errs["sppm"], errs["ppm"], rtol=1e-6)   # fixed points: SPPM == PPM
 
 
 def test_learned_hook_with_unit_weights_is_uniform_pm(mirror):
@@ -106,6 +105,53 @@ def test_chunked_tracing_equals_one_launch(mirror):
     assert one.n_photons == many.n_photons > 0 and one.n_emitted == many.n_emitted == 5000
     for a, b in ((one.position, many.position), (one.flux, many.flux), (one.wi, many.wi)):
         np.testing.assert_array_equal(a.numpy(), b.numpy())
+
+
+def test_split_trace_slices_are_the_separately_traced_parts(mirror):
+    """A budget is traced once for PM and the progressive passes: each part's slice of the map
+    (boundaries across and inside launches, an empty-ish part) is, byte for byte, what tracing
+    that part's paths alone gives."""
+    ds = mirror[0]
+    sizes = [3000, 1, 5000, 2999, 700]
+    pm, starts = M.trace_split(ds, sizes, 11, chunk_paths=2048)
+    assert len(starts) == len(sizes) + 1 and starts[0] == 0 and starts[-1] == pm.n_photons
+    assert pm.n_emitted == sum(sizes) and np.all(np.diff(starts) >= 0)
+    offset = 0
+    for i, m in enumerate(sizes):
+        alone = M.trace_map(ds, m, 11, chunk_paths=1 << 20, path_offset=offset)
+        a, b = starts[i], starts[i + 1]
+        assert alone.n_photons == b - a
+        for whole, part in ((pm.position, alone.position), (pm.flux, alone.flux), (pm.normal, alone.normal),
+                            (pm.wi, alone.wi)):
+            np.testing.assert_array_equal(whole.numpy()[a:b], part.numpy())
+        offset += m
+
+
+def test_progressive_methods_share_the_trace_and_match_per_pass_tracing(mirror):
+    """PPM/APPM of a budget, computed together on slices of its one map, equal (bit for bit) the
+    same passes traced one by one; SPPM computed alone equals PPM (the reason SPPM takes PPM's
+    result when both are evaluated); the budget's wall split counts the shared trace once."""
+    from dpm_core.density import appm_pass, initial_radius, ppm_pass, progressive_init, radiance
+
+    ds, pts, _ = mirror
+    s = M.Settings(pass_paths=7000)
+    b = M.Budget(ds, pts, 30_001, seed=5, settings=s)
+    got = {k: b.progressive(k) for k in M.PROGRESSIVE}
+    assert b.wall["trace"] == got["ppm"].t_trace == got["appm"].t_trace > 0
+    assert b.wall["search"] == pytest.approx(got["ppm"].t_search + got["appm"].t_search)
+    assert got["sppm"].info["same_as"] == "ppm" and got["ppm"].info["passes"] == 5
+    for kind, step in (("ppm", ppm_pass), ("appm", appm_pass)):
+        st = progressive_init(pts.position, pts.normal, initial_radius(pts.camera, pts.position, s.radius_px),
+                              alpha=s.alpha, device="cpu")
+        offset = 0
+        for m in b.passes():
+            p = M.trace_map(ds, m, 5, s.chunk_paths, path_offset=offset)
+            step(st, p.position, p.flux, p.normal, n_emitted=m)
+            offset += m
+        np.testing.assert_array_equal(got[kind].radiance, radiance(st, pts.albedo))
+    alone = M.Budget(ds, pts, 30_001, seed=5, settings=s, progressive=("sppm",)).progressive("sppm")
+    assert "same_as" not in alone.info
+    np.testing.assert_array_equal(alone.radiance, got["ppm"].radiance)
 
 
 def test_calibration_grows_until_it_is_timed(mirror):
