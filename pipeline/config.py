@@ -207,6 +207,9 @@ class EvaluateConfig:
     # flip: ~1.4 s a 512x512 image with 6 exposures on the 2-core dev box (CPU only, no GPU path)
     metrics: list[str] = field(default_factory=lambda: ["relmse", "psnr", "ssim", "flip"])
     images: bool = True            # per-method EXR + PNG + error map for every budget
+    # processes scoring images and writing them while the device runs the next methods (timings
+    # unaffected: they hold no GIL of this process); -1 = auto: 0 on the CPU, else cores/2 up to 8
+    workers: int = field(default=-1, metadata=_range(-1, 256))
     plugins: list[str] = field(default_factory=list)  # "module:function" called to register learned methods
     # trained networks (paths or globs, e.g. data/models/*/model.safetensors), each evaluated as a
     # learned method at the K it was trained for (a one-network-for-every-K model: every k above)

@@ -10,7 +10,18 @@ ground truth (:mod:`dpm_core.eval.metrics`: relMSE, PSNR, SSIM, HDR-FLIP over sh
 Writes ``eval/<scene>/metrics.parquet`` and, with ``evaluate.images``, per method and budget
 ``eval/<scene>/<method>__<budget>.exr`` (RGB radiance), ``.png`` (tone-mapped with the ground
 truth's exposure) and ``_err.png`` (per-pixel relMSE, log colour scale); ``eval/<scene>/gt.png``;
-then all scenes' rows in ``eval/metrics.parquet`` and ``eval/metrics.csv``. Usage::
+then all scenes' rows in ``eval/metrics.parquet`` and ``eval/metrics.csv``.
+
+Where the time goes is logged per scene and written to ``eval/<scene>/timing.csv`` and
+``eval/timing.csv`` (also in the scene's manifest record), wall seconds per phase, each piece
+of work counted once (:class:`dpm_core.eval.methods.Budget`'s ``wall``): ``setup`` (scene,
+G-buffer and ground truth read, device scene built), ``warm_up``, ``calibrate``, ``trace``
+(every budget's photon map, traced once and shared by PM, PPM/SPPM/APPM and the learned
+methods), ``search`` (kNN per K, progressive gathers), ``estimate`` (kernel sums, networks,
+progressive radiance), ``metrics_images`` (scoring and image files, on this process's
+critical path) and ``metrics_images_cpu`` (the same work's own seconds: with
+``evaluate.workers`` > 0 it runs in worker processes while the device works on the next
+methods, and only the wait at the end of the scene is on the critical path). Usage::
 
     python -m pipeline.evaluate device=cuda evaluate.k=[50,500]
 """
@@ -20,6 +31,7 @@ from __future__ import annotations
 import glob
 import importlib
 import math
+import multiprocessing
 import os
 import platform
 import time
@@ -43,7 +55,13 @@ from .errors import UserError
 from .images import write_png
 from .stage import Stage, derive_seed, entry_point, log, select_scenes, stage_device, verify_inputs
 
+# OpenMP threads that spin-wait after a parallel region (torch's, flip-evaluator's) steal the cores
+# from the next library's threads: FLIP took 0.8 s instead of 0.1 s a 64x64 image after the networks
+# ran (measured). Passive waiting must be set before the first OpenMP runtime loads.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 NAME = "evaluate"
+PHASES = ("setup", "warm_up", "calibrate", "trace", "search", "estimate", "metrics_images", "metrics_images_cpu")
 EXTRA_PACKAGES = ("scipy", "matplotlib", "scikit-image", "flip-evaluator")
 
 
@@ -98,9 +116,69 @@ def _error_png(emap: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return (np.where(mask[..., None], rgb, 0.0) * 255 + 0.5).astype(np.uint8)
 
 
-def evaluate_scene(stage: Stage, sid: str, e, settings: M.Settings, methods: list[M.Method]) -> tuple[list, list, dict]:
+def _score(img: np.ndarray, gt: np.ndarray, mask: np.ndarray, metrics: tuple, scale: float, out: Path | None,
+           name: str, tag: str, paths: int) -> tuple[dict, list[str], float]:
+    """Metrics of one image and, with ``out``, its EXR, PNG and error map: ``(scores, files,
+    seconds)``. A plain function of arrays, so a worker process can run it."""
+    t0 = time.perf_counter()
+    scores = compute_metrics(img, gt, mask, metrics)
+    files = []
+    if out is not None:
+        write_exr(out / f"{name}__{tag}.exr", {"RGB": img}, {"method": name, "paths": paths})
+        write_png(out / f"{name}__{tag}.png", tonemap(img, scale, mask))
+        write_png(out / f"{name}__{tag}_err.png", _error_png(relmse_map(img, gt, mask), mask))
+        files = [f"{name}__{tag}{s}" for s in (".exr", ".png", "_err.png")]
+    return scores, files, time.perf_counter() - t0
+
+
+class _Inline:
+    """The executor interface, run at once in this process (``evaluate.workers=0``)."""
+
+    class _Done:
+        def __init__(self, value):
+            self._value = value
+
+        def result(self):
+            return self._value
+
+    def submit(self, fn, *args):
+        return self._Done(fn(*args))
+
+    def shutdown(self, wait=True):
+        pass
+
+
+def _worker_init(threads: int) -> None:
+    os.environ["OMP_NUM_THREADS"] = str(threads)   # read when flip-evaluator's OpenMP loads
+
+
+def make_pool(workers: int):
+    """Worker processes for scoring and image files (spawned: the parent holds a CUDA context),
+    each with its share of the cores for FLIP's OpenMP; ``workers=0``: inline."""
+    if workers <= 0:
+        return _Inline()
+    from concurrent.futures import ProcessPoolExecutor
+
+    threads = max(1, (os.cpu_count() or 1) // (workers + 1))
+    return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_worker_init, initargs=(threads,))
+
+
+def resolve_workers(workers: int, device: str) -> int:
+    """``evaluate.workers``; -1 = automatic: none on the CPU (the cores run the kernels being
+    timed), else half the cores up to 8 (scoring overlaps the device's work)."""
+    if workers >= 0:
+        return workers
+    return 0 if device == "cpu" else max(1, min(8, (os.cpu_count() or 2) // 2))
+
+
+def evaluate_scene(stage: Stage, sid: str, e, settings: M.Settings, methods: list[M.Method],
+                   pool=None) -> tuple[list, list, dict]:
     """Rows (one per method and budget), written files (relative to the run's ``eval/<sid>/``),
-    and the calibration record of one scene."""
+    and the calibration record of one scene, with its per-phase wall times (``timing``)."""
+    pool = pool if pool is not None else _Inline()
+    T = dict.fromkeys(PHASES, 0.0)
+    t0 = time.perf_counter()
     d, out = stage.scene_dir(sid), stage.out / "eval" / sid
     scene = load_scene(d / "scene.yaml")
     gb, _ = read_exr(d / "gbuffer.exr", ["position.XYZ", "normal.XYZ", "albedo.RGB", "mask.Y"])
@@ -111,39 +189,58 @@ def evaluate_scene(stage: Stage, sid: str, e, settings: M.Settings, methods: lis
                         f"(rerun gt)")
     dscene = build_device_scene(scene, stage.device)
     pts = M.Points(gb["position.XYZ"][mask], gb["normal.XYZ"][mask], gb["albedo.RGB"][mask], scene.camera, stage.device)
+    t1 = time.perf_counter()
     M.warm_up(dscene, pts, methods, settings)
+    t2 = time.perf_counter()
     rate, ppp, cal_paths = M.calibrate(dscene, int(e.calibration_paths), derive_seed(stage.cfg.seed, sid, NAME, "cal"),
                                        settings, float(e.calibration_s), int(e.max_paths))
+    T["setup"], T["warm_up"], T["calibrate"] = t1 - t0, t2 - t1, time.perf_counter() - t2
     budgets = [("time", float(t)) for t in e.time_budgets_s] + [("photons", float(p)) for p in e.photon_budgets]
     scale = exposure(gt, mask)
     write_png(out / "gt.png", tonemap(gt, scale, mask))
-    files, rows = ["gt.png"], []
+    files, rows, jobs = ["gt.png"], [], []
+    kinds = M.progressive_of(methods)
     for kind, value in budgets:
         paths = M.budget_paths(kind, value, rate, ppp, int(e.max_paths))
         clipped = paths >= int(e.max_paths)   # more paths than evaluate.max_paths allows
-        b = M.Budget(dscene, pts, paths, derive_seed(stage.cfg.seed, sid, NAME, kind, value), settings)
+        b = M.Budget(dscene, pts, paths, derive_seed(stage.cfg.seed, sid, NAME, kind, value), settings, kinds)
         tag = f"{kind}{value:g}"
         for m in methods:
             r = m.run(b)
+            ts = time.perf_counter()
             img = M.scatter(r.radiance, mask)
             if not np.isfinite(img).all():
                 raise RuntimeError(f"{sid}: {m.name} at {tag} gave non-finite radiance")
-            scores = compute_metrics(img, gt, mask, tuple(e.metrics))
+            jobs.append(pool.submit(_score, img, gt, mask, tuple(e.metrics), scale, out if e.images else None,
+                                    m.name, tag, paths))
             rows.append({"scene": sid, "method": m.name, "family": m.family, "k": r.info.get("k", 0),
                          "passes": r.info.get("passes", 0), "budget_kind": kind, "budget": value,
                          "paths": paths, "clipped": clipped, "photons": r.photons, "t_trace": r.t_trace, "t_search": r.t_search,
-                         "t_estimate": r.t_estimate, "t_total": r.t_total, **scores,
+                         "t_estimate": r.t_estimate, "t_total": r.t_total,
                          "image": f"{m.name}__{tag}" if e.images else ""})
-            if e.images:
-                write_exr(out / f"{m.name}__{tag}.exr", {"RGB": img}, {"method": m.name, "paths": paths})
-                write_png(out / f"{m.name}__{tag}.png", tonemap(img, scale, mask))
-                write_png(out / f"{m.name}__{tag}_err.png", _error_png(relmse_map(img, gt, mask), mask))
-                files += [f"{m.name}__{tag}{s}" for s in (".exr", ".png", "_err.png")]
-        log(NAME, f"{sid}: {tag}: {paths} paths{' (clipped at evaluate.max_paths)' if clipped else ''}, {rows[-1]['photons']} photons (last method), "
-                  + ", ".join(f"{x['method']} {x['relmse']:.3g}" for x in rows[-len(methods):]))
+            T["metrics_images"] += time.perf_counter() - ts
+        for phase in ("trace", "search", "estimate"):
+            T[phase] += b.wall[phase]
+    ts = time.perf_counter()
+    for row, job in zip(rows, jobs):   # in submission order: the same rows as scoring inline
+        scores, written, cpu_s = job.result()
+        scores = {k: scores[k] for k in METRICS}
+        row.update(scores)
+        files += written
+        T["metrics_images_cpu"] += cpu_s
+    T["metrics_images"] += time.perf_counter() - ts
+    for kind, value in budgets:
+        tag = f"{kind}{value:g}"
+        rs = [r for r in rows if r["budget_kind"] == kind and r["budget"] == value]
+        log(NAME, f"{sid}: {tag}: {rs[0]['paths']} paths{' (clipped at evaluate.max_paths)' if rs[0]['clipped'] else ''}, "
+                  f"{rs[-1]['photons']} photons (last method), " + ", ".join(f"{x['method']} {x['relmse']:.3g}" for x in rs))
+    rows = [{**{k: v for k, v in r.items() if k != "image"}, "image": r["image"]} for r in rows]   # column order
     _write_table(out / "metrics.parquet", rows)
-    return rows, files + ["metrics.parquet"], {"paths_per_s": rate, "photons_per_path": ppp,
-                                               "calibration_paths": cal_paths}
+    timing = {k: round(v, 4) for k, v in T.items()}
+    _write_table(out / "timing.parquet", [{"scene": sid, **timing}], out / "timing.csv")
+    log(NAME, f"{sid}: wall s by phase: " + ", ".join(f"{k} {v:.3g}" for k, v in timing.items()))
+    return rows, files + ["metrics.parquet", "timing.parquet", "timing.csv"], {
+        "paths_per_s": rate, "photons_per_path": ppp, "calibration_paths": cal_paths, "timing": timing}
 
 
 def _write_table(path: Path, rows: list[dict], csv: Path | None = None) -> None:
@@ -170,7 +267,9 @@ def run(cfg: DictConfig) -> None:
         methods = M.select(list(e.methods) + learned, settings)
     except ValueError as err:
         raise UserError(f"evaluate.methods: {err}") from None
-    hashed = {NAME: OmegaConf.to_container(e, resolve=True), "photons": settings.trace_kw,
+    # evaluate.workers only moves the scoring to other processes: the rows are the same
+    hashed = {NAME: {k: v for k, v in OmegaConf.to_container(e, resolve=True).items() if k != "workers"},
+              "photons": settings.trace_kw,
               "methods": {m.name: m.params for m in methods},   # learned methods' tags (weights)
               "seed": int(cfg.seed), "device": device}
     stage = Stage(NAME, cfg, hashed, device=device)
@@ -181,6 +280,26 @@ def run(cfg: DictConfig) -> None:
     if not todo:
         raise UserError(f"{stage.out / 'scenes'}: no scene has gt.exr (run the gt stage first)")
     done = 0
+    pool = make_pool(resolve_workers(int(e.workers), device))
+    try:
+        done = _run_scenes(stage, todo, e, settings, methods, pool)
+    finally:
+        pool.shutdown(wait=True)
+    tables = [pq.read_table(p) for p in sorted((stage.out / "eval").glob("*/metrics.parquet"))
+              if (stage.scene_dir(p.parent.name) / "gt.exr").is_file()]
+    rows = pa.concat_tables(tables, promote_options="default").to_pylist() if tables else []
+    _write_table(stage.out / "eval" / "metrics.parquet", rows, stage.out / "eval" / "metrics.csv")
+    timing = [pq.read_table(p) for p in sorted((stage.out / "eval").glob("*/timing.parquet"))
+              if p.parent.name in todo]
+    if timing:
+        _write_table(stage.out / "eval" / "timing.parquet", pa.concat_tables(timing).to_pylist(),
+                     stage.out / "eval" / "timing.csv")
+    stage.finish(hardware=hardware(device))
+    log(NAME, f"{done} evaluated, {len(todo) - done} up to date -> {stage.out / 'eval'}")
+
+
+def _run_scenes(stage: Stage, todo: list[str], e, settings: M.Settings, methods: list[M.Method], pool) -> int:
+    done = 0
     for sid in todo:
         d = stage.scene_dir(sid)
         inputs = {"scene": d / "scene.yaml", "gbuffer": d / "gbuffer.exr", "gt": d / "gt.exr"}
@@ -189,16 +308,11 @@ def run(cfg: DictConfig) -> None:
             stage.skipped(sid)
             continue
         t0 = time.time()
-        rows, files, cal = evaluate_scene(stage, sid, e, settings, methods)
+        rows, files, cal = evaluate_scene(stage, sid, e, settings, methods, pool)
         rel = [f"../../eval/{sid}/{f}" for f in files]   # outputs live under <out>/eval/<sid>/
         stage.record_scene(sid, inputs, rel, time.time() - t0, **cal)
         done += 1
-    tables = [pq.read_table(p) for p in sorted((stage.out / "eval").glob("*/metrics.parquet"))
-              if (stage.scene_dir(p.parent.name) / "gt.exr").is_file()]
-    rows = pa.concat_tables(tables, promote_options="default").to_pylist() if tables else []
-    _write_table(stage.out / "eval" / "metrics.parquet", rows, stage.out / "eval" / "metrics.csv")
-    stage.finish(hardware=hardware(device))
-    log(NAME, f"{done} evaluated, {len(todo) - done} up to date -> {stage.out / 'eval'}")
+    return done
 
 
 main = entry_point(run)

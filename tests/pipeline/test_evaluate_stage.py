@@ -184,3 +184,42 @@ def test_cli_bad_values_exit_2_with_one_line(tiny):
                             f"scenes.file={scene}", override], cwd=ROOT, capture_output=True, text=True, timeout=300)
         assert p.returncode == 2, (override, p.stderr[-2000:])
         assert p.stderr.strip().splitlines()[-1].startswith(msg), (override, p.stderr[-2000:])
+
+
+def test_phase_split_is_written_and_adds_up(tiny):
+    """eval/timing.csv: one row per scene, every phase, each piece of work counted once, so the
+    phases add up to no more than the scene's recorded wall time."""
+    import json
+
+    out, _ = tiny
+    rows = pacsv.read_csv(out / "eval" / "timing.csv").to_pylist()
+    assert [r["scene"] for r in rows] == ["glass_ball"]
+    from pipeline.evaluate import PHASES
+
+    t = rows[0]
+    assert set(PHASES) <= set(t) and all(t[p] >= 0 for p in PHASES) and t["trace"] > 0 and t["search"] > 0
+    rec = json.loads((out / "scenes" / "glass_ball" / "_manifest.json").read_text())["evaluate"]
+    critical = sum(t[p] for p in PHASES if p != "metrics_images_cpu")
+    assert rec["timing"] == {p: pytest.approx(t[p], abs=1e-4) for p in PHASES}
+    assert critical <= rec["wall_s"] + 1e-3
+    assert t["metrics_images_cpu"] <= t["metrics_images"] + 1e-3     # inline on the CPU: the same work
+
+
+def test_worker_processes_give_the_same_rows_and_images(tiny, tmp_path):
+    """evaluate.workers moves scoring and image files to other processes: the rows (times aside)
+    and the image bytes are those of scoring inline."""
+    import shutil
+
+    out, scene = tiny
+    got = {}
+    for workers in (0, 2):
+        dst = tmp_path / f"w{workers}"
+        shutil.copytree(out / "scenes", dst / "scenes")
+        cfg = make_cfg(dst, scene, {**EVAL, "methods": ["pm_cone", "appm"], "time_budgets_s": [],
+                                    "photon_budgets": [3000], "calibration_s": 0.0, "workers": workers})
+        run(cfg, "evaluate")
+        rows = pq.read_table(dst / "eval" / "metrics.parquet").to_pylist()
+        files = {p.name: p.read_bytes() for p in (dst / "eval" / "glass_ball").glob("*.png")}
+        got[workers] = ([{k: v for k, v in r.items() if not k.startswith("t_")} for r in rows], files)
+    assert got[0][0] == got[2][0] and len(got[0][0]) == 2
+    assert got[0][1] == got[2][1] and len(got[0][1]) == 1 + 2 * 2
