@@ -48,19 +48,29 @@ def _gt_section(out: Path, sid: str) -> list:
     try:
         scene = load_scene(d / "scene.yaml")
         gb, _ = read_exr(d / "gbuffer.exr", ["position.XYZ", "mask.Y"])
-        gt, meta = read_exr(d / "gt.exr", ["radius.Y"])
+        gt, meta = read_exr(d / "gt.exr", ["radius.Y", "RGB"])
         log_rows = np.loadtxt(d / "gt_convergence.csv", delimiter=",", skiprows=1, ndmin=2)
     except (OSError, ValueError) as e:
         return [("p", f"Ground-truth convergence unavailable: {e}")]
     m = gb["mask.Y"] > 0.5
-    c = summary.gt_convergence(gt["radius.Y"][m], pixel_footprint(scene.camera, gb["position.XYZ"][m]),
+    lit = m & (np.abs(gt["RGB"]).sum(2) > 0)   # unlit points keep the initial radius: not a convergence figure
+    c = summary.gt_convergence(gt["radius.Y"][lit], pixel_footprint(scene.camera, gb["position.XYZ"][lit]),
                                log_rows[:, 1] if log_rows.size else [], log_rows[:, 4] if log_rows.size else [])
-    return [("table", ["emitted paths", "passes", "final radius (px, median)", "final radius (px, p90)",
-                       "rel. L1 change, last doubling (bound: sum of logged changes)",
+    rec = ((read_json(d / "_manifest.json") or {}).get("gt") or {}).get("convergence") or {}
+    measured = rec.get("change_last_doubling")
+    r0 = rec.get("initial_radius_px")
+    return [("table", ["emitted paths", "passes", "initial radius (px)", "final radius (px, median of lit points)",
+                       "final radius (px, p90)", "rel. L1 change over the last doubling of paths (image at half the "
+                       "paths vs final)", "same, bound from the log (sum of logged changes)",
                        "rel. L1 change, last logged step"],
-             [[meta.get("n_emitted", "?"), meta.get("passes", "?"), summary.fmt(c["radius_px_median"]),
-               summary.fmt(c["radius_px_p90"]), summary.fmt(c["change_last_doubling"]),
-               summary.fmt(c["change_last_pass"])]])]
+             [[meta.get("n_emitted", "?"), meta.get("passes", "?"), summary.fmt(r0) if r0 is not None else "n/a",
+               summary.fmt(c["radius_px_median"]), summary.fmt(c["radius_px_p90"]),
+               summary.fmt(measured) if measured is not None else "n/a",
+               summary.fmt(c["change_last_doubling"]), summary.fmt(c["change_last_pass"])]]),
+            ("p", "A PPM ground truth is biased where its radius straddles a caustic edge; its uniform kernel has "
+                  "compact support, so pixels farther from an edge than the initial radius are not biased by it "
+                  "(measured against a closed form by benchmarks/gt_bias.py, table in docs/benchmarks.md). The change over the last doubling is what "
+                  "noise and the remaining radius shrink still move the image.")]
 
 
 def _measured(rows: list[dict], kind: str) -> list:

@@ -1,5 +1,6 @@
 """Stages trace + gt through the real CLI: closed-form mirror caustic, resume after SIGKILL."""
 
+import json
 import signal
 import subprocess
 import sys
@@ -89,6 +90,35 @@ def test_gt_killed_midway_resumes_to_identical_image(tmp_path):
     log_a = np.loadtxt(clean / "scenes/mirror_closed_form/gt_convergence.csv", delimiter=",", skiprows=1)
     log_b = np.loadtxt(killed / "scenes/mirror_closed_form/gt_convergence.csv", delimiter=",", skiprows=1)
     np.testing.assert_array_equal(log_a[:, :4], log_b[:, :4])   # all but the wall clock
+    rec = [json.loads((o / "scenes/mirror_closed_form/_manifest.json").read_text())["gt"]["convergence"]
+           for o in (clean, killed)]
+    assert rec[0] == rec[1] and rec[0]["half_emitted"] == 600_000
+
+
+def test_gt_records_its_convergence_over_the_last_doubling(tmp_path):
+    """The record's change over the last doubling is sum |L - L_half| / sum |L| with L_half the
+    image of a run of half the paths (the same passes), and its final radius is the gt.exr radius
+    in pixel footprints (median over the lit points)."""
+    from dpm_core.density import pixel_footprint
+    from dpm_core.scene import load_scene
+
+    src = _scene_file(tmp_path)
+    imgs = {}
+    for paths in (40_000, 80_000):
+        out = tmp_path / f"run{paths}"
+        run_cli("pipeline.run", "stages=[trace,gt]", f"scenes.file={src}", f"paths.out={out}", *NO_SETS,
+                f"gt.paths={paths}", "gt.paths_per_pass=10000", "gt.initial_radius_px=1.5")
+        imgs[paths] = _gt(out)
+    rec = json.loads((tmp_path / "run80000/scenes/mirror_closed_form/_manifest.json").read_text())["gt"]["convergence"]
+    full, half = (imgs[p][0]["RGB"].astype(np.float64) for p in (80_000, 40_000))
+    change = np.abs(full - half).sum() / np.abs(full).sum()
+    assert rec["half_emitted"] == 40_000 and rec["emitted"] == 80_000 and rec["initial_radius_px"] == 1.5
+    assert rec["change_last_doubling"] == pytest.approx(change, rel=1e-4) and 0 < change < 1
+    gb = imgs[80_000][2]
+    lit = (full.sum(2) > 0) & (gb["mask.Y"] > 0.5)
+    px = imgs[80_000][0]["radius.Y"][lit] / pixel_footprint(load_scene(src).camera, gb["position.XYZ"][lit])
+    assert rec["lit_points"] == lit.sum() > 100
+    assert rec["radius_px_median"] == pytest.approx(float(np.median(px)), rel=1e-5) and rec["radius_px_median"] < 1.5
 
 
 def test_gt_rejects_bad_config_and_missing_inputs(tmp_path):
@@ -151,3 +181,41 @@ def test_gt_ignores_a_corrupt_checkpoint_and_says_so(tmp_path):
     assert "gt_state.npz is damaged or from another config/G-buffer; starting over" in proc.stdout
     _, header, _ = _gt(tmp_path / "run")
     assert header["n_emitted"] == "40000" and not ckpt.exists()
+
+
+def test_half_paths_image_survives_the_checkpoint(tmp_path):
+    """A run killed after half its paths resumes with the half-paths image it had taken (the
+    checkpoint keeps it); a checkpoint without one (older runs) still resumes; a half image of the
+    wrong shape makes the checkpoint count as damaged."""
+    from types import SimpleNamespace
+
+    import warp as wp
+
+    from dpm_core.density import GroundTruth
+    from pipeline.gt import Half, _load_checkpoint, _save_checkpoint
+
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(-1, 1, (50, 1)), np.zeros((50, 1)), rng.uniform(-1, 1, (50, 1))].astype(np.float32)
+    up = np.tile(np.float32([0, 1, 0]), (50, 1))
+
+    def trace(n, seed, p):
+        r = np.random.default_rng(seed)
+        pos = np.c_[r.uniform(-1, 1, (n, 1)), np.zeros((n, 1)), r.uniform(-1, 1, (n, 1))].astype(np.float32)
+        a = lambda x: wp.array(x, dtype=wp.vec3, device="cpu")  # noqa: E731
+        return SimpleNamespace(position=a(pos), flux=a(np.ones((n, 3), np.float32)), normal=a(np.tile(up[:1], (n, 1))))
+
+    kw = dict(device="cpu", trace=trace, seed_of_pass=lambda p: p)
+    gt = GroundTruth(pts, up, 0.3, alpha=2 / 3, total_paths=4000, paths_per_pass=1000, max_stored=5, **kw)
+    half = Half()
+    for _ in range(3):
+        gt.step()
+        half.take(gt, np.ones(3))
+    assert half.emitted == 2000 and half.image.shape == (50, 3)
+    ckpt = tmp_path / "gt_state.npz"
+    _save_checkpoint(ckpt, gt, [], "k", half)
+    _, _, back = _load_checkpoint(ckpt, "k", **kw)
+    assert back.emitted == 2000 and np.array_equal(back.image, half.image)
+    _save_checkpoint(ckpt, gt, [], "k", Half())
+    assert _load_checkpoint(ckpt, "k", **kw)[2].image is None
+    _save_checkpoint(ckpt, gt, [], "k", Half(np.zeros((49, 3)), 2000))
+    assert _load_checkpoint(ckpt, "k", **kw) is None
