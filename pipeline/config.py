@@ -104,7 +104,12 @@ class GtConfig:
     # PPM's alpha: 2/3 as the YAML default always spelled it (10 digits), so that ground truths
     # stay byte-identical to those made before the typed configs
     alpha: float = field(default=0.6666666667, metadata=_range(0, 1, lo_open=True))
-    initial_radius_px: float = field(default=2.0, metadata=_range(0, 1e6, lo_open=True))  # pixel footprints
+    # Initial radius, pixel footprints. PPM's uniform kernel has compact support, so no pixel
+    # farther than this from a caustic edge is biased by it: 0.5 px keeps the mean |bias| over the
+    # 4 px around a sharp edge at 0.2-0.4% against 4-8% at 2 px (benchmarks/gt_bias.py, closed form;
+    # docs/benchmarks.md), for ~2x the per-pixel noise at the same paths (more paths buy it back).
+    # The smoke experiment keeps 2.0: its 32x32, 4e5-path ground truth is noise-limited.
+    initial_radius_px: float = field(default=0.5, metadata=_range(0, 1e6, lo_open=True))
     checkpoint_every_s: float = field(default=60.0, metadata=_range(0))
     log_every: int = field(default=1, metadata=_range(1))   # passes between convergence-log rows
 
@@ -204,11 +209,12 @@ class EvaluateConfig:
     max_passes: int = field(default=256, metadata=_range(1, 10**6))
     radius_px: float = field(default=4.0, metadata=_range(0, 1e6, lo_open=True))  # PPM/SPPM/APPM R0
     alpha: float = field(default=2.0 / 3.0, metadata=_range(0, 1, lo_open=True))
-    # flip: ~1.4 s a 512x512 image with 6 exposures on the 2-core dev box (CPU only, no GPU path)
+    # flip: CPU only, ~1.4 s a 512x512 image with 6 exposures on the 2-core dev box, 10-25 s on one
+    # thread with 9 (measured 2026-12-16, loaded box): evaluate.workers runs it beside the device
     metrics: list[str] = field(default_factory=lambda: ["relmse", "psnr", "ssim", "flip"])
     images: bool = True            # per-method EXR + PNG + error map for every budget
     # processes scoring images and writing them while the device runs the next methods (timings
-    # unaffected: they hold no GIL of this process); -1 = auto: 0 on the CPU, else cores/2 up to 8
+    # unaffected: they hold no GIL of this process); -1 = auto: 0 on the CPU, else cores - 2 up to 16
     workers: int = field(default=-1, metadata=_range(-1, 256))
     plugins: list[str] = field(default_factory=list)  # "module:function" called to register learned methods
     # trained networks (paths or globs, e.g. data/models/*/model.safetensors), each evaluated as a

@@ -18,6 +18,7 @@ trace:
 gt:
   paths: 400000
   paths_per_pass: 50000
+  initial_radius_px: 2.0   # not the 0.5 default: 8 passes at 32x32 are noise-limited, not edge-bias-limited
 shard:
   points_per_scene: 128
   k_max: 32
