@@ -166,10 +166,12 @@ def make_pool(workers: int):
 
 def resolve_workers(workers: int, device: str) -> int:
     """``evaluate.workers``; -1 = automatic: none on the CPU (the cores run the kernels being
-    timed), else half the cores up to 8 (scoring overlaps the device's work)."""
+    timed), else all cores but two, up to 16 (scoring overlaps the device's work; HDR-FLIP, one
+    thread each, is most of it: ~10 core-seconds a 512x512 image with 9 exposures, measured on the
+    dev box)."""
     if workers >= 0:
         return workers
-    return 0 if device == "cpu" else max(1, min(8, (os.cpu_count() or 2) // 2))
+    return 0 if device == "cpu" else max(1, min(16, (os.cpu_count() or 2) - 2))
 
 
 def evaluate_scene(stage: Stage, sid: str, e, settings: M.Settings, methods: list[M.Method],
@@ -285,17 +287,22 @@ def run(cfg: DictConfig) -> None:
         done = _run_scenes(stage, todo, e, settings, methods, pool)
     finally:
         pool.shutdown(wait=True)
-    tables = [pq.read_table(p) for p in sorted((stage.out / "eval").glob("*/metrics.parquet"))
-              if (stage.scene_dir(p.parent.name) / "gt.exr").is_file()]
-    rows = pa.concat_tables(tables, promote_options="default").to_pylist() if tables else []
-    _write_table(stage.out / "eval" / "metrics.parquet", rows, stage.out / "eval" / "metrics.csv")
-    timing = [pq.read_table(p) for p in sorted((stage.out / "eval").glob("*/timing.parquet"))
-              if p.parent.name in todo]
-    if timing:
-        _write_table(stage.out / "eval" / "timing.parquet", pa.concat_tables(timing).to_pylist(),
-                     stage.out / "eval" / "timing.csv")
+    _combine(stage, todo)
     stage.finish(hardware=hardware(device))
     log(NAME, f"{done} evaluated, {len(todo) - done} up to date -> {stage.out / 'eval'}")
+
+
+def _combine(stage: Stage, todo: list[str]) -> None:
+    """``eval/metrics.{parquet,csv}`` and ``eval/timing.{parquet,csv}`` from the scenes' tables:
+    rewritten after every scene, so a run stopped partway leaves a table of the scenes it did."""
+    ev = stage.out / "eval"
+    tables = [pq.read_table(p) for p in sorted(ev.glob("*/metrics.parquet"))
+              if (stage.scene_dir(p.parent.name) / "gt.exr").is_file()]
+    rows = pa.concat_tables(tables, promote_options="default").to_pylist() if tables else []
+    _write_table(ev / "metrics.parquet", rows, ev / "metrics.csv")
+    timing = [pq.read_table(p) for p in sorted(ev.glob("*/timing.parquet")) if p.parent.name in todo]
+    if timing:
+        _write_table(ev / "timing.parquet", pa.concat_tables(timing).to_pylist(), ev / "timing.csv")
 
 
 def _run_scenes(stage: Stage, todo: list[str], e, settings: M.Settings, methods: list[M.Method], pool) -> int:
@@ -311,6 +318,7 @@ def _run_scenes(stage: Stage, todo: list[str], e, settings: M.Settings, methods:
         rows, files, cal = evaluate_scene(stage, sid, e, settings, methods, pool)
         rel = [f"../../eval/{sid}/{f}" for f in files]   # outputs live under <out>/eval/<sid>/
         stage.record_scene(sid, inputs, rel, time.time() - t0, **cal)
+        _combine(stage, todo)
         done += 1
     return done
 

@@ -1,21 +1,56 @@
 #!/usr/bin/env bash
-# Issue 16 on the GPU: the six evaluation scenes (512x512) -> gt (1e9 paths) -> evaluate (every
-# classical method, the committed networks) -> report; then the shard benchmark if time is left.
+# Issue 16 on one GPU, one device command: the six evaluation scenes (512x512) -> G-buffers ->
+# ground truth -> evaluate (every classical method and the committed networks, data/models/) ->
+# report; wall time per stage printed and written to $OUT/timing.txt; results tarred under $OUT
+# (at most 8 files come back: 3 logs + up to 5 tar parts of 15 MB).
+#
+#   run: bash tools/gpu/eval.sh        (device: PYTHONPATH=/tmp/site holds the staged packages)
+#
+# Ground truth: GT_PATHS (default 4e9) emitted paths per scene in passes of 2^24 paths, initial
+# radius 0.5 px (the gt default; benchmarks/gt_bias.py: mean |bias| over the 4 px around a sharp
+# caustic edge 0.2-0.4%, against 4-8% at 2 px); 4x the paths of the 1e9 run buy back the smaller
+# radius's noise. A per-scene time budget guards the total; an unfinished scene says so.
+# Estimate on an H100 (measured pieces, docs/benchmarks.md "Evaluation (issue 16)"): G-buffers
+# ~50 s, gt ~80 s, evaluate ~2-3 min with the fused DPM inference (~7 min without), report
+# ~30 s. evaluate is stopped so that report + tar still fit in LIMIT_S (540 s): its tables are
+# rewritten after every scene, so a stop leaves the scenes it finished.
 set -u
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 R=data/runs/eval
+SCENES="glass_egg red_wine rings water_pool water_pool_deep complex_glass"
+GT_PATHS=${GT_PATHS:-4000000000}
+LIMIT_S=${LIMIT_S:-540}
 T0=$(date +%s)
-for s in glass_egg red_wine rings water_pool water_pool_deep complex_glass; do
-  python3 -m pipeline.run device=cuda 'stages=[trace,gt]' scenes.file=data/scenes/$s.yaml paths.out=$R \
-    trace.sets.train.seeds=0 trace.sets.eval.seeds=0 gt.paths=1000000000 gt.paths_per_pass=4194304 gt.log_every=8 2>&1 | grep "\[gt\].*paths in\|error" 
-done | tee $OUT/gt.log
-echo "gt: $(( $(date +%s) - T0 )) s" | tee -a $OUT/gt.log
-T1=$(date +%s)
-python3 -m pipeline.evaluate device=cuda paths.out=$R 'evaluate.models=[data/models/*/model.safetensors]' \
-  'evaluate.metrics=[relmse,psnr,ssim]' 'evaluate.time_budgets_s=[0.1,1.0]' 'evaluate.photon_budgets=[15000,1500000]' \
-  2>&1 | grep -v "^Warp\|^ \|^Module" | tail -30 | tee $OUT/evaluate.log
-echo "evaluate: $(( $(date +%s) - T1 )) s" | tee -a $OUT/evaluate.log
-python3 -m pipeline.report device=cuda paths.out=$R 2>&1 | tail -3 | tee -a $OUT/evaluate.log
-(cd $R && tar -cf - --exclude='*.exr' eval scenes/*/gt_preview.png scenes/*/gt_convergence.csv | split -b 15M - $OUT/eval.tar.)
-ls -la $OUT
-timeout 90 python3 benchmarks/shard.py --device cuda --photons 4000000 --queries 262144 --rows 65536 2>&1 | grep -v "^Warp\|^ *CUDA\|^   \|Kernel\|Devices" | tee $OUT/shard2.txt
+mark() { echo "$1: $(( $(date +%s) - $2 )) s (total $(( $(date +%s) - T0 )) s)" | tee -a $OUT/timing.txt; }
+quiet() { grep -v "^Warp\|^Module\|^   \|CUDA Toolkit\|Devices:\|Kernel cache"; }
+
+T=$(date +%s)
+for s in $SCENES; do   # imports each scene into the run folder and renders its G-buffer (no photon sets)
+  python3 -m pipeline.trace device=cuda scenes.file=data/scenes/$s.yaml paths.out=$R \
+    trace.sets.train.seeds=0 trace.sets.eval.seeds=0 2>&1 | quiet
+done > $OUT/gt.log
+mark "trace (G-buffers)" $T
+
+T=$(date +%s)
+python3 -m pipeline.gt device=cuda paths.out=$R gt.paths=$GT_PATHS gt.paths_per_pass=16777216 \
+  gt.log_every=16 gt.time_budget_s=40 2>&1 | quiet | grep "\[gt\]" | tee -a $OUT/gt.log
+mark "gt" $T
+
+T=$(date +%s)
+LEFT=$(( LIMIT_S - ($(date +%s) - T0) - 75 ))   # 75 s kept for report + tar
+timeout --signal=INT $LEFT python3 -m pipeline.evaluate device=cuda paths.out=$R \
+  'evaluate.models=[data/models/*/model.safetensors]' \
+  'evaluate.time_budgets_s=[0.1,1.0]' 'evaluate.photon_budgets=[15000,1500000]' 2>&1 | quiet | tee $OUT/evaluate.log
+mark "evaluate (limit $LEFT s)" $T
+
+T=$(date +%s)
+python3 -m pipeline.report paths.out=$R 2>&1 | quiet | tail -3 | tee -a $OUT/evaluate.log
+mark "report" $T
+
+T=$(date +%s)
+(cd $R && tar -cf - eval/report.md eval/report.html eval/*.csv eval/*.parquet eval/*/curves.png eval/*/grid.png \
+   eval/*/gt.png eval/*/timing.csv eval/*/metrics.parquet eval/*/*__photons1.5e+06.png \
+   scenes/*/gt_preview.png scenes/*/gt_convergence.csv scenes/*/_manifest.json stages/*/_manifest.json 2>/dev/null \
+   | split -b 15M - $OUT/eval.tar.)
+mark "tar" $T
+ls -la $OUT | tee -a $OUT/timing.txt
