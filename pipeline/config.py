@@ -107,7 +107,7 @@ class GtConfig:
     # Initial radius, pixel footprints. PPM's uniform kernel has compact support, so no pixel
     # farther than this from a caustic edge is biased by it: 0.5 px keeps the mean |bias| over the
     # 4 px around a sharp edge at 0.2-0.4% against 4-8% at 2 px (benchmarks/gt_bias.py, closed form;
-    # docs/benchmarks.md), for ~2x the per-pixel noise at the same paths (more paths buy it back).
+    # docs/benchmarks.md), for ~2.3x the per-pixel noise at the same paths (~5x the paths buy it back).
     # The smoke experiment keeps 2.0: its 32x32, 4e5-path ground truth is noise-limited.
     initial_radius_px: float = field(default=0.5, metadata=_range(0, 1e6, lo_open=True))
     checkpoint_every_s: float = field(default=60.0, metadata=_range(0))

@@ -5,20 +5,27 @@
 # (at most 8 files come back: 3 logs + up to 5 tar parts of 15 MB).
 #
 #   run: bash tools/gpu/eval.sh        (device: PYTHONPATH=/tmp/site holds the staged packages)
+#   a CPU dry run of the script itself: OUT=/tmp/o DEVICE=cpu SCENE_DIR=dir SCENES=name GT_PATHS=400000 \
+#     MODELS='[]' EVAL_ARGS='evaluate.k=[16] evaluate.pass_paths=5000' bash tools/gpu/eval.sh
 #
 # Ground truth: GT_PATHS (default 4e9) emitted paths per scene in passes of 2^24 paths, initial
 # radius 0.5 px (the gt default; benchmarks/gt_bias.py: mean |bias| over the 4 px around a sharp
-# caustic edge 0.2-0.4%, against 4-8% at 2 px); 4x the paths of the 1e9 run buy back the smaller
-# radius's noise. A per-scene time budget guards the total; an unfinished scene says so.
+# caustic edge 0.2-0.4%, against 4-8% at 2 px); 4x the paths of the 1e9 run buy back most of the
+# smaller radius's noise (2.3x at equal paths and 240 passes;
+# 4x the paths: ~3.2% against 2.8% per pixel there). A per-scene time budget guards the total.
 # Estimate on an H100 (measured pieces, docs/benchmarks.md "Evaluation (issue 16)"): G-buffers
-# ~50 s, gt ~80 s, evaluate ~2-3 min with the fused DPM inference (~7 min without), report
-# ~30 s. evaluate is stopped so that report + tar still fit in LIMIT_S (540 s): its tables are
+# ~50 s, gt ~80 s, evaluate ~3.5 min with the fused DPM inference and HDR-FLIP in 14 worker
+# processes (~5 min more without the fused kernel), report ~30 s. evaluate is stopped so that report + tar still fit in LIMIT_S (540 s): its tables are
 # rewritten after every scene, so a stop leaves the scenes it finished.
 set -u
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
-R=data/runs/eval
-SCENES="glass_egg red_wine rings water_pool water_pool_deep complex_glass"
+R=${RUN:-data/runs/eval}
+DEVICE=${DEVICE:-cuda}
+SCENE_DIR=${SCENE_DIR:-data/scenes}
+SCENES=${SCENES:-glass_egg red_wine rings water_pool water_pool_deep complex_glass}
 GT_PATHS=${GT_PATHS:-4000000000}
+MODELS=${MODELS:-[data/models/*/model.safetensors]}
+EVAL_ARGS=${EVAL_ARGS:-}
 LIMIT_S=${LIMIT_S:-540}
 T0=$(date +%s)
 mark() { echo "$1: $(( $(date +%s) - $2 )) s (total $(( $(date +%s) - T0 )) s)" | tee -a $OUT/timing.txt; }
@@ -26,21 +33,20 @@ quiet() { grep -v "^Warp\|^Module\|^   \|CUDA Toolkit\|Devices:\|Kernel cache"; 
 
 T=$(date +%s)
 for s in $SCENES; do   # imports each scene into the run folder and renders its G-buffer (no photon sets)
-  python3 -m pipeline.trace device=cuda scenes.file=data/scenes/$s.yaml paths.out=$R \
+  python3 -m pipeline.trace device=$DEVICE scenes.file=$SCENE_DIR/$s.yaml paths.out=$R \
     trace.sets.train.seeds=0 trace.sets.eval.seeds=0 2>&1 | quiet
 done > $OUT/gt.log
 mark "trace (G-buffers)" $T
 
 T=$(date +%s)
-python3 -m pipeline.gt device=cuda paths.out=$R gt.paths=$GT_PATHS gt.paths_per_pass=16777216 \
+python3 -m pipeline.gt device=$DEVICE paths.out=$R gt.paths=$GT_PATHS gt.paths_per_pass=16777216 \
   gt.log_every=16 gt.time_budget_s=40 2>&1 | quiet | grep "\[gt\]" | tee -a $OUT/gt.log
 mark "gt" $T
 
 T=$(date +%s)
 LEFT=$(( LIMIT_S - ($(date +%s) - T0) - 75 ))   # 75 s kept for report + tar
-timeout --signal=INT $LEFT python3 -m pipeline.evaluate device=cuda paths.out=$R \
-  'evaluate.models=[data/models/*/model.safetensors]' \
-  'evaluate.time_budgets_s=[0.1,1.0]' 'evaluate.photon_budgets=[15000,1500000]' 2>&1 | quiet | tee $OUT/evaluate.log
+timeout --signal=INT $LEFT python3 -m pipeline.evaluate device=$DEVICE paths.out=$R "evaluate.models=$MODELS" \
+  'evaluate.time_budgets_s=[0.1,1.0]' 'evaluate.photon_budgets=[15000,1500000]' $EVAL_ARGS 2>&1 | quiet | tee $OUT/evaluate.log
 mark "evaluate (limit $LEFT s)" $T
 
 T=$(date +%s)
