@@ -150,6 +150,13 @@ class _Inline:
 
 def _worker_init(threads: int) -> None:
     os.environ["OMP_NUM_THREADS"] = str(threads)   # read when flip-evaluator's OpenMP loads
+    import importlib
+
+    for name in ("flip_evaluator", "skimage.metrics", "matplotlib.colormaps"):   # seconds of imports, paid
+        try:                                                                    # while the scene is set up
+            importlib.import_module(name)
+        except ImportError:   # a metric that needs it raises when asked for, as inline
+            pass
 
 
 def make_pool(workers: int):
@@ -160,8 +167,11 @@ def make_pool(workers: int):
     from concurrent.futures import ProcessPoolExecutor
 
     threads = max(1, (os.cpu_count() or 1) // (workers + 1))
-    return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
                                initializer=_worker_init, initargs=(threads,))
+    for _ in range(workers):   # start the workers now (they import while the first scene loads)
+        pool.submit(int)
+    return pool
 
 
 def resolve_workers(workers: int, device: str) -> int:

@@ -14,8 +14,8 @@
 # smaller radius's noise (2.3x at equal paths and 240 passes;
 # 4x the paths: ~3.2% against 2.8% per pixel there). A per-scene time budget guards the total.
 # Estimate on an H100 (measured pieces, docs/benchmarks.md "Evaluation (issue 16)"): G-buffers
-# ~50 s, gt ~80 s, evaluate ~3.5 min with the fused DPM inference and HDR-FLIP in 14 worker
-# processes (~5 min more without the fused kernel), report ~30 s. evaluate is stopped so that report + tar still fit in LIMIT_S (540 s): its tables are
+# ~50 s, gt ~80 s, evaluate ~2 min with the fused DPM inference (~3.5 min with HDR-FLIP in 14
+# worker processes; ~5 min more without the fused kernel), report ~30 s. evaluate is stopped so that report + tar still fit in LIMIT_S (540 s): its tables are
 # rewritten after every scene, so a stop leaves the scenes it finished.
 set -u
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
@@ -43,10 +43,14 @@ python3 -m pipeline.gt device=$DEVICE paths.out=$R gt.paths=$GT_PATHS gt.paths_p
   gt.log_every=16 gt.time_budget_s=40 2>&1 | quiet | grep "\[gt\]" | tee -a $OUT/gt.log
 mark "gt" $T
 
+# HDR-FLIP needs flip-evaluator, which the device image lacks (stage its wheel into /tmp/site to
+# get it): without it the run scores relMSE, PSNR and SSIM and says so.
+METRICS=${METRICS:-$(python3 -c "import flip_evaluator" 2>/dev/null && echo "[relmse,psnr,ssim,flip]" || echo "[relmse,psnr,ssim]")}
+echo "metrics: $METRICS" | tee -a $OUT/timing.txt
 T=$(date +%s)
 LEFT=$(( LIMIT_S - ($(date +%s) - T0) - 75 ))   # 75 s kept for report + tar
 timeout --signal=INT $LEFT python3 -m pipeline.evaluate device=$DEVICE paths.out=$R "evaluate.models=$MODELS" \
-  'evaluate.time_budgets_s=[0.1,1.0]' 'evaluate.photon_budgets=[15000,1500000]' $EVAL_ARGS 2>&1 | quiet | tee $OUT/evaluate.log
+  'evaluate.time_budgets_s=[0.1,1.0]' 'evaluate.photon_budgets=[15000,1500000]' "evaluate.metrics=$METRICS" $EVAL_ARGS 2>&1 | quiet | tee $OUT/evaluate.log
 mark "evaluate (limit $LEFT s)" $T
 
 T=$(date +%s)
