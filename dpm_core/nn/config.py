@@ -59,6 +59,9 @@ class TrainConfig:
     amp: bool = False  # bfloat16 autocast of the network (CUDA); the estimator stays float32
     grad_clip: float | None = None  # max gradient norm, None = off
     on_bad_batch: str = "error"  # error: raise BadBatchError | skip: count it and go on
+    # How a step runs (the same step either way; benchmarks/train.py times and compares them):
+    compile: bool = False  # torch.compile the forward pass and the loss (and so their backward)
+    cuda_graphs: bool = False  # the whole step as one CUDA graph per batch shape (CUDA, one process)
 
     def __post_init__(self) -> None:
         if self.on_bad_batch not in ("error", "skip"):

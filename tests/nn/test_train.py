@@ -160,8 +160,7 @@ def _ddp_worker(rank, world, port, batches, steps, out):
     try:
         torch.set_num_threads(1)
         tr = new_trainer()
-        tr.model = torch.nn.parallel.DistributedDataParallel(tr.model)
-        tr.opt = torch.optim.Adam(tr.model.parameters(), lr=tr.cfg.lr)
+        tr.model = torch.nn.parallel.DistributedDataParallel(tr.model)  # the same parameters: Adam keeps them
         losses = []
         for i in range(steps):
             b = batches[i % len(batches)]
