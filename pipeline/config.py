@@ -164,17 +164,20 @@ MODEL_PRESETS = {
     "dpm_any_k": {"any_k": True, "k_range": [8, 500]},
 }
 
-# ``train``: the library's TrainConfig plus what only the stage needs. ``amp`` / ``compile``:
-# true | false | auto (on for CUDA, off on the CPU).
+# ``train``: the library's TrainConfig plus what only the stage needs. ``amp`` / ``compile`` /
+# ``cuda_graphs``: true | false | auto (on for CUDA, off on the CPU).
 TrainGroup = dataclasses.make_dataclass("TrainGroup", [
     ("name", Optional[str], field(default=None)),   # folder under <out>/models/; null = <arch>_k<K>
-    *_library_fields(TrainConfig, skip=("amp",)),
+    *_library_fields(TrainConfig, skip=("amp", "compile", "cuda_graphs")),
     ("amp", str, field(default="auto")),     # bfloat16 autocast of the network
+    # The whole step (checks, forward, backward, guarded Adam) replayed as one CUDA graph per batch
+    # shape: one process on CUDA (ignored under DDP). The same kernels as without, minus the launches.
+    ("cuda_graphs", str, field(default="auto")),
     ("batch_size", int, field(default=2000, metadata=_range(1, 10**7))),  # global, split over DDP ranks
     ("epochs", int, field(default=100, metadata=_range(1))),     # paper: 6000 (500 scenes x 512^2 points)
     ("max_steps", Optional[int], field(default=None, metadata=_range(1))),  # stop earlier (null: all epochs)
     ("time_budget_s", Optional[float], field(default=None, metadata=_range(0, lo_open=True))),  # stop after
-    ("compile", str, field(default="false")),
+    ("compile", str, field(default="false")),   # torch.compile of the forward pass and loss
     ("checkpoint_every", int, field(default=1000, metadata=_range(1))),   # steps (and one every epoch end)
     ("log_every", int, field(default=50, metadata=_range(1))),   # steps per CSV row
     ("num_workers", int, field(default=0, metadata=_range(0, 256))),  # DataLoader workers per rank

@@ -46,8 +46,9 @@ NAME = "train"
 LOG_COLUMNS = ("step", "epoch", "train_loss", "val_loss", "points_per_s", "wall_s")
 # Not in the hash: they do not change the loss curve (epochs/max_steps only say where it stops, so a
 # run with more epochs resumes the checkpoint of a shorter one).
+# cuda_graphs replays the same kernels.
 _UNHASHED = ("checkpoint_every", "log_every", "progress", "name", "num_workers", "epochs", "max_steps",
-             "time_budget_s")
+             "time_budget_s", "cuda_graphs")
 
 
 class ModelStage(Stage):
@@ -138,7 +139,8 @@ def run(cfg: DictConfig) -> None:
     train_ds, val_ds = _datasets(cfg, out / "shards", k, world, rank)
     mcfg = model_config(cfg, preprocessing_version(train_ds.infos[0]))
     tcfg = TrainConfig(lr=float(t.lr), loss=str(t.loss), mu=float(t.mu), grad_clip=t.grad_clip,
-                       amp=_auto(t.amp, device), on_bad_batch=str(t.on_bad_batch))
+                       amp=_auto(t.amp, device), on_bad_batch=str(t.on_bad_batch),
+                       compile=_auto(t.compile, device), cuda_graphs=_auto(t.cuda_graphs, device) and world == 1)
     hashed = {"model": mcfg.to_dict(), "k": k, "seed": int(cfg.seed), "world_size": world,
               "train": {key: v for key, v in OmegaConf.to_container(t, resolve=True).items() if key not in _UNHASHED},
               "shards": [[str(f.relative_to(out)), f.stat().st_size] for f in train_ds.files + val_ds.files]}
@@ -155,7 +157,7 @@ def run(cfg: DictConfig) -> None:
     torch.manual_seed(derive_seed(cfg.seed, NAME, name))  # the same initial weights on every rank
     model = build_model(mcfg).to(device)
     trainer = Trainer(model, tcfg, device)
-    loader = ShardLoader(train_ds)
+    loader = ShardLoader(train_ds, pin_memory=device.startswith("cuda"))  # copied without a host wait
     val_loader = ShardLoader(val_ds)
     history: list[list[float]] = []
     ckpt = stage.model_dir / "checkpoint.safetensors"
@@ -171,8 +173,6 @@ def run(cfg: DictConfig) -> None:
             torch.manual_seed(derive_seed(cfg.seed, NAME, name))
             model = build_model(mcfg).to(device)
             trainer = Trainer(model, tcfg, device)
-    if _auto(t.compile, device):
-        trainer.model = torch.compile(trainer.model)
     if world > 1:
         trainer.model = torch.nn.parallel.DistributedDataParallel(trainer.model)  # Adam keeps the same tensors
 
@@ -196,35 +196,47 @@ def run(cfg: DictConfig) -> None:
 
 def _train_loop(cfg, stage, trainer, loader, val_loader, history, checkpoint, rank, name) -> None:
     """Epochs until train.epochs (or train.max_steps): a CSV row every train.log_every steps,
-    validation and a checkpoint at each epoch end, a checkpoint every train.checkpoint_every."""
+    validation and a checkpoint at each epoch end, a checkpoint every train.checkpoint_every.
+    Steps are queued without waiting for the device (``Trainer.submit``) and read back
+    (``Trainer.flush``, which raises for a bad batch) only where the loop needs the exact step
+    count: at a log row, a checkpoint, the step limit, the time budget and the epoch end."""
     t = cfg.train
     max_steps = int(t.max_steps) if t.max_steps else None
     budget = float(t.time_budget_s) if t.time_budget_s else None   # wall seconds of this run
+    log_every, ckpt_every = int(t.log_every), int(t.checkpoint_every)
     tty = sys.stderr.isatty() and bool(t.progress) and rank == 0
     wall0 = history[-1][5] if history else 0.0
     t0, points, losses = time.time(), 0, []
     bar = tqdm(total=max_steps or int(t.epochs) * len(loader), initial=trainer.step, desc=f"train {name}",
                unit="step", file=sys.stderr, disable=not tty, dynamic_ncols=True)
     over = lambda: budget is not None and time.time() - t0 >= budget  # noqa: E731
+    stop = lambda: (max_steps and trainer.step >= max_steps) or over()  # noqa: E731
+    device = trainer.device
     while loader.state_dict()["epoch"] < int(t.epochs) and not (max_steps and trainer.step >= max_steps) \
             and not over():
         epoch = loader.state_dict()["epoch"]
         for batch in loader:
             where = f"{stage.out / 'shards/train'}: epoch {epoch} batch {loader.state_dict()['position']}"
-            loss = trainer.train_step(batch, where=where)
+            trainer.submit(batch.to(device, non_blocking=True), where=where)
             points += len(batch.radius) * int(os.environ.get("WORLD_SIZE", "1"))
-            if loss is not None:
-                losses.append(loss)
-                bar.update(1)
-            if trainer.step % int(t.log_every) == 0 and losses:
+            s = trainer.step  # queued steps counted: a skipped one is taken back by flush
+            if not (s % log_every == 0 or (ckpt_every and s % ckpt_every == 0) or stop()):
+                continue
+            done = trainer.flush()
+            losses += done
+            bar.update(len(done))
+            if trainer.step % log_every == 0 and losses:
                 el = time.time() - t0
                 history.append([trainer.step, epoch, sum(losses) / len(losses), math.nan, points / el, wall0 + el])
                 bar.set_postfix_str(f"loss {history[-1][2]:.4g}, {points / el:.3g} points/s")
                 losses = []
-            if int(t.checkpoint_every) and trainer.step % int(t.checkpoint_every) == 0:
+            if ckpt_every and trainer.step % ckpt_every == 0:
                 checkpoint(stage.model_dir / "checkpoint.safetensors")
-            if (max_steps and trainer.step >= max_steps) or over():
+            if stop():
                 break
+        done = trainer.flush()
+        losses += done
+        bar.update(len(done))
         val = trainer.evaluate(val_loader)
         el = time.time() - t0
         history.append([trainer.step, epoch, math.nan, val, points / max(el, 1e-9), wall0 + el])
@@ -235,10 +247,10 @@ def _train_loop(cfg, stage, trainer, loader, val_loader, history, checkpoint, ra
 
 
 def _auto(flag, device: str) -> bool:
-    """train.amp / train.compile: true, false, or auto (on for CUDA, off on the CPU)."""
+    """train.amp / compile / cuda_graphs: true, false, or auto (on for CUDA, off on the CPU)."""
     flag = str(flag).lower()
     if flag not in ("auto", "true", "false"):
-        raise UserError(f"train.amp/compile: expected true, false or auto, got {flag!r}")
+        raise UserError(f"train.amp/compile/cuda_graphs: expected true, false or auto, got {flag!r}")
     return device.startswith("cuda") if flag == "auto" else flag == "true"
 
 
