@@ -250,12 +250,12 @@ class Trainer:
                 msg = (f"{where or 'batch'}: step {step + 1}: {_first_bad(row[1:1 + n]) or 'another rank'}: "
                        f"NaN or inf in the input; not trained on")
                 if self.cfg.on_bad_batch == "error":
-                    self._stopped(step)
+                    self._stopped(step, out)
                     raise BadBatchError(msg)
                 self.skipped += 1
                 out.append(None)
             elif loss_bad:  # finite inputs: the network itself diverged
-                self._stopped(step)
+                self._stopped(step, out)
                 raise BadBatchError(f"{where or 'batch'}: step {step + 1}: loss: {value} from finite inputs "
                                     f"(the network diverged; lower train.lr or set train.grad_clip)")
             else:
@@ -265,9 +265,11 @@ class Trainer:
         self._done += [v for v in out if v is not None]
         return out
 
-    def _stopped(self, step: int) -> None:
-        """After a step that stopped training: the device skipped it and every later queued one."""
+    def _stopped(self, step: int, out: list) -> None:
+        """After a step that stopped training: the device skipped it and every later queued one.
+        The losses of the steps before it stay for ``flush``."""
         self.step = step
+        self._done += [v for v in out if v is not None]
         self._halted.zero_()
 
     def flush(self) -> list[float]:
