@@ -1,7 +1,9 @@
 """Training and inference speed of DPM and DPM-L beside the classical PM estimate.
 
 Training: steps/s and points/s (one Adam step on the mu-law loss, batch ``--batch``) for DPM and
-DPM-L at each K. Inference: time to predict ``--points`` shading points (network weights + the
+DPM-L at each K, for each way of running the step (``--train-modes``: eager with one host sync per
+step, eager queued, compiled, CUDA-graphed, compiled+graphed; ``dpm_core.nn.train``), with each
+variant's loss sequence against the eager one's. Inference: time to predict ``--points`` shading points (network weights + the
 Eqn. 2 sum, no grad) at each K, eager and ``torch.compile``d, beside the uniform-kernel PM
 estimate on the same K photons (the same tensors, w = 1). Synthetic inputs of the ShardBatch
 shapes (speed does not depend on the values). Reports the compiled-vs-eager max relative
@@ -65,14 +67,49 @@ def timed(fn, device, repeat):
     return best
 
 
+TRAIN_MODES = {  # name: (TrainConfig fields, how steps are issued)
+    "eager-sync": ({}, "train_step"),           # one host sync per step (Trainer.train_step)
+    "eager": ({}, "submit"),                     # queued steps, one sync at the end (Trainer.submit/flush)
+    "compiled": ({"compile": True}, "submit"),   # + torch.compile of the forward pass and the loss
+    "graphed": ({"cuda_graphs": True}, "submit"),  # + the whole step as one CUDA graph (CUDA only)
+    "compiled+graphed": ({"compile": True, "cuda_graphs": True}, "submit"),
+}
+
+
 def bench_train(arch, K, args):
-    torch.manual_seed(0)
-    tr = Trainer(build_model(preset(arch)).to(args.device), TrainConfig(amp=args.amp), args.device)
-    b = Batch(args.batch, K, args.device)
-    steps = args.train_steps
-    dt = timed(lambda: [tr.train_step(b) for _ in range(steps)], args.device, 1) / steps
-    return {"what": "train", "arch": arch, "k": K, "batch": args.batch, "steps_per_s": 1 / dt,
-            "points_per_s": args.batch / dt}
+    """Steps/s of each training-step variant on the same synthetic batches, and the largest
+    relative difference of its first ``--check-steps`` losses from the ``eager`` variant's (the
+    same initial weights and batches: every variant computes the same step, so this is rounding)."""
+    modes = [m for m in args.train_modes if args.device.startswith("cuda") or "graphed" not in m]
+    modes = [m for m in modes if args.compile or "compiled" not in m]
+    batches = [Batch(args.batch, K, args.device, seed=s) for s in range(4)]
+    ref, rows = None, []
+    for mode in ["eager"] + [m for m in modes if m != "eager"]:
+        kw, how = TRAIN_MODES[mode]
+        row = {"what": "train", "arch": arch, "k": K, "batch": args.batch, "mode": mode}
+        try:
+            torch.manual_seed(0)
+            tr = Trainer(build_model(preset(arch)).to(args.device), TrainConfig(amp=args.amp, **kw), args.device)
+            t0 = time.perf_counter()
+            losses = [tr.train_step(batches[i % len(batches)]) for i in range(args.check_steps)]  # + warm-up
+            sync(args.device)
+            row["setup_s"] = time.perf_counter() - t0  # compilation and graph capture included
+            if how == "submit":
+                run = lambda: ([tr.submit(batches[i % len(batches)]) for i in range(args.train_steps)], tr.flush())  # noqa: E731
+            else:
+                run = lambda: [tr.train_step(batches[i % len(batches)]) for i in range(args.train_steps)]  # noqa: E731
+            dt = timed(run, args.device, args.repeat) / args.train_steps
+            row.update(steps_per_s=1 / dt, points_per_s=args.batch / dt)
+            if mode == "eager":
+                ref = losses
+            elif ref is not None:
+                diff = max(abs(a - b) / abs(b) for a, b in zip(losses, ref))
+                row["max_rel_diff_vs_eager"] = f"{diff:.2g}"  # a string: main rounds floats to 4 decimals
+        except Exception as e:  # a variant this torch/device cannot run: say so, time the others
+            row["error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"
+        if mode in modes:
+            rows.append(row)
+    return rows
 
 
 def bench_infer(arch, K, args):
@@ -121,7 +158,11 @@ def main(argv=None):
     p.add_argument("--points", type=int, default=512 * 512)
     p.add_argument("--k", type=int, nargs="+", default=[50, 500])
     p.add_argument("--arch", nargs="+", default=["dpm", "dpm_l"])
-    p.add_argument("--train-steps", type=int, default=5)
+    p.add_argument("--train-steps", type=int, default=20, help="timed steps per repeat (training)")
+    p.add_argument("--check-steps", type=int, default=8,
+                   help="untimed first steps (warm-up, compilation, capture) whose losses are compared")
+    p.add_argument("--train-modes", nargs="+", default=list(TRAIN_MODES), choices=list(TRAIN_MODES),
+                   help="training-step variants (graphed ones on CUDA only, compiled ones unless --no-compile)")
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--amp", action="store_true", help="bfloat16 autocast (CUDA)")
     p.add_argument("--no-compile", dest="compile", action="store_false")
@@ -130,7 +171,7 @@ def main(argv=None):
     for K in args.k:
         rows = [bench_pm(K, args)]
         for arch in args.arch:
-            rows.append(bench_train(arch, K, args))
+            rows += bench_train(arch, K, args)
             rows += bench_infer(arch, K, args)
         for r in rows:
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}), flush=True)
