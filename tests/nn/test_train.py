@@ -169,6 +169,25 @@ def _ddp_worker(rank, world, port, batches, steps, out):
         losses.append(tr.evaluate([rows(b, slice(rank, None, world)) for b in batches]))
         if rank == 0:
             out.put(losses)
+        # NaN in rank 1's slice only: every rank stops (error) or skips (skip) on the same step,
+        # and none is left waiting in a collective
+        b = batches[0]
+        n = b.gt.shape[0] // world
+        mine = rows(b, slice(rank * n, (rank + 1) * n))
+        if rank == 1:
+            mine = dataclasses.replace(mine, flux=mine.flux.clone())
+            mine.flux[0, 0, 0] = float("nan")
+        tr.submit(mine, where=f"rank {rank}")
+        tr.submit(rows(batches[1], slice(rank * n, (rank + 1) * n)))
+        try:
+            tr.flush()
+            msg = None
+        except BadBatchError as e:
+            msg = str(e)
+        tr.cfg.on_bad_batch = "skip"
+        tr.submit(mine)
+        after = tr.flush() + [tr.train_step(rows(batches[2], slice(rank * n, (rank + 1) * n)))]
+        out.put((rank, msg, tr.step, tr.skipped, after))
         dist.barrier()  # no rank leaves (or hangs) before the others finish the epoch
     finally:
         dist.destroy_process_group()
@@ -189,6 +208,11 @@ def test_ddp_two_processes_match_one(batches):
     mp.start_processes(_ddp_worker, args=(2, port, batches, steps, q), nprocs=2, join=True, start_method="spawn")
     got = q.get()
     np.testing.assert_allclose(got, ref, rtol=2e-5)
+    bad = dict((r[0], r[1:]) for r in (q.get(), q.get()))
+    assert bad[1][0] == f"rank 1: step {steps + 1}: flux: NaN or inf in the input; not trained on"
+    assert bad[0][0] == f"rank 0: step {steps + 1}: another rank: NaN or inf in the input; not trained on"
+    assert bad[0][1:] == bad[1][1:] and bad[0][1] == steps + 1 and bad[0][2] == 1  # the same steps and skips
+    assert len(bad[0][3]) == 1 and math.isfinite(bad[0][3][0])
 
 
 # ------------------------------------------------------------------------------- the stage
