@@ -100,6 +100,8 @@ def bench_train(arch, K, args):
                 run = lambda: [tr.train_step(batches[i % len(batches)]) for i in range(args.train_steps)]  # noqa: E731
             dt = timed(run, args.device, args.repeat) / args.train_steps
             row.update(steps_per_s=1 / dt, points_per_s=args.batch / dt)
+            if "graphed" in mode:
+                row["graphs"] = tr.graphs  # 0: the capture failed (a warning says why) and it ran eager
             if mode == "eager":
                 ref = losses
             elif ref is not None:

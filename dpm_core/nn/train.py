@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import warnings
 from typing import NamedTuple
 
 import torch
@@ -208,10 +209,20 @@ class Trainer:
             return None
         key = (id(self.model), id(self.opt), t.k, self.cfg.amp,
                tuple((x.shape, x.dtype, x.device) for x in t[:-1]))
-        g = self._graphs.get(key)
-        if g is None and len(self._graphs) < MAX_GRAPHS:
-            g = self._graphs[key] = _StepGraph(self, t)
-        return g
+        if key not in self._graphs and len(self._graphs) < MAX_GRAPHS:
+            try:
+                self._graphs[key] = _StepGraph(self, t)
+            except Exception as e:  # noqa: BLE001  (nothing was applied: run this shape uncaptured)
+                warnings.warn(f"train.cuda_graphs: capture failed for batch shape {tuple(t.features.shape)}, "
+                              f"it runs without: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
+                self.opt.zero_grad(set_to_none=True)
+                self._graphs[key] = None
+        return self._graphs.get(key)
+
+    @property
+    def graphs(self) -> int:
+        """CUDA graphs captured and in use (one per batch shape)."""
+        return sum(g is not None for g in self._graphs.values())
 
     def submit(self, batch, where: str = "") -> None:
         """Queue one optimizer step on ``batch`` (this rank's slice) without waiting for the device.

@@ -232,7 +232,7 @@ def test_graphed_step_matches_eager_on_cuda(batches, mode):
     for i in range(6):
         graphed.submit(cuda[i % 4])
     np.testing.assert_allclose(graphed.flush(), ref, rtol=1e-6)
-    assert len(graphed._graphs) == 1
+    assert graphed.graphs == 1
     before = params(graphed)
     graphed.submit(with_nan(cuda[0], "n_emitted"))
     if mode == "error":
@@ -245,4 +245,4 @@ def test_graphed_step_matches_eager_on_cuda(batches, mode):
     assert graphed.train_step(cuda[1]) == pytest.approx(eager.train_step(cuda[1]), rel=1e-6)
     small = [dataclasses.replace(b, **{f: getattr(b, f)[:, :8] for f in ("features", "flux", "mask")}, k=8)
              for b in cuda[:2]]
-    assert math.isfinite(graphed.train_step(small[0])) and len(graphed._graphs) == 2
+    assert math.isfinite(graphed.train_step(small[0])) and graphed.graphs == 2
