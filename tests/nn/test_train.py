@@ -295,3 +295,55 @@ def test_stage_trains_resumes_and_refuses_another_architecture(tmp_path):
 
     with pytest.raises(ArtifactError, match=r"checkpoint\.state\.pt: model\.arch: checkpoint has 'dpm'"):
         stage.run(_stage_cfg(tmp_path, *common, "model=dpm_l", "train.name=dpm_k16", "train.epochs=4"))
+
+
+def test_stage_queues_steps_between_log_rows_and_stops_at_a_bad_batch(tmp_path):
+    """train.log_every=3: the steps between rows are read back once, and each row is the mean of
+    the same per-step losses as a run that reads every step; a NaN in a shard row stops the run
+    naming the epoch and batch (or, with on_bad_batch=skip, is counted and left out)."""
+    pytest.importorskip("dpm_core.nn.data")
+    import json
+
+    from pipeline import train as stage
+
+    _write_shards(tmp_path)
+    common = ["k=16", "train.batch_size=16", "train.lr=1e-3", "train.epochs=2", "train.checkpoint_every=4"]
+    every = tmp_path / "every"
+    every.mkdir()
+    (every / "shards").symlink_to(tmp_path / "shards")
+    stage.run(_stage_cfg(every, *common, "train.log_every=1"))
+    stage.run(_stage_cfg(tmp_path, *common, "train.log_every=3"))
+    per_step = [float(r["train_loss"]) for r in _log(every / "models" / "dpm_k16") if r["train_loss"]]
+    rows = _log(tmp_path / "models" / "dpm_k16")
+    trained = [(int(r["step"]), float(r["train_loss"])) for r in rows if r["train_loss"]]
+    assert len(per_step) == 12 and [s for s, _ in trained] == [3, 6, 9, 12]
+    for s, v in trained:
+        assert v == pytest.approx(sum(per_step[s - 3:s]) / 3, rel=1e-6)
+
+    # NaN in the ground truth of one training row (the second file's rows come in some batch)
+    bad = tmp_path / "bad"
+    (bad / "shards").mkdir(parents=True)
+    for split in ("train", "val"):
+        (bad / "shards" / split).mkdir()
+        for f in (tmp_path / "shards" / split).glob("*.parquet"):
+            (bad / "shards" / split / f.name).symlink_to(f)
+    import pyarrow.parquet as pq
+
+    f = bad / "shards" / "train" / "part-1.parquet"
+    table = pq.read_table(f.resolve())
+    gt = table.column("gt").to_pylist()
+    gt[5] = [float("nan")] * 3
+    f.unlink()
+    idx = table.schema.get_field_index("gt")
+    pq.write_table(table.set_column(idx, table.schema.field(idx), pa_array(gt, table.schema.field(idx).type)), f)
+    with pytest.raises(BadBatchError, match=r"shards/train: epoch 0 batch \d+: step \d+: gt: NaN or inf"):
+        stage.run(_stage_cfg(bad, *common, "train.log_every=3"))
+    stage.run(_stage_cfg(bad, *common, "train.log_every=3", "train.on_bad_batch=skip", "force=true"))
+    manifest = json.loads((bad / "models" / "dpm_k16" / "_manifest.json").read_text())
+    assert manifest["skipped_batches"] == 2 and manifest["steps"] == 10  # one bad batch per epoch
+
+
+def pa_array(values, type_):
+    import pyarrow as pa
+
+    return pa.array(values, type=type_)
