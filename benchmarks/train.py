@@ -88,6 +88,7 @@ def bench_train(arch, K, args):
         kw, how = TRAIN_MODES[mode]
         row = {"what": "train", "arch": arch, "k": K, "batch": args.batch, "mode": mode}
         try:
+            torch._dynamo.reset()  # a fresh compile per variant (no recompile limit across models)
             torch.manual_seed(0)
             tr = Trainer(build_model(preset(arch)).to(args.device), TrainConfig(amp=args.amp, **kw), args.device)
             t0 = time.perf_counter()
