@@ -68,9 +68,9 @@ def timed(fn, device, repeat):
 
 
 TRAIN_MODES = {  # name: (TrainConfig fields, how steps are issued)
-    "eager-sync": ({}, "train_step"),           # one host sync per step (Trainer.train_step)
-    "eager": ({}, "submit"),                     # queued steps, one sync at the end (Trainer.submit/flush)
-    "compiled": ({"compile": True}, "submit"),   # + torch.compile of the forward pass and the loss
+    "eager-sync": ({"cuda_graphs": False}, "train_step"),  # one host sync per step (Trainer.train_step)
+    "eager": ({"cuda_graphs": False}, "submit"),  # queued steps, one sync at the end (Trainer.submit/flush)
+    "compiled": ({"compile": True, "cuda_graphs": False}, "submit"),  # + torch.compile of forward and loss
     "graphed": ({"cuda_graphs": True}, "submit"),  # + the whole step as one CUDA graph (CUDA only)
     "compiled+graphed": ({"compile": True, "cuda_graphs": True}, "submit"),
 }

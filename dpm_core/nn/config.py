@@ -61,7 +61,9 @@ class TrainConfig:
     on_bad_batch: str = "error"  # error: raise BadBatchError | skip: count it and go on
     # How a step runs (the same step either way; benchmarks/train.py times and compares them):
     compile: bool = False  # torch.compile the forward pass and the loss (and so their backward)
-    cuda_graphs: bool = False  # the whole step as one CUDA graph per batch shape (CUDA, one process)
+    # The whole step as one CUDA graph per batch shape: CUDA and one process only (ignored on the
+    # CPU and under DDP), so on by default; the same kernels as without, minus the launch overhead.
+    cuda_graphs: bool = True
 
     def __post_init__(self) -> None:
         if self.on_bad_batch not in ("error", "skip"):

@@ -226,8 +226,8 @@ def test_graphed_step_matches_eager_on_cuda(batches, mode):
     """The captured step replays the eager step's kernels: the same losses (float32, no autocast),
     no host read per step, a bad batch caught and not trained on, a second K gets its own graph."""
     cuda = [b.to("cuda") for b in batches]
-    eager, graphed = new_trainer(device="cuda", on_bad_batch=mode), new_trainer(device="cuda", cuda_graphs=True,
-                                                                                on_bad_batch=mode)
+    eager = new_trainer(device="cuda", cuda_graphs=False, on_bad_batch=mode)
+    graphed = new_trainer(device="cuda", cuda_graphs=True, on_bad_batch=mode)
     ref = [eager.train_step(cuda[i % 4]) for i in range(6)]
     for i in range(6):
         graphed.submit(cuda[i % 4])
