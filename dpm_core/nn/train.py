@@ -165,6 +165,7 @@ class Trainer:
         self.skipped = 0
         self._pending: list[tuple[str, torch.Tensor]] = []  # (where, record) of queued steps
         self._done: list[float] = []                          # losses synced, not yet flushed
+        self._last: float | None = None                       # the outcome of the last synced step
         self._halted = torch.zeros((), dtype=torch.float32, device=self.device)  # 1: skip every later step
         self._skip = torch.zeros((), dtype=torch.float32, device=self.device)  # 1: skip this step
         self._forward = torch.compile(forward_loss) if cfg.compile else forward_loss
@@ -274,6 +275,7 @@ class Trainer:
                 out.append(value)
         self.step = step
         self._done += [v for v in out if v is not None]
+        self._last = out[-1]
         return out
 
     def _stopped(self, step: int, out: list) -> None:
@@ -295,7 +297,8 @@ class Trainer:
         over ranks (the global batch's loss), or None when the batch was bad and skipped. Steps
         queued by ``submit`` before it are synced too (their losses stay for ``flush``)."""
         self.submit(batch, where)
-        value = self._sync()[-1]
+        self._sync()
+        value = self._last  # (submit may have synced it already, at MAX_PENDING)
         if value is not None:
             self._done.pop()
         return value

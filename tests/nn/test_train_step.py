@@ -246,3 +246,18 @@ def test_graphed_step_matches_eager_on_cuda(batches, mode):
     small = [dataclasses.replace(b, **{f: getattr(b, f)[:, :8] for f in ("features", "flux", "mask")}, k=8)
              for b in cuda[:2]]
     assert math.isfinite(graphed.train_step(small[0])) and graphed.graphs == 2
+
+
+def test_train_step_after_many_queued_steps(batches, monkeypatch):
+    """submit syncs by itself every MAX_PENDING steps; train_step still returns its own loss."""
+    import dpm_core.nn.train as train
+
+    monkeypatch.setattr(train, "MAX_PENDING", 3)
+    tr, ref = new_trainer(), new_trainer()
+    want = [ref.train_step(batches[i % 4]) for i in range(6)]
+    tr.submit(batches[0])
+    tr.submit(batches[1])
+    assert tr.train_step(batches[2]) == want[2]  # the third: synced inside submit
+    tr.submit(batches[3])
+    assert tr.train_step(batches[0]) == want[4]
+    assert tr.flush() == want[:2] + [want[3]]
