@@ -1,10 +1,12 @@
 """Training and inference speed of DPM and DPM-L beside the classical PM estimate.
 
 Training: steps/s and points/s (one Adam step on the mu-law loss, batch ``--batch``) for DPM and
-DPM-L at each K, for each way of running the step (``--train-modes``: eager with one host sync per
-step, eager queued, compiled, CUDA-graphed, compiled+graphed; ``dpm_core.nn.train``), with each
-variant's loss sequence against the eager one's. Inference: time to predict ``--points`` shading points (network weights + the
-Eqn. 2 sum, no grad) at each K, eager and ``torch.compile``d, beside the uniform-kernel PM
+DPM-L at each K, for each way of running the step (``--train-modes``; ``dpm_core.nn.train``):
+legacy (the step before the queued one, restated: 9 host syncs a step), eager-sync (one sync a
+step), eager (queued, one sync at the end), compiled, graphed, compiled+graphed; each with its
+setup time and the largest relative difference of its first losses from eager's.
+Inference: time to predict ``--points`` shading points (network weights + the Eqn. 2 sum, no
+grad) at each K, eager and ``torch.compile``d, beside the uniform-kernel PM
 estimate on the same K photons (the same tensors, w = 1). Synthetic inputs of the ShardBatch
 shapes (speed does not depend on the values). Reports the compiled-vs-eager max relative
 difference of the radiance (the tolerance a compiled inference must meet: float32 rounding).
@@ -16,6 +18,7 @@ difference of the radiance (the tolerance a compiled inference must meet: float3
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
@@ -26,6 +29,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run from a checkout without install
 
+from dpm_core.nn.loss import mulaw, tonemapped_loss  # noqa: E402
 from dpm_core.nn.models import build_model, estimate_irradiance, preset  # noqa: E402
 from dpm_core.nn.train import Trainer, TrainConfig, predict  # noqa: E402
 
@@ -67,7 +71,37 @@ def timed(fn, device, repeat):
     return best
 
 
+class LegacyStep:
+    """The step as it was before the queued one (commit 5ec0773), restated for a same-run
+    baseline: one host sync per checked field and one for the loss, torch's default Adam."""
+
+    def __init__(self, model, cfg, device):
+        self.model, self.cfg = model, cfg
+        self.opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+        self.ctx = (lambda: torch.autocast("cuda", dtype=torch.bfloat16)) if cfg.amp and str(device).startswith("cuda") \
+            else contextlib.nullcontext
+
+    def train_step(self, b):
+        for name in ("features", "flux", "radius", "n_emitted", "n_photons", "albedo", "gt", "weight"):
+            x = getattr(b, name)
+            if name in ("features", "flux"):
+                x = torch.where(b.mask.unsqueeze(-1), x, torch.zeros((), dtype=x.dtype, device=x.device))
+            if not bool(torch.isfinite(x).all()):
+                return None
+        with self.ctx():
+            _, t = predict(self.model, b, self.cfg.mu)
+        loss = tonemapped_loss(t, mulaw(b.gt, self.cfg.mu), b.weight, self.cfg.loss)
+        value = float(loss.detach())
+        if not math.isfinite(value):
+            raise RuntimeError(f"loss {value}")
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        return value
+
+
 TRAIN_MODES = {  # name: (TrainConfig fields, how steps are issued)
+    "legacy": ({}, "legacy"),                     # the step before: 9 host syncs, default Adam
     "eager-sync": ({"cuda_graphs": False}, "train_step"),  # one host sync per step (Trainer.train_step)
     "eager": ({"cuda_graphs": False}, "submit"),  # queued steps, one sync at the end (Trainer.submit/flush)
     "compiled": ({"compile": True, "cuda_graphs": False}, "submit"),  # + torch.compile of forward and loss
@@ -90,7 +124,9 @@ def bench_train(arch, K, args):
         try:
             torch._dynamo.reset()  # a fresh compile per variant (no recompile limit across models)
             torch.manual_seed(0)
-            tr = Trainer(build_model(preset(arch)).to(args.device), TrainConfig(amp=args.amp, **kw), args.device)
+            model = build_model(preset(arch)).to(args.device)
+            cfg = TrainConfig(amp=args.amp, **kw)
+            tr = LegacyStep(model, cfg, args.device) if how == "legacy" else Trainer(model, cfg, args.device)
             t0 = time.perf_counter()
             losses = [tr.train_step(batches[i % len(batches)]) for i in range(args.check_steps)]  # + warm-up
             sync(args.device)
