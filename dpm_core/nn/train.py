@@ -330,6 +330,8 @@ class Trainer:
     # ------------------------------------------------------------------------------- state
 
     def state_dict(self) -> dict:
+        if self._pending and _world() > 1:  # syncing is a collective: one rank alone would hang
+            raise RuntimeError("Trainer.state_dict: queued steps; call flush() on every rank first")
         self._sync()  # the exact step count (and any bad batch raised before it is saved)
         return {"optimizer": self.opt.state_dict(), "step": self.step, "skipped": self.skipped}
 
