@@ -269,12 +269,16 @@ def run(cfg: DictConfig) -> None:
     e = cfg.evaluate
     settings = _settings(cfg, e)
     learned = []
+    flag = str(e.fused).lower()
+    if flag not in ("auto", "true", "false"):
+        raise UserError(f"evaluate.fused: expected true, false or auto, got {e.fused!r}")
+    fused = None if flag == "auto" else flag == "true"
     for pattern in e.models:   # trained networks: each a learned method at its K (any-K: every evaluate.k)
         files = sorted(glob.glob(str(Path(str(pattern)).expanduser())))
         if not files:
             raise UserError(f"evaluate.models: {pattern}: no such model file")
         for f in files:
-            learned += register_model(f, ks=tuple(int(k) for k in e.k), device=device)
+            learned += register_model(f, ks=tuple(int(k) for k in e.k), device=device, fused=fused)
     try:
         methods = M.select(list(e.methods) + learned, settings)
     except ValueError as err:

@@ -86,25 +86,30 @@ if triton is not None:
 
     @triton.jit
     def _rows(mask_ptr, pid, c, B, K, BQ: tl.constexpr, CH: tl.constexpr):
-        """The tile's photon rows of chunk ``c``: (flat row index [M] int64, valid [M], valid [BQ, CH])."""
-        q = (pid * BQ + tl.arange(0, BQ)).to(tl.int64)
-        i = (c * CH + tl.arange(0, CH)).to(tl.int64)
-        inside = (q[:, None] < B) & (i[None, :] < K)
-        row2 = q[:, None] * K + i[None, :]
-        m = tl.load(mask_ptr + row2, mask=inside, other=0) != 0
-        valid2 = inside & m
-        return tl.reshape(row2, (BQ * CH,)), tl.reshape(valid2, (BQ * CH,)), valid2, inside
+        """The tile's photon rows of chunk ``c``, flat (row r = point r // CH, photon c*CH + r % CH):
+        (row index [M] int64, clamped to a real row; valid [M] float 1/0; inside [M] bool: a real
+        (point, photon) slot). Built in one dimension and every address clamped into the arrays,
+        so no load can reach outside them whatever its mask."""
+        r = tl.arange(0, BQ * CH)
+        q = pid * BQ + r // CH
+        i = c * CH + r % CH
+        inside = (q < B) & (i < K)
+        row = tl.where(inside, q.to(tl.int64) * K + i, 0)
+        m = tl.load(mask_ptr + row, mask=inside, other=0) != 0
+        return row, (inside & m).to(tl.float32), inside
 
     @triton.jit
     def _extract(feat_ptr, row, valid, w1, b1, w2, b2, w3, b3,
                  H1: tl.constexpr, H2: tl.constexpr, C: tl.constexpr, DT: tl.constexpr, PREC: tl.constexpr):
         """The per-photon feature f [M, C] (0 on invalid rows)."""
         d = tl.arange(0, 16)
-        x = tl.load(feat_ptr + row[:, None] * 9 + d[None, :], mask=valid[:, None] & (d[None, :] < 9), other=0.0)
+        ok = valid > 0.5
+        x = tl.load(feat_ptr + row[:, None] * 9 + tl.minimum(d, 8)[None, :], mask=ok[:, None] & (d[None, :] < 9),
+                    other=0.0)
         h = _dense(x, w1, b1, 16, H1, DT, PREC, True)
         h = _dense(h, w2, b2, H1, H2, DT, PREC, True)
         f = _dense(h, w3, b3, H2, C, DT, PREC, True)
-        return tl.where(valid[:, None], f, 0.0)
+        return f * valid[:, None]
 
     @triton.jit
     def _per_rows(v, BQ: tl.constexpr, CH: tl.constexpr, N: tl.constexpr):
@@ -112,7 +117,7 @@ if triton is not None:
         return tl.reshape(tl.broadcast_to(v[:, None, :], (BQ, CH, N)), (BQ * CH, N))
 
     @triton.jit
-    def _predict(f, mx, mean, sb, row, valid, valid2, inside, flux_ptr, w_out,
+    def _predict(f, mx, mean, sb, row, valid, inside, flux_ptr, w_out,
                  wpf, wpm, wpa, wp2, bp2, wp3, bp3, zero_b,
                  BQ: tl.constexpr, CH: tl.constexpr, C: tl.constexpr, P1: tl.constexpr,
                  P2: tl.constexpr, DT: tl.constexpr, PREC: tl.constexpr, STORE_W: tl.constexpr,
@@ -127,14 +132,14 @@ if triton is not None:
         o = tl.sum(h * tl.load(wp3 + tl.arange(0, P2))[None, :], axis=1) + tl.load(bp3)
         # softplus as torch's (threshold 20), written with exp of a non-positive argument
         w = tl.maximum(o, 0.0) + tl.log(1.0 + tl.exp(-tl.abs(o)))
-        w = tl.where(o > 20.0, o, w)
-        w = tl.where(valid, w, 0.0)
+        w = tl.where(o > 20.0, o, w) * valid
         if STORE_W:
-            tl.store(w_out + row, w, mask=tl.reshape(inside, (BQ * CH,)))
+            tl.store(w_out + row, w, mask=inside)
         c4 = tl.arange(0, 4)
         if SUM:
-            phi = tl.load(flux_ptr + row[:, None] * 3 + c4[None, :], mask=valid[:, None] & (c4[None, :] < 3),
-                          other=0.0)
+            ok = valid > 0.5
+            phi = tl.load(flux_ptr + row[:, None] * 3 + tl.minimum(c4, 2)[None, :],
+                          mask=ok[:, None] & (c4[None, :] < 3), other=0.0)
             return tl.sum(tl.reshape(w[:, None] * phi, (BQ, CH, 4)), axis=1)
         return tl.zeros((BQ, 4), tl.float32)
 
@@ -147,27 +152,27 @@ if triton is not None:
                     PREC: tl.constexpr, SINGLE: tl.constexpr, PREDICT: tl.constexpr,
                     STORE_W: tl.constexpr, SUM: tl.constexpr, PB16: tl.constexpr, REP: tl.constexpr):
         pid = tl.program_id(0)
-        q = (pid * BQ + tl.arange(0, BQ)).to(tl.int64)
-        qin = q < B
+        qin = pid * BQ + tl.arange(0, BQ) < B
+        q = tl.where(qin, pid * BQ + tl.arange(0, BQ), 0).to(tl.int64)   # clamped into the arrays
         cc = tl.arange(0, C)
         if SINGLE:
-            row, valid, valid2, inside = _rows(mask_ptr, pid, 0, B, K, BQ, CH)
+            row, valid, inside = _rows(mask_ptr, pid, 0, B, K, BQ, CH)
             f = _extract(feat_ptr, row, valid, w1, b1, w2, b2, w3, b3, H1, H2, C, DT, PREC)
             f3 = tl.reshape(f, (BQ, CH, C))
             mx = tl.max(f3, axis=1)
             sm = tl.sum(f3, axis=1)
-            count = tl.sum(valid2.to(tl.float32), axis=1)
+            count = tl.sum(tl.reshape(valid, (BQ, CH)), axis=1)
         else:
             mx = tl.zeros((BQ, C), tl.float32)
             sm = tl.zeros((BQ, C), tl.float32)
             count = tl.zeros((BQ,), tl.float32)
             for c in range(0, NCH):
-                row, valid, valid2, inside = _rows(mask_ptr, pid, c, B, K, BQ, CH)
+                row, valid, inside = _rows(mask_ptr, pid, c, B, K, BQ, CH)
                 f = _extract(feat_ptr, row, valid, w1, b1, w2, b2, w3, b3, H1, H2, C, DT, PREC)
                 f3 = tl.reshape(f, (BQ, CH, C))
                 mx = tl.maximum(mx, tl.max(f3, axis=1))
                 sm += tl.sum(f3, axis=1)
-                count += tl.sum(valid2.to(tl.float32), axis=1)
+                count += tl.sum(tl.reshape(valid, (BQ, CH)), axis=1)
         mean = sm / tl.maximum(count, 1.0)[:, None]
         if PREDICT:
             # the scalars' part of the predictor's first layer and its bias, once per point
@@ -184,14 +189,14 @@ if triton is not None:
                 pb += _dense(me16, wpa, zero_b, C, P1, DT, PREC, False)
                 sb += tl.max(tl.reshape(pb, (BQ, REP, P1)), axis=1)
             if SINGLE:
-                acc = _predict(f, mx, mean, sb, row, valid, valid2, inside, flux_ptr, w_out,
+                acc = _predict(f, mx, mean, sb, row, valid, inside, flux_ptr, w_out,
                                wpf, wpm, wpa, wp2, bp2, wp3, bp3, zero_b, BQ, CH, C, P1, P2, DT, PREC, STORE_W, SUM, PB16)
             else:
                 acc = tl.zeros((BQ, 4), tl.float32)
                 for c in range(0, NCH):
-                    row, valid, valid2, inside = _rows(mask_ptr, pid, c, B, K, BQ, CH)
+                    row, valid, inside = _rows(mask_ptr, pid, c, B, K, BQ, CH)
                     f = _extract(feat_ptr, row, valid, w1, b1, w2, b2, w3, b3, H1, H2, C, DT, PREC)
-                    acc += _predict(f, mx, mean, sb, row, valid, valid2, inside, flux_ptr, w_out,
+                    acc += _predict(f, mx, mean, sb, row, valid, inside, flux_ptr, w_out,
                                     wpf, wpm, wpa, wp2, bp2, wp3, bp3, zero_b, BQ, CH, C, P1, P2, DT, PREC, STORE_W, SUM, PB16)
             c4 = tl.arange(0, 4)
             if SUM:
