@@ -15,8 +15,8 @@ difference of the radiance (the tolerance a compiled inference must meet: float3
     python benchmarks/train.py --device cuda --batch 2000 --points 262144 --k 50 500 --amp
     python benchmarks/train.py --device cuda --fused-only --precisions fp16 bf16 tf32 --tiles 4,64,4 1,64,8
 
-Fused rows (``dpm_core.nn.fused``, Triton) run where Triton can: CUDA, or the CPU interpreter
-(``TRITON_INTERPRET=1``, correctness only).
+Fused rows (``dpm_core.nn.fused``, Triton; ``--fused`` / ``--fused-only``) run where Triton can:
+CUDA, or the CPU interpreter (``TRITON_INTERPRET=1``, correctness only).
 """
 
 from __future__ import annotations
@@ -270,18 +270,23 @@ def main(argv=None):
     p.add_argument("--precisions", nargs="+", default=["fp16"], help="fused kernel: fp16 bf16 tf32 ieee")
     p.add_argument("--tiles", nargs="*", default=[], help="fused kernel tiles besides the default, "
                    "as points,rows,warps[,pb16] (e.g. 4,64,4 1,64,8 2,64,4,1)")
+    p.add_argument("--fused", action="store_true", help="also the fused kernel's rows (experimental: "
+                   "it faults on the GPU with padded neighbourhoods, docs/benchmarks.md)")
     p.add_argument("--fused-only", action="store_true", help="only the PM and fused-kernel rows")
     args = p.parse_args(argv)
     print(f"# device {args.device}, torch {torch.__version__}, threads {torch.get_num_threads()}", flush=True)
-    for K in args.k:
-        rows = [bench_pm(K, args)]
-        for arch in args.arch:
-            if not args.fused_only:
-                rows += bench_train(arch, K, args)
-                rows += bench_infer(arch, K, args)
-            rows += bench_fused(arch, K, args)
+    def emit(rows):   # as each group finishes: a crash later (a CUDA fault kills the process) keeps them
         for r in rows:
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}), flush=True)
+
+    for K in args.k:
+        emit([bench_pm(K, args)])
+        for arch in args.arch:
+            if not args.fused_only:
+                emit(bench_train(arch, K, args))
+                emit(bench_infer(arch, K, args))
+            if args.fused or args.fused_only:
+                emit(bench_fused(arch, K, args))
 
 
 if __name__ == "__main__":

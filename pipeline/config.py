@@ -223,9 +223,9 @@ class EvaluateConfig:
     # trained networks (paths or globs, e.g. data/models/*/model.safetensors), each evaluated as a
     # learned method at the K it was trained for (a one-network-for-every-K model: every k above)
     models: list[str] = field(default_factory=list)
-    # run the networks through the fused Triton kernel (dpm_core.nn.fused): auto = on CUDA where
-    # Triton is installed | true | false (layer by layer, the float32 eager model)
-    fused: str = "auto"
+    # run the networks through the fused Triton kernel (dpm_core.nn.fused): experimental, it faults
+    # on the GPU with padded neighbourhoods at K <= 64 (docs/benchmarks.md); false = layer by layer
+    fused: bool = False
 
 
 @dataclass

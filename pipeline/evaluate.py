@@ -269,10 +269,7 @@ def run(cfg: DictConfig) -> None:
     e = cfg.evaluate
     settings = _settings(cfg, e)
     learned = []
-    flag = str(e.fused).lower()
-    if flag not in ("auto", "true", "false"):
-        raise UserError(f"evaluate.fused: expected true, false or auto, got {e.fused!r}")
-    fused = None if flag == "auto" else flag == "true"
+    fused = bool(e.fused)
     for pattern in e.models:   # trained networks: each a learned method at its K (any-K: every evaluate.k)
         files = sorted(glob.glob(str(Path(str(pattern)).expanduser())))
         if not files:

@@ -28,14 +28,14 @@ def _sha(path: Path) -> str:
 
 
 def register_model(path: str | Path, ks: tuple[int, ...] = (50,), device: str = "cpu",
-                   name: str | None = None, fused: bool | None = None) -> list[str]:
+                   name: str | None = None, fused: bool = False) -> list[str]:
     """Register the network in ``path`` under ``name`` (default: its folder's name, e.g.
     ``dpm_k50``). A network trained for one K is registered at that K (from its header); a
     one-network-for-every-K model once per K of ``ks`` (``<name>@k<K>``). Returns the names.
 
-    ``fused`` (default: on CUDA where Triton is installed) runs the network through the fused
-    Triton kernel (``dpm_core.nn.fused``, float16 tensor-core products, ~1e-4 of the image's
-    peak from the float32 eager model: docs/benchmarks.md) instead of layer by layer."""
+    ``fused=True`` runs the network through the fused Triton kernel (``dpm_core.nn.fused``)
+    instead of layer by layer. Experimental and off by default: on the GPU it faults or
+    differs with padded neighbourhoods at K <= 64 (docs/benchmarks.md, ``tools/gpu/fused_check.py``)."""
     import torch
 
     from dpm_core.nn import fused as fused_kernel
@@ -45,8 +45,6 @@ def register_model(path: str | Path, ks: tuple[int, ...] = (50,), device: str = 
 
     path = Path(path)
     eager, header = load_model(path, device=device)
-    if fused is None:
-        fused = torch.device(device).type == "cuda" and fused_kernel.supported(device)
     net = {"model": fused_kernel.FusedNetwork(eager) if fused else eager}
     cfg, tag = eager.cfg, _sha(path) + ("-fused" if fused else "")
     name = name or path.parent.name

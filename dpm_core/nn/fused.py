@@ -31,6 +31,14 @@ in ``tests/nn/test_fused.py`` and ``benchmarks/train.py`` (docs/benchmarks.md).
 Runs on CUDA devices with Triton installed, and on the CPU under Triton's interpreter
 (``TRITON_INTERPRET=1``, how the tests run it; slow, for correctness only). ``supported(device)``
 says whether it can run; callers fall back to the eager model otherwise.
+
+**Status: experimental.** In the interpreter it matches the eager model in every case of
+``tests/nn/test_fused.py``; on an H200 (Triton 3.6.0, 2026-12-16) it matched on full
+neighbourhoods (K = 50, 262,144 points: 1e-4 of the peak, 3.65 ms on an H100) and at K = 500, but
+faulted (illegal address) or differed with padded neighbourhoods at K = 50
+(``tools/gpu/fused_check.py``), and DPM-L's tiles need more shared memory than the card has. The
+evaluation uses it only when asked (``evaluate.fused=true``). ``single_pass=False`` recomputes the
+extractor in a second pass even when one chunk holds all K rows.
 """
 
 from __future__ import annotations
@@ -240,7 +248,7 @@ class FusedNetwork:
     """
 
     def __init__(self, model: torch.nn.Module, precision: str = "fp16", tile: tuple | None = None,
-                 pb16: bool = False):
+                 pb16: bool = False, single_pass: bool = True):
         if triton is None:
             raise RuntimeError("dpm_core.nn.fused needs Triton (it ships with CUDA builds of torch)")
         if precision not in PRECISIONS:
@@ -248,6 +256,7 @@ class FusedNetwork:
         if not isinstance(model, (DPM, Direct)):
             raise TypeError(f"FusedNetwork: expected a DPM or Direct model, got {type(model).__name__}")
         self.model, self.cfg, self.precision, self.tile, self.pb16 = model, model.cfg, precision, tile, bool(pb16)
+        self.single_pass = bool(single_pass)
         self.direct = isinstance(model, Direct)
         dt = {"fp16": torch.float16, "bf16": torch.bfloat16}.get(precision, torch.float32)
         ext = [m for m in model.context.extractor if isinstance(m, torch.nn.Linear)]
@@ -294,7 +303,7 @@ class FusedNetwork:
             opt(flux if flux is None else flux.float().contiguous()), opt(s if s is None else s.float().contiguous()),
             *self.ext, *self.pred, self.zero_b, opt(w), opt(e), opt(ctx), B, K,
             NCH=nch, BQ=bq, CH=ch, H1=self.H1, H2=self.H2, C=self.C, P1=self.P1, P2=self.P2, DT=dt,
-            PREC=self.precision, SINGLE=nch == 1, PREDICT=predict, STORE_W=store_w,
+            PREC=self.precision, SINGLE=self.single_pass and nch == 1, PREDICT=predict, STORE_W=store_w,
             SUM=flux is not None, PB16=pb16 and bq <= 16, REP=max(1, 16 // bq), num_warps=warps)
         return w, e, ctx
 
