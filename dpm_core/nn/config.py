@@ -62,8 +62,8 @@ class TrainConfig:
     # How a step runs (the same step either way; benchmarks/train.py times and compares them):
     compile: bool = False  # torch.compile the forward pass and the loss (and so their backward)
     # The whole step as one CUDA graph per batch shape: CUDA and one process only (ignored on the
-    # CPU and under DDP), so on by default; the same kernels as without, minus the launch overhead.
-    cuda_graphs: bool = True
+    # CPU and under DDP); the same kernels as without, minus the launch overhead.
+    cuda_graphs: bool = False  # opt-in: never yet run on a GPU (docs/benchmarks.md, owed)
 
     def __post_init__(self) -> None:
         if self.on_bad_batch not in ("error", "skip"):
