@@ -165,50 +165,51 @@ def test_tiles_cover_any_k_and_refuse_bad_shapes():
     assert math.isfinite(float(net(x[:0], mask[:0], n[:0]).sum()))   # no points: empty output
 
 
-def test_evaluation_registers_the_fused_network():
-    """dpm_core.eval.learned runs a committed network through the kernel when asked (by default on
-    CUDA), under its own tag (its results are not the eager model's bit for bit)."""
+@pytest.fixture
+def eager_and_fused():
+    """The committed DPM K=50 registered twice as an evaluation method, eager and fused: the two
+    predict callables and their tags; unregistered afterwards."""
     from dpm_core.eval import methods
     from dpm_core.eval.learned import register_model
 
     path = ROOT / "data/models/dpm_k50/model.safetensors"
+    names = []
     try:
-        (eager,) = register_model(path, device=DEV, name="t_eager", fused=False)
-        (fast,) = register_model(path, device=DEV, name="t_fused", fused=True)
-        x, mask, _, n = inputs(16, 50, seed=11)
-        kw = dict(radius=None, n_emitted=1e6, n_photons=float(n[0]), k=50)
-        w_e = methods._LEARNED[eager][0](x, mask, **kw)
-        w_f = methods._LEARNED[fast][0](x, mask, **kw)
-        assert methods._LEARNED[fast][3] == methods._LEARNED[eager][3] + "-fused"
-        assert torch.allclose(w_f, w_e, rtol=2e-3, atol=1e-4)
+        names += register_model(path, device=DEV, name="t_eager", fused=False)
+        names += register_model(path, device=DEV, name="t_fused", fused=True)
+        yield [(methods._LEARNED[n][0], methods._LEARNED[n][3]) for n in names]
     finally:
-        for name in ("t_eager", "t_fused"):
+        for name in names:
             methods.unregister_learned(name)
 
 
-def test_evaluation_falls_back_to_eager_where_triton_fails(monkeypatch, caplog):
+def learned_inputs(B, seed):
+    x, mask, _, n = inputs(B, 50, seed=seed)
+    return x, mask, dict(radius=None, n_emitted=1e6, n_photons=float(n[0]), k=50)
+
+
+def test_evaluation_registers_the_fused_network(eager_and_fused):
+    """dpm_core.eval.learned runs a committed network through the kernel when asked, under its own
+    tag (its results are not the eager model's bit for bit)."""
+    (eager, tag_e), (fast, tag_f) = eager_and_fused
+    x, mask, kw = learned_inputs(16, seed=11)
+    assert tag_f == tag_e + "-fused"
+    assert torch.allclose(fast(x, mask, **kw), eager(x, mask, **kw), rtol=2e-3, atol=1e-4)
+
+
+def test_evaluation_falls_back_to_eager_where_triton_fails(monkeypatch, caplog, eager_and_fused):
     """A card with too little shared memory for a tile: Triton's error is said once and the eager
     network answers (the same weights as a plain eager registration)."""
     from triton.runtime.errors import OutOfResources
-
-    from dpm_core.eval import methods
-    from dpm_core.eval.learned import register_model
 
     def fail(self, *a):
         raise OutOfResources(1016832, 232448, "shared memory")
 
     monkeypatch.setattr(FusedNetwork, "__call__", fail)
-    path = ROOT / "data/models/dpm_k50/model.safetensors"
-    try:
-        (eager,) = register_model(path, device=DEV, name="t_eager", fused=False)
-        (fast,) = register_model(path, device=DEV, name="t_fused", fused=True)
-        x, mask, _, n = inputs(8, 50, seed=12)
-        kw = dict(radius=None, n_emitted=1e6, n_photons=float(n[0]), k=50)
-        with caplog.at_level("WARNING"):
-            w_f = methods._LEARNED[fast][0](x, mask, **kw)
-            w_f2 = methods._LEARNED[fast][0](x, mask, **kw)
-        assert torch.equal(w_f, methods._LEARNED[eager][0](x, mask, **kw)) and torch.equal(w_f2, w_f)
-        assert sum("eager from here on" in r.message for r in caplog.records) == 1
-    finally:
-        for name in ("t_eager", "t_fused"):
-            methods.unregister_learned(name)
+    (eager, _), (fast, _) = eager_and_fused
+    x, mask, kw = learned_inputs(8, seed=12)
+    with caplog.at_level("WARNING"):
+        w_f = fast(x, mask, **kw)
+        w_f2 = fast(x, mask, **kw)
+    assert torch.equal(w_f, eager(x, mask, **kw)) and torch.equal(w_f2, w_f)
+    assert sum("eager from here on" in r.message for r in caplog.records) == 1
