@@ -33,6 +33,7 @@ same decision and none is left waiting in the gradient all-reduce.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import warnings
 from typing import NamedTuple
@@ -43,11 +44,12 @@ import torch.distributed as dist
 from dpm_core.errors import InputError
 from dpm_core.nn.checkpoint import unwrap
 from dpm_core.nn.config import TrainConfig  # noqa: F401  (re-exported)
+from dpm_core.nn.data import ShardBatch
 from dpm_core.nn.loss import inverse_mulaw, mulaw, tonemapped_loss
 from dpm_core.nn.models import direct_log_scale, estimate_irradiance
 
 _CHECKED = ("features", "flux", "radius", "n_emitted", "n_photons", "albedo", "gt", "weight")
-_FIELDS = ("features", "flux", "mask", "radius", "n_emitted", "n_photons", "albedo", "gt", "weight")
+_FIELDS = tuple(f.name for f in dataclasses.fields(ShardBatch) if f.name != "k")   # the batch's tensors
 MAX_PENDING = 256   # queued steps before ``submit`` syncs by itself (bounds memory and error latency)
 MAX_GRAPHS = 4      # CUDA graphs kept per trainer (one per batch shape and K)
 _WARMUP = 3         # uncaptured steps before a capture (lazy state, cuBLAS handles); never applied
@@ -57,19 +59,11 @@ class BadBatchError(InputError):
     """A batch with NaN/inf in a field, or a non-finite loss; the message names where and which."""
 
 
-class Tensors(NamedTuple):
-    """A batch's tensors (the ShardBatch fields) and its K: what one step reads."""
+class Tensors(NamedTuple("_Tensors", [(name, torch.Tensor) for name in _FIELDS] + [("k", int)])):
+    """A batch's tensors (the ShardBatch fields, declared there once) and its K: what one step
+    reads, as a NamedTuple (hashable shapes for the CUDA-graph key, a pytree for torch.compile)."""
 
-    features: torch.Tensor
-    flux: torch.Tensor
-    mask: torch.Tensor
-    radius: torch.Tensor
-    n_emitted: torch.Tensor
-    n_photons: torch.Tensor
-    albedo: torch.Tensor
-    gt: torch.Tensor
-    weight: torch.Tensor
-    k: int
+    __slots__ = ()
 
     @classmethod
     def of(cls, batch) -> "Tensors":
