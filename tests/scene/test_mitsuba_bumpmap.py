@@ -23,12 +23,7 @@ from dpm_core.scene import Mesh, Quad, SceneError, Sphere, load_scene
 from dpm_core.scene.mitsuba import load_mitsuba, write_imported
 from dpm_core.scene.texture import srgb_to_linear
 
-ROOT = Path(__file__).resolve().parents[2]
-SENSOR = """<sensor type="perspective"><float name="fov" value="60"/>
-  <transform name="to_world"><lookat origin="0, 0, 5" target="0, 0, 0" up="0, 1, 0"/></transform>
-  <film type="hdrfilm"><integer name="width" value="8"/><integer name="height" value="8"/></film></sensor>"""
-LIGHT = """<shape type="rectangle"><transform name="to_world"><translate z="-3"/></transform>
-  <emitter type="area"><rgb name="radiance" value="1"/></emitter></shape>"""
+from scene.test_mitsuba import LIGHT, ROOT, SENSOR  # the shared sensor and light
 
 
 RAW = '<boolean name="raw" value="true"/>'
