@@ -90,11 +90,6 @@ def _first_bad(flags) -> str | None:
     return next((name for name, f in zip(_CHECKED, flags) if f), None)
 
 
-def first_bad_field(batch) -> str | None:
-    """The first field of ``_CHECKED`` holding NaN/inf in a real photon or point, or None (one sync)."""
-    return _first_bad(bad_flags(batch).tolist())
-
-
 def predict(model: torch.nn.Module, batch, mu: float = 5000.0) -> tuple[torch.Tensor, torch.Tensor]:
     """(radiance L [B,3] W m^-2 sr^-1, its mu-law tone map [B,3]) for a batch, float32."""
     cfg = unwrap(model).cfg
