@@ -257,6 +257,7 @@ class FusedNetwork:
             raise TypeError(f"FusedNetwork: expected a DPM or Direct model, got {type(model).__name__}")
         self.model, self.cfg, self.precision, self.tile, self.pb16 = model, model.cfg, precision, tile, bool(pb16)
         self.single_pass = bool(single_pass)
+        self.mask_dtype = torch.int8   # of the mask the kernel reads (any dtype: it tests != 0)
         self.direct = isinstance(model, Direct)
         dt = {"fp16": torch.float16, "bf16": torch.bfloat16}.get(precision, torch.float32)
         ext = [m for m in model.context.extractor if isinstance(m, torch.nn.Linear)]
@@ -299,7 +300,7 @@ class FusedNetwork:
         dt = {"fp16": tl.float16, "bf16": tl.bfloat16}.get(self.precision, tl.float32)
         opt = lambda t: dummy if t is None else t  # noqa: E731
         _dpm_kernel[(triton.cdiv(B, bq),)](
-            features.float().contiguous(), mask.to(torch.int8).contiguous(),
+            features.float().contiguous(), mask.to(self.mask_dtype).contiguous(),
             opt(flux if flux is None else flux.float().contiguous()), opt(s if s is None else s.float().contiguous()),
             *self.ext, *self.pred, self.zero_b, opt(w), opt(e), opt(ctx), B, K,
             NCH=nch, BQ=bq, CH=ch, H1=self.H1, H2=self.H2, C=self.C, P1=self.P1, P2=self.P2, DT=dt,

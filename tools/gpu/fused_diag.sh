@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# Localise the fused kernel's GPU defect (docs/benchmarks.md, "Fused inference kernel"): each
+# variant of tools/gpu/fused_check.py in its own process (an illegal address ends the CUDA
+# context), then compute-sanitizer on the first failing case if the image has it; the failing
+# kernel's Triton IR/PTX is tarred to $OUT/fused_ir.tar. Output: $OUT/fused_diag.txt.
+#   run: bash tools/gpu/fused_diag.sh        (PYTHONPATH as in tools/gpu/eval.sh)
+set -u
+export PYTHONUNBUFFERED=1 CUDA_LAUNCH_BLOCKING=1
+C=tools/gpu/fused_check.py
+log=$OUT/fused_diag.txt
+one() {  # one variant: its arguments, then its result line or the last line of its error
+  local r; r=$(timeout 60 python3 $C "$@" 2>&1 | grep -v "^Warp\|^   " | tail -1)
+  echo "$* => $r" | tee -a $log
+}
+nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee -a $log
+TRITON_CACHE_DIR=/tmp/tc_fail one dpm_k50 1001 50
+one dpm_k50 1001 50 --full
+one dpm_k50 1024 50 --full
+one dpm_k50 1024 50
+one dpm_k50 1001 50 --multi-pass
+one dpm_k50 1001 50 --precision ieee
+one dpm_k50 1001 50 --mask-dtype float32
+one dpm_k50 1001 64
+one direct_k50 1001 50 --mask-dtype float32
+one dpm_k500 1001 500
+CS=$(command -v compute-sanitizer || ls /usr/local/cuda*/bin/compute-sanitizer 2>/dev/null | head -1)
+if [ -n "$CS" ]; then
+  timeout 90 $CS --tool memcheck --show-backtrace no python3 $C dpm_k50 1001 50 2>&1 | grep -v "^Warp" | head -40 >> $log
+else
+  echo "no compute-sanitizer in the image" | tee -a $log
+fi
+tar -C /tmp -cf $OUT/fused_ir.tar tc_fail 2>/dev/null
