@@ -1,10 +1,15 @@
-"""Progressive-photon-mapping ground truth as one object: state, pass schedule, checkpoints.
+"""Progressive-photon-mapping ground truth as one object: state, pass schedule, checkpoints,
+convergence.
 
 ``GroundTruth`` runs PPM (``progressive.ppm_pass``, float64 state) at fixed shading points over
 ``n_passes = ceil(total_paths / paths_per_pass)`` passes; pass p traces ``paths_of_pass(p)`` fresh
 light paths (``paths_per_pass``, the last pass the remainder) with the seed ``seed_of_pass(p)``,
 gathers them and updates the state. Because pass p's photons depend only on (seed, scene, p),
 a run resumed from ``to_dict()`` reaches the same state, bit for bit, as an unbroken one.
+
+Convergence over the last doubling of paths: ``record_half`` keeps the image L_half after the
+first pass that reached half the paths (``half_image``, checkpointed with the state), and
+``convergence`` compares the final image with it and reads the final radius in pixel footprints.
 
 The density layer knows no renderer: photons come from the ``trace`` callable,
 ``trace(n_paths, seed, pass_index)``, returning an object whose ``position``, ``flux`` and
@@ -82,6 +87,8 @@ class GroundTruth:
         self.n_passes = pass_schedule(total_paths, paths_per_pass, max_stored)
         self.total_paths, self.paths_per_pass, self.max_stored = int(total_paths), int(paths_per_pass), int(max_stored)
         self.trace, self.seed_of_pass = trace, seed_of_pass
+        self.half_image: np.ndarray | None = None  # L_half, [Q,3] float64 W m^-2 sr^-1 (``record_half``)
+        self.half_emitted = 0                      # the paths emitted when it was taken
 
     # ------------------------------------------------------------------ schedule
 
@@ -128,13 +135,24 @@ class GroundTruth:
         ``albedo`` scalar, [3] or [Q,3]; ``n_emitted_total`` defaults to the paths emitted."""
         return radiance(self.state, albedo, n_emitted_total)
 
+    def record_half(self, albedo) -> None:
+        """Keep ``radiance(albedo)`` as ``half_image`` (and ``half_emitted``) once the passes done
+        have emitted at least half of ``total_paths``; call it after every ``step`` (before half, and
+        once an image is kept, it does nothing). A run resumed past half from a checkpoint without
+        one (older checkpoints) takes it at its next pass instead."""
+        if self.half_image is None and 2 * self.n_emitted >= self.total_paths:
+            self.half_image, self.half_emitted = self.radiance(albedo), self.n_emitted
+
     # ------------------------------------------------------------------ checkpoints
 
     def to_dict(self) -> dict:
-        """Everything needed to resume, as numpy arrays: the state's (``ProgressiveState.to_dict``)
-        and the schedule's (``total_paths``, ``paths_per_pass``, ``max_stored``, 0-d int64)."""
+        """Everything needed to resume, as numpy arrays: the state's (``ProgressiveState.to_dict``),
+        the schedule's (``total_paths``, ``paths_per_pass``, ``max_stored``, 0-d int64) and, once
+        ``record_half`` kept it, ``half_image`` ([Q,3] float64) and ``half_emitted`` (0-d int64)."""
         d = self.state.to_dict()
         d.update({name: np.asarray(getattr(self, name), np.int64) for name in SCHEDULE})
+        if self.half_image is not None:
+            d.update(half_image=self.half_image, half_emitted=np.asarray(self.half_emitted, np.int64))
         return d
 
     @classmethod
@@ -142,7 +160,8 @@ class GroundTruth:
                   source: str = "checkpoint") -> "GroundTruth":
         """The object ``to_dict`` saved, continuing at its next pass. ``d``: a dict or an
         ``np.load`` archive. A missing array, a wrong shape or dtype, or counters that contradict
-        the schedule raise ``ArtifactError`` naming ``source`` and the array."""
+        the schedule raise ``ArtifactError`` naming ``source`` and the array. The half image is
+        optional (without it, ``record_half`` takes one at the next pass)."""
         arrays = check_checkpoint(d, source)
         try:
             n_passes = pass_schedule(*(int(arrays[name]) for name in SCHEDULE))
@@ -157,7 +176,40 @@ class GroundTruth:
         if n_emitted != gt.emitted_after(passes):
             raise ArtifactError(f"{source}: n_emitted: expected {gt.emitted_after(passes)} after {passes} "
                                 f"passes of the schedule, got {n_emitted}")
+        if "half_image" in arrays:
+            half = int(arrays["half_emitted"])
+            if not gt.total_paths <= 2 * half <= 2 * n_emitted:
+                raise ArtifactError(f"{source}: half_emitted: expected {math.ceil(gt.total_paths / 2)}..{n_emitted} "
+                                    f"(half of total_paths .. n_emitted), got {half}")
+            gt.half_image, gt.half_emitted = arrays["half_image"], half
         return gt
+
+
+def convergence(gt: GroundTruth, albedo, footprint: np.ndarray) -> dict:
+    """How converged ``gt`` is, as a dict:
+
+    - ``radius_px_median``, ``radius_px_p90``: the final radius R in pixel footprints
+      (``footprint``: [Q] m per shading point, e.g. ``pixel_footprint``), median and 90th
+      percentile over the lit shading points, those with non-zero radiance (an unlit point keeps
+      its initial radius, which says nothing of convergence); ``lit_points``: how many.
+    - ``change_last_doubling``: the relative L1 change of the image over the last doubling of
+      paths, ``sum |L - L_half| / sum |L|`` over every point and channel, L = ``radiance(albedo)``
+      and L_half = ``gt.half_image`` (``record_half``); ``half_emitted`` (None without a half
+      image) and ``emitted``: the paths of L_half and L.
+
+    Floats are NaN where undefined: no lit point; no half image, none taken before the last pass
+    (``half_emitted == emitted``) or a black image."""
+    L = gt.radiance(albedo) if len(gt) and gt.n_emitted else np.zeros((len(gt), 3))
+    lit = np.abs(L).sum(1) > 0
+    px = gt.state.radius.numpy()[lit] / np.maximum(np.asarray(footprint)[lit], 1e-300)
+    total = float(np.abs(L).sum())
+    half = gt.half_image
+    change = (float(np.abs(L - half).sum() / total)
+              if half is not None and total > 0 and gt.half_emitted < gt.n_emitted else math.nan)
+    return {"radius_px_median": float(np.median(px)) if px.size else math.nan,
+            "radius_px_p90": float(np.percentile(px, 90)) if px.size else math.nan,
+            "lit_points": int(lit.sum()), "half_emitted": gt.half_emitted if half is not None else None,
+            "emitted": int(gt.n_emitted), "change_last_doubling": change}
 
 
 # name -> (dtype, trailing shape); the leading dimension of the per-point arrays is Q
@@ -171,7 +223,8 @@ _SCALARS = {"alpha": "f", "plane_tolerance": "f", "cell_width": "f", "passes": "
 def check_checkpoint(d, source: str = "checkpoint") -> dict:
     """The arrays of a ``GroundTruth.to_dict`` checkpoint (a dict or an ``np.load`` archive), read
     and checked: every array present with its dtype and shape ([Q,3] / [Q] per point, 0-d
-    counters, ``grid_box`` [2,3]). Raises ``ArtifactError`` naming ``source`` and the array."""
+    counters, ``grid_box`` [2,3]; ``half_image`` [Q,3] float64 with ``half_emitted`` if there).
+    Raises ``ArtifactError`` naming ``source`` and the array."""
     keys = set(d.keys() if hasattr(d, "keys") else d.files)
     out = {}
 
@@ -198,7 +251,16 @@ def check_checkpoint(d, source: str = "checkpoint") -> dict:
     if box.shape != (2, 3) or box.dtype.kind != "f":
         raise ArtifactError(f"{source}: grid_box: expected float [2, 3], got {box.dtype.name} {list(box.shape)}")
     out["grid_box"] = box
+    if "half_image" in keys:  # optional (``record_half``): older checkpoints resume without it
+        img, n = get("half_image"), get("half_emitted")
+        if img.shape != (q, 3) or img.dtype != np.float64:
+            raise ArtifactError(f"{source}: half_image: expected float64 {[q, 3]} (Q = {q} shading points, from "
+                                f"position), got {img.dtype.name} {list(img.shape)}")
+        if n.shape != () or n.dtype.kind not in "iu":
+            raise ArtifactError(f"{source}: half_emitted: expected an integer scalar, "
+                                f"got {n.dtype.name} {list(n.shape)}")
+        out.update(half_image=img, half_emitted=n)
     return out
 
 
-__all__ = ["GroundTruth", "check_checkpoint", "initial_radius", "pass_schedule", "pixel_footprint"]
+__all__ = ["GroundTruth", "check_checkpoint", "convergence", "initial_radius", "pass_schedule", "pixel_footprint"]

@@ -1,4 +1,5 @@
-"""GroundTruth: the PPM pass loop as an object (schedule, checkpoints, slot limit), on the CPU.
+"""GroundTruth: the PPM pass loop as an object (schedule, checkpoints, slot limit, half-paths
+image, convergence), on the CPU.
 
 The object must be exactly the loop it replaces (trace pass p with its seed, ``ppm_pass``), bit
 for bit, and a run resumed from its checkpoint must continue exactly like an unbroken one."""
@@ -12,7 +13,7 @@ import pytest
 import warp as wp
 
 import dpm_core.density as D
-from dpm_core.density import GroundTruth, initial_radius, pass_schedule, pixel_footprint
+from dpm_core.density import GroundTruth, convergence, initial_radius, pass_schedule, pixel_footprint
 from dpm_core.errors import ArtifactError
 from density_helpers import Bump, up
 
@@ -120,6 +121,102 @@ def test_damaged_checkpoint_raises_artifact_error_naming_the_array(damage, field
     with pytest.raises(ArtifactError, match=f"gt_state.npz: {field}: "):
         GroundTruth.from_dict(d, trace=BumpTracer(), seed_of_pass=seed_of_pass, device="cpu",
                               source="gt_state.npz")
+
+
+def test_half_image_is_taken_once_at_half_the_paths_and_checkpointed():
+    """record_half keeps the image of the first pass that reached half the paths (2000 of 2500
+    here, not 1000) and never overwrites it; to_dict/from_dict carry it; a checkpoint without one
+    (written before the half image was kept there) resumes and takes it at its next pass."""
+    albedo = np.float64([0.5, 0.6, 0.7])
+    gt = make(total=2500)
+    gt.step()
+    gt.record_half(albedo)
+    assert gt.half_image is None and gt.half_emitted == 0 and "half_image" not in gt.to_dict()
+    gt.step()
+    gt.record_half(albedo)
+    assert gt.half_emitted == 2000
+    np.testing.assert_array_equal(gt.half_image, gt.radiance(albedo))
+    kept = gt.half_image.copy()
+    d = gt.to_dict()
+    assert d["half_image"].dtype == np.float64 and d["half_emitted"].shape == () and int(d["half_emitted"]) == 2000
+    back = GroundTruth.from_dict(d, trace=BumpTracer(), seed_of_pass=seed_of_pass, device="cpu")
+    assert back.half_emitted == 2000
+    np.testing.assert_array_equal(back.half_image, kept)
+    for g in (gt, back):
+        g.step()
+        g.record_half(albedo)
+        np.testing.assert_array_equal(g.half_image, kept)   # the last pass does not replace it
+    old = {k: v for k, v in d.items() if not k.startswith("half_")}
+    late = GroundTruth.from_dict(old, trace=BumpTracer(), seed_of_pass=seed_of_pass, device="cpu")
+    assert late.half_image is None
+    late.step()
+    late.record_half(albedo)
+    assert late.half_emitted == 2500
+
+
+@pytest.mark.parametrize("damage, field", [
+    (lambda d: d.update(half_image=d["half_image"][:-1]), "half_image"),
+    (lambda d: d.update(half_image=d["half_image"].astype(np.float32)), "half_image"),
+    (lambda d: d.pop("half_emitted"), "half_emitted"),
+    (lambda d: d.update(half_emitted=np.asarray(2000.0)), "half_emitted"),
+    (lambda d: d.update(half_emitted=np.asarray(1000)), "half_emitted"),   # before half of 2500
+    (lambda d: d.update(half_emitted=np.asarray(2500)), "half_emitted"),   # after the passes done
+])
+def test_damaged_half_image_raises_artifact_error_naming_it(damage, field):
+    gt = make(total=2500)
+    for _ in range(2):
+        gt.step()
+        gt.record_half(1.0)
+    d = gt.to_dict()
+    damage(d)
+    with pytest.raises(ArtifactError, match=f"gt_state.npz: {field}: "):
+        GroundTruth.from_dict(d, trace=BumpTracer(), seed_of_pass=seed_of_pass, device="cpu",
+                              source="gt_state.npz")
+
+
+def ground_truth_with(radius, tau, half_image=None, half_emitted=1000):
+    """A finished 2-pass GroundTruth (2000 paths) at the 36 grid points with the given per-point
+    radius [Q] (m) and tau [Q,3] (W), and optionally a half image taken after ``half_emitted``."""
+    gt = make(total=2000)
+    gt.step()
+    gt.step()
+    d = gt.to_dict()
+    d.update(radius=np.asarray(radius, np.float64), tau=np.asarray(tau, np.float64))
+    if half_image is not None:
+        d.update(half_image=np.asarray(half_image, np.float64), half_emitted=np.asarray(half_emitted))
+    return GroundTruth.from_dict(d, trace=BumpTracer(), seed_of_pass=seed_of_pass, device="cpu")
+
+
+def test_convergence_closed_form():
+    """A constant image: tau = T R^2 gives L = albedo T / (pi^2 N) at every lit point. Its change
+    over the last doubling is sum |L - L_half| / sum |L| = |1 - c| for L_half = c L (0 for the same
+    image, 1 for twice it, 1/2 for half of it); the final radius is read in pixel footprints over
+    the lit points only (here R = k footprints, k = 1..10: median 5.5, p90 9.1)."""
+    q, n_lit, T, albedo = 36, 10, 3.0, 0.8
+    k = np.arange(1.0, n_lit + 1)
+    footprint = np.full(q, 0.01)
+    radius = np.full(q, 7.0)                      # unlit points: a huge radius that must not count
+    radius[:n_lit] = k * footprint[:n_lit]
+    tau = np.zeros((q, 3))
+    tau[:n_lit] = T * radius[:n_lit, None] ** 2
+    L = np.zeros((q, 3))
+    L[:n_lit] = albedo * T / (math.pi**2 * 2000)
+    np.testing.assert_allclose(ground_truth_with(radius, tau).radiance(albedo), L, rtol=1e-14)
+    for c, want in ((1.0, 0.0), (2.0, 1.0), (0.5, 0.5)):
+        got = convergence(ground_truth_with(radius, tau, c * L), albedo, footprint)
+        assert got["change_last_doubling"] == pytest.approx(want, abs=1e-14), c
+        assert got["radius_px_median"] == pytest.approx(5.5, rel=1e-14)
+        assert got["radius_px_p90"] == pytest.approx(9.1, rel=1e-14)
+        assert (got["lit_points"], got["half_emitted"], got["emitted"]) == (n_lit, 1000, 2000)
+    # undefined: no half image; a half image of the last pass itself; a black image
+    none = convergence(ground_truth_with(radius, tau), albedo, footprint)
+    assert none["half_emitted"] is None and math.isnan(none["change_last_doubling"])
+    assert none["radius_px_median"] == pytest.approx(5.5, rel=1e-14)
+    same = convergence(ground_truth_with(radius, tau, L, half_emitted=2000), albedo, footprint)
+    assert same["half_emitted"] == 2000 and math.isnan(same["change_last_doubling"])
+    black = convergence(ground_truth_with(radius, np.zeros((q, 3)), L), albedo, footprint)
+    assert black["lit_points"] == 0 and math.isnan(black["radius_px_median"]) and math.isnan(black["radius_px_p90"])
+    assert math.isnan(black["change_last_doubling"])
 
 
 def test_photon_slot_limit_is_checked_once_for_the_largest_pass():
