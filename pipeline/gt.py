@@ -15,12 +15,14 @@ the checkpoint and records the scene as incomplete, so the next run continues
 it.
 
 Convergence, in the scene's manifest record (``convergence``, read by the report):
-the final radius in pixel footprints (median and 90th percentile over the lit
-shading points, those with non-zero radiance: unlit points keep the initial
-radius) and the relative L1 change of the image over the last doubling of paths,
-``sum |L - L_half| / sum |L|``, L_half being the image after the first pass
-that reached half the paths (kept in memory and in the checkpoint, so a resumed
-run has it too). Usage::
+``dpm_core.density.convergence``, rounded to 6 decimals, null where undefined,
+with the initial radius in pixel footprints: the final radius in pixel footprints
+(median and 90th percentile over the lit shading points, those with non-zero
+radiance: unlit points keep the initial radius) and the relative L1 change of
+the image over the last doubling of paths, ``sum |L - L_half| / sum |L|``,
+L_half being the image after the first pass that reached half the paths
+(``GroundTruth.record_half``; in the checkpoint too, so a resumed run has it).
+Usage::
 
     python -m pipeline.gt gt.paths=1000000000 device=cuda
 """
@@ -36,7 +38,7 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from dpm_core.density import GroundTruth, initial_radius, pass_schedule, pixel_footprint
+from dpm_core.density import GroundTruth, convergence, initial_radius, pass_schedule, pixel_footprint
 from dpm_core.io import read_exr, write_exr
 from dpm_core.render import PhotonBuffers, build_device_scene, trace_photons_device
 from dpm_core.scene import load_scene
@@ -52,62 +54,35 @@ GBUFFER = ["position.XYZ", "normal.XYZ", "albedo.RGB", "mask.Y"]
 LOG_COLUMNS = ("pass", "emitted_paths", "photons", "mean_radius", "rel_change", "wall_s")
 
 
-class Half:
-    """The image after the first pass that reached half the paths (None before), [Q, 3]."""
-
-    def __init__(self, image: np.ndarray | None = None, emitted: int = 0):
-        self.image, self.emitted = image, int(emitted)
-
-    def take(self, gt: GroundTruth, albedo: np.ndarray) -> None:
-        if self.image is None and 2 * gt.n_emitted >= gt.total_paths:
-            self.image, self.emitted = gt.radiance(albedo), gt.n_emitted
-
-
-def _save_checkpoint(path: Path, gt: GroundTruth, rows: list, key: str, half: Half) -> None:
-    extra = {} if half.image is None else {"half_image": half.image, "half_emitted": np.int64(half.emitted)}
+def _save_checkpoint(path: Path, gt: GroundTruth, rows: list, key: str) -> None:
     with atomic_path(path) as tmp:
         np.savez(tmp, **gt.to_dict(), log=np.array(rows, np.float64).reshape(-1, len(LOG_COLUMNS)),
-                 key=np.array(key), **extra)
+                 key=np.array(key))
 
 
-def _load_checkpoint(path: Path, key: str, **gt_kw) -> tuple[GroundTruth, list, Half] | None:
+def _load_checkpoint(path: Path, key: str, **gt_kw) -> tuple[GroundTruth, list] | None:
     """The checkpointed ground truth if it belongs to this config and G-buffer and is intact
-    (``GroundTruth.from_dict`` checks every array), else None: the scene starts over. The
-    half-paths image is optional (checkpoints before it existed resume without it)."""
+    (``GroundTruth.from_dict`` checks every array), else None: the scene starts over."""
     try:
         with np.load(path, allow_pickle=False) as z:
             if "key" not in z.files or str(z["key"]) != key:
                 return None
             gt = GroundTruth.from_dict(z, source=path.name, **gt_kw)
             rows = [list(r) for r in z["log"]]
-            half = Half()
-            if "half_image" in z.files:
-                img = np.asarray(z["half_image"])
-                if img.shape != (len(gt), 3) or img.dtype != np.float64:
-                    return None
-                half = Half(img, int(z["half_emitted"]))
     except Exception:  # noqa: BLE001 -- truncated or bit-flipped zips raise BadZipFile, zlib.error, EOFError...
         return None
-    return gt, rows, half
+    return gt, rows
 
 
-def convergence(gt: GroundTruth, albedo: np.ndarray, footprint: np.ndarray, half: Half, radius0_px: float) -> dict:
-    """The manifest's convergence record (module doc); NaN where undefined."""
-    L = gt.radiance(albedo) if len(gt) and gt.n_emitted else np.zeros((len(gt), 3))
-    lit = np.abs(L).sum(1) > 0
-    px = gt.state.radius.numpy()[lit] / np.maximum(footprint[lit], 1e-300)
-    total = float(np.abs(L).sum())
-    change = (float(np.abs(L - half.image).sum() / total)
-              if half.image is not None and total > 0 and half.emitted < gt.n_emitted else math.nan)
+def _record(conv: dict, radius0_px: float) -> dict:
+    """The manifest's convergence record (module doc) from ``convergence``'s dict."""
     f = lambda v: round(v, 6) if math.isfinite(v) else None  # noqa: E731  (JSON has no NaN)
-    return {"initial_radius_px": radius0_px, "radius_px_median": f(float(np.median(px))) if px.size else None,
-            "radius_px_p90": f(float(np.percentile(px, 90))) if px.size else None,
-            "lit_points": int(lit.sum()), "half_emitted": half.emitted if half.image is not None else None,
-            "emitted": int(gt.n_emitted), "change_last_doubling": f(change)}
+    return {**conv, "initial_radius_px": radius0_px,
+            **{k: f(conv[k]) for k in ("radius_px_median", "radius_px_p90", "change_last_doubling")}}
 
 
 def _passes(gt: GroundTruth, albedo: np.ndarray, rows: list, g: DictConfig, scene_id: str,
-            save: callable, half: Half) -> None:
+            save: callable) -> None:
     """Run passes until done or the time budget; log rows, progress, checkpoints via ``save``."""
     t0, last_ckpt, start = time.time(), time.time(), gt.n_emitted
     wall0 = rows[-1][-1] if rows else 0.0
@@ -119,7 +94,7 @@ def _passes(gt: GroundTruth, albedo: np.ndarray, rows: list, g: DictConfig, scen
     while not gt.done:
         p = gt.passes
         photons = gt.step()
-        half.take(gt, albedo)
+        gt.record_half(albedo)
         elapsed = time.time() - t0
         if p % int(g.log_every) == 0 or gt.done:
             cur = gt.radiance(albedo)
@@ -189,7 +164,7 @@ def run(cfg: DictConfig) -> None:
                       trace=lambda n, seed, p: trace_photons_device(dscene, n, seed, buffers=buffers, **trace_kw))
         resumed = _load_checkpoint(ckpt, key, **run_kw) if ckpt.exists() and not stage.force else None
         if resumed is not None:
-            gt, rows, half = resumed
+            gt, rows = resumed
             log(NAME, f"{scene_id}: resuming at pass {gt.passes} ({gt.n_emitted:.3g} paths)")
         else:
             if ckpt.exists() and not stage.force:
@@ -197,14 +172,14 @@ def run(cfg: DictConfig) -> None:
             gt = GroundTruth(position, normal, initial_radius(scene.camera, position, float(g.initial_radius_px)),
                              alpha=float(g.alpha), total_paths=int(g.paths), paths_per_pass=int(g.paths_per_pass),
                              max_stored=trace_kw["max_stored"], **run_kw)
-            rows, half = [], Half()
-        _passes(gt, albedo, rows, g, scene_id, lambda r: _save_checkpoint(ckpt, gt, r, key, half), half)
+            rows = []
+        _passes(gt, albedo, rows, g, scene_id, lambda r: _save_checkpoint(ckpt, gt, r, key))
         _write(d, gt, mask, albedo, rows, float(g.alpha))
         if gt.done:
             ckpt.unlink(missing_ok=True)
         # else: stopped by the time budget; the checkpoint stays, and the next run (with a
         # larger budget or none) resumes from it instead of counting the scene as done.
-        conv = convergence(gt, albedo, pixel_footprint(scene.camera, position), half, float(g.initial_radius_px))
+        conv = _record(convergence(gt, albedo, pixel_footprint(scene.camera, position)), float(g.initial_radius_px))
         log(NAME, f"{scene_id}: final radius {conv['radius_px_median']} px (median of {conv['lit_points']} lit "
                   f"points, p90 {conv['radius_px_p90']}), change over the last doubling {conv['change_last_doubling']}")
         return ["gt.exr", "gt_preview.png", "gt_convergence.csv"], {"n_emitted": gt.n_emitted,

@@ -184,15 +184,16 @@ def test_gt_ignores_a_corrupt_checkpoint_and_says_so(tmp_path):
 
 
 def test_half_paths_image_survives_the_checkpoint(tmp_path):
-    """A run killed after half its paths resumes with the half-paths image it had taken (the
-    checkpoint keeps it); a checkpoint without one (older runs) still resumes; a half image of the
-    wrong shape makes the checkpoint count as damaged."""
+    """A run killed after half its paths resumes with the half-paths image it had taken: the
+    stage's checkpoint file keeps everything ``GroundTruth.to_dict`` holds (the library checks the
+    arrays, tests/density/test_groundtruth.py); a damaged half image makes the checkpoint count as
+    damaged (None: the scene starts over)."""
     from types import SimpleNamespace
 
     import warp as wp
 
     from dpm_core.density import GroundTruth
-    from pipeline.gt import Half, _load_checkpoint, _save_checkpoint
+    from pipeline.gt import _load_checkpoint, _save_checkpoint
 
     rng = np.random.default_rng(0)
     pts = np.c_[rng.uniform(-1, 1, (50, 1)), np.zeros((50, 1)), rng.uniform(-1, 1, (50, 1))].astype(np.float32)
@@ -206,16 +207,15 @@ def test_half_paths_image_survives_the_checkpoint(tmp_path):
 
     kw = dict(device="cpu", trace=trace, seed_of_pass=lambda p: p)
     gt = GroundTruth(pts, up, 0.3, alpha=2 / 3, total_paths=4000, paths_per_pass=1000, max_stored=5, **kw)
-    half = Half()
     for _ in range(3):
         gt.step()
-        half.take(gt, np.ones(3))
-    assert half.emitted == 2000 and half.image.shape == (50, 3)
+        gt.record_half(np.ones(3))
+    assert gt.half_emitted == 2000 and gt.half_image.shape == (50, 3)
     ckpt = tmp_path / "gt_state.npz"
-    _save_checkpoint(ckpt, gt, [], "k", half)
-    _, _, back = _load_checkpoint(ckpt, "k", **kw)
-    assert back.emitted == 2000 and np.array_equal(back.image, half.image)
-    _save_checkpoint(ckpt, gt, [], "k", Half())
-    assert _load_checkpoint(ckpt, "k", **kw)[2].image is None
-    _save_checkpoint(ckpt, gt, [], "k", Half(np.zeros((49, 3)), 2000))
+    rows = [[2, 3000, 3000, 0.3, 0.1, 1.5]]
+    _save_checkpoint(ckpt, gt, rows, "k")
+    back, back_rows = _load_checkpoint(ckpt, "k", **kw)
+    assert back.half_emitted == 2000 and np.array_equal(back.half_image, gt.half_image) and back_rows == rows
+    gt.half_image = np.zeros((49, 3))
+    _save_checkpoint(ckpt, gt, rows, "k")
     assert _load_checkpoint(ckpt, "k", **kw) is None
