@@ -216,7 +216,7 @@ def bench_fused(arch, K, args):
         step = max(1, (1 << 22) // K)
         ref = torch.cat([predict(model, b.rows(slice(i, i + step)))[0] for i in range(0, args.points, step)])
     rows = []
-    tiles = [None] + [tuple(int(v) for v in t.split(",")) for t in args.tiles]   # points,rows,warps[,pb16]
+    tiles = [None] + [tuple(int(v) for v in t.split(",")) for t in args.tiles]   # points,rows,warps
     for precision in args.precisions:
         for tile in tiles:
             net = fused.FusedNetwork(model, precision, tile)
@@ -269,7 +269,7 @@ def main(argv=None):
     p.add_argument("--no-compile", dest="compile", action="store_false")
     p.add_argument("--precisions", nargs="+", default=["fp16"], help="fused kernel: fp16 bf16 tf32 ieee")
     p.add_argument("--tiles", nargs="*", default=[], help="fused kernel tiles besides the default, "
-                   "as points,rows,warps[,pb16] (e.g. 4,64,4 1,64,8 2,64,4,1)")
+                   "as points,rows,warps (e.g. 4,64,4 1,64,8)")
     p.add_argument("--fused", action="store_true", help="also the fused kernel's rows (experimental: "
                    "it faults on the GPU with padded neighbourhoods, docs/benchmarks.md)")
     p.add_argument("--fused-only", action="store_true", help="only the PM and fused-kernel rows")

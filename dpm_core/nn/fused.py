@@ -18,6 +18,13 @@ Per tile (``M = BQ * CH`` rows; every width padded with zero weights to a power 
     w  = softplus(relu(h P2 + c2) p3 + c3),   0 on invalid rows       [M]
     sum_i w_i Phi_i per point                                         [BQ, 3]  (Eqn. 2's sum)
 
+Every tensor is 1-D or 2-D: a point's rows are picked out of the tile by ``row // CH == j``
+(``_by_point``, ``_to_rows``; BQ selections, unrolled) instead of reshaping [M, C] into
+[BQ, CH, C]. The first version reshaped; it ran right on the GPU with full neighbourhoods and
+faulted or differed with padded ones (below), in code whose addresses do not depend on the data,
+and Triton's 3-D layouts of tensor-core results are its least-tested path (reshape/reduce layout
+bugs: triton-lang/triton#4116, #5616). The rewrite is unverified on a GPU so far.
+
 When K > CH the point's rows are taken in chunks: a first pass pools the context, a second
 recomputes the extractor chunk by chunk (cheaper than writing the features out and reading them
 back). The direct baseline uses the first pass only (its head works on the pooled context, per
@@ -33,10 +40,11 @@ Runs on CUDA devices with Triton installed, and on the CPU under Triton's interp
 says whether it can run; callers fall back to the eager model otherwise.
 
 **Status: experimental.** In the interpreter it matches the eager model in every case of
-``tests/nn/test_fused.py``; on an H200 (Triton 3.6.0, 2026-12-16) it matched on full
-neighbourhoods (K = 50, 262,144 points: 1e-4 of the peak, 3.65 ms on an H100) and at K = 500, but
-faulted (illegal address) or differed with padded neighbourhoods at K = 50
-(``tools/gpu/fused_check.py``), and DPM-L's tiles need more shared memory than the card has. The
+``tests/nn/test_fused.py``. The reshaping version, on an H200 (Triton 3.6.0, 2026-12-16), matched
+on full neighbourhoods (K = 50, 262,144 points: 1e-4 of the peak, 3.65 ms on an H100) and at
+K = 500, but faulted (illegal address) or differed with padded neighbourhoods at K = 50
+(``tools/gpu/fused_check.py``; ``tools/gpu/fused_diag.sh`` runs the variants that localise it),
+and DPM-L's tiles need more shared memory than the card has. The
 evaluation uses it only when asked (``evaluate.fused=true``). ``single_pass=False`` recomputes the
 extractor in a second pass even when one chunk holds all K rows.
 """
@@ -120,22 +128,43 @@ if triton is not None:
         return f * valid[:, None]
 
     @triton.jit
-    def _per_rows(v, BQ: tl.constexpr, CH: tl.constexpr, N: tl.constexpr):
-        """[BQ, N] per point -> [BQ * CH, N] per photon row."""
-        return tl.reshape(tl.broadcast_to(v[:, None, :], (BQ, CH, N)), (BQ * CH, N))
+    def _by_point(x, pt, BQ: tl.constexpr, N: tl.constexpr, MAX: tl.constexpr):
+        """[M, N] per photon row -> [BQ, N] per point of the tile: the max (x >= 0, so 0 is the
+        neutral fill) or the sum of the rows with ``pt == j``. Selections and 2-D reductions only:
+        no reshape into [BQ, CH, N] (module doc)."""
+        jj = tl.arange(0, BQ)
+        out = tl.zeros((BQ, N), tl.float32)
+        for j in tl.static_range(BQ):
+            xj = tl.where((pt == j)[:, None], x, 0.0)
+            if MAX:
+                red = tl.max(xj, axis=0)
+            else:
+                red = tl.sum(xj, axis=0)
+            out = tl.where((jj == j)[:, None], red[None, :], out)
+        return out
 
     @triton.jit
-    def _predict(f, mx, mean, sb, row, valid, inside, flux_ptr, w_out,
+    def _to_rows(v, pt, BQ: tl.constexpr, M: tl.constexpr, N: tl.constexpr):
+        """[BQ, N] per point -> [M, N] per photon row (row r gets point ``pt[r]``'s values)."""
+        jj = tl.arange(0, BQ)
+        out = tl.zeros((M, N), tl.float32)
+        for j in tl.static_range(BQ):
+            vj = tl.sum(tl.where((jj == j)[:, None], v, 0.0), axis=0)
+            out = tl.where((pt == j)[:, None], vj[None, :], out)
+        return out
+
+    @triton.jit
+    def _predict(f, mx, mean, sb, pt, row, valid, inside, flux_ptr, w_out,
                  wpf, wpm, wpa, wp2, bp2, wp3, bp3, zero_b,
                  BQ: tl.constexpr, CH: tl.constexpr, C: tl.constexpr, P1: tl.constexpr,
                  P2: tl.constexpr, DT: tl.constexpr, PREC: tl.constexpr, STORE_W: tl.constexpr,
-                 SUM: tl.constexpr, PB16: tl.constexpr):
+                 SUM: tl.constexpr):
         """Kernel weights of one chunk (stored if STORE_W) and its sum_i w_i Phi_i [BQ, 4] (if SUM)."""
+        M: tl.constexpr = BQ * CH
         h = _dense(f, wpf, zero_b, C, P1, DT, PREC, False)
-        if not PB16:   # the context's part per photon row (else it is in sb already)
-            h += _dense(_per_rows(mx, BQ, CH, C), wpm, zero_b, C, P1, DT, PREC, False)
-            h += _dense(_per_rows(mean, BQ, CH, C), wpa, zero_b, C, P1, DT, PREC, False)
-        h = tl.maximum(h + _per_rows(sb, BQ, CH, P1), 0.0)
+        h += _dense(_to_rows(mx, pt, BQ, M, C), wpm, zero_b, C, P1, DT, PREC, False)
+        h += _dense(_to_rows(mean, pt, BQ, M, C), wpa, zero_b, C, P1, DT, PREC, False)
+        h = tl.maximum(h + _to_rows(sb, pt, BQ, M, P1), 0.0)
         h = _dense(h, wp2, bp2, P1, P2, DT, PREC, True)
         o = tl.sum(h * tl.load(wp3 + tl.arange(0, P2))[None, :], axis=1) + tl.load(bp3)
         # softplus as torch's (threshold 20), written with exp of a non-positive argument
@@ -148,8 +177,16 @@ if triton is not None:
             ok = valid > 0.5
             phi = tl.load(flux_ptr + row[:, None] * 3 + tl.minimum(c4, 2)[None, :],
                           mask=ok[:, None] & (c4[None, :] < 3), other=0.0)
-            return tl.sum(tl.reshape(w[:, None] * phi, (BQ, CH, 4)), axis=1)
+            return _by_point(w[:, None] * phi, pt, BQ, 4, False)
         return tl.zeros((BQ, 4), tl.float32)
+
+    @triton.jit
+    def _pool(f, valid, pt, mx, sm, count, BQ: tl.constexpr, C: tl.constexpr):
+        """The running (max, sum, count) per point [BQ, C], [BQ, C], [BQ, 1] with one chunk added."""
+        mx = tl.maximum(mx, _by_point(f, pt, BQ, C, True))
+        sm += _by_point(f, pt, BQ, C, False)
+        count += _by_point(valid[:, None], pt, BQ, 1, False)
+        return mx, sm, count
 
     @triton.jit
     def _dpm_kernel(feat_ptr, mask_ptr, flux_ptr, s_ptr,
@@ -158,54 +195,41 @@ if triton is not None:
                     NCH: tl.constexpr, BQ: tl.constexpr, CH: tl.constexpr, H1: tl.constexpr, H2: tl.constexpr,
                     C: tl.constexpr, P1: tl.constexpr, P2: tl.constexpr, DT: tl.constexpr,
                     PREC: tl.constexpr, SINGLE: tl.constexpr, PREDICT: tl.constexpr,
-                    STORE_W: tl.constexpr, SUM: tl.constexpr, PB16: tl.constexpr, REP: tl.constexpr):
+                    STORE_W: tl.constexpr, SUM: tl.constexpr):
         pid = tl.program_id(0)
         qin = pid * BQ + tl.arange(0, BQ) < B
         q = tl.where(qin, pid * BQ + tl.arange(0, BQ), 0).to(tl.int64)   # clamped into the arrays
+        pt = tl.arange(0, BQ * CH) // CH          # each photon row's point within the tile
         cc = tl.arange(0, C)
+        mx = tl.zeros((BQ, C), tl.float32)
+        sm = tl.zeros((BQ, C), tl.float32)
+        count = tl.zeros((BQ, 1), tl.float32)
         if SINGLE:
             row, valid, inside = _rows(mask_ptr, pid, 0, B, K, BQ, CH)
             f = _extract(feat_ptr, row, valid, w1, b1, w2, b2, w3, b3, H1, H2, C, DT, PREC)
-            f3 = tl.reshape(f, (BQ, CH, C))
-            mx = tl.max(f3, axis=1)
-            sm = tl.sum(f3, axis=1)
-            count = tl.sum(tl.reshape(valid, (BQ, CH)), axis=1)
+            mx, sm, count = _pool(f, valid, pt, mx, sm, count, BQ, C)
         else:
-            mx = tl.zeros((BQ, C), tl.float32)
-            sm = tl.zeros((BQ, C), tl.float32)
-            count = tl.zeros((BQ,), tl.float32)
             for c in range(0, NCH):
                 row, valid, inside = _rows(mask_ptr, pid, c, B, K, BQ, CH)
                 f = _extract(feat_ptr, row, valid, w1, b1, w2, b2, w3, b3, H1, H2, C, DT, PREC)
-                f3 = tl.reshape(f, (BQ, CH, C))
-                mx = tl.maximum(mx, tl.max(f3, axis=1))
-                sm += tl.sum(f3, axis=1)
-                count += tl.sum(tl.reshape(valid, (BQ, CH)), axis=1)
-        mean = sm / tl.maximum(count, 1.0)[:, None]
+                mx, sm, count = _pool(f, valid, pt, mx, sm, count, BQ, C)
+        mean = sm / tl.maximum(count, 1.0)
         if PREDICT:
             # the scalars' part of the predictor's first layer and its bias, once per point
             pp = tl.arange(0, P1)
             sb = (tl.load(s_ptr + q * 2, mask=qin, other=0.0)[:, None] * tl.load(wps + pp)[None, :]
                   + tl.load(s_ptr + q * 2 + 1, mask=qin, other=0.0)[:, None] * tl.load(wps + P1 + pp)[None, :]
                   + tl.load(bp1 + pp)[None, :])
-            if PB16:
-                # the context's part once per point, as one 16-row product: each point's context
-                # repeated REP = 16 / BQ times, and one copy of each result kept
-                mx16 = tl.reshape(tl.broadcast_to(mx[:, None, :], (BQ, REP, C)), (16, C))
-                me16 = tl.reshape(tl.broadcast_to(mean[:, None, :], (BQ, REP, C)), (16, C))
-                pb = _dense(mx16, wpm, zero_b, C, P1, DT, PREC, False)
-                pb += _dense(me16, wpa, zero_b, C, P1, DT, PREC, False)
-                sb += tl.max(tl.reshape(pb, (BQ, REP, P1)), axis=1)
             if SINGLE:
-                acc = _predict(f, mx, mean, sb, row, valid, inside, flux_ptr, w_out,
-                               wpf, wpm, wpa, wp2, bp2, wp3, bp3, zero_b, BQ, CH, C, P1, P2, DT, PREC, STORE_W, SUM, PB16)
+                acc = _predict(f, mx, mean, sb, pt, row, valid, inside, flux_ptr, w_out,
+                               wpf, wpm, wpa, wp2, bp2, wp3, bp3, zero_b, BQ, CH, C, P1, P2, DT, PREC, STORE_W, SUM)
             else:
                 acc = tl.zeros((BQ, 4), tl.float32)
                 for c in range(0, NCH):
                     row, valid, inside = _rows(mask_ptr, pid, c, B, K, BQ, CH)
                     f = _extract(feat_ptr, row, valid, w1, b1, w2, b2, w3, b3, H1, H2, C, DT, PREC)
-                    acc += _predict(f, mx, mean, sb, row, valid, inside, flux_ptr, w_out,
-                                    wpf, wpm, wpa, wp2, bp2, wp3, bp3, zero_b, BQ, CH, C, P1, P2, DT, PREC, STORE_W, SUM, PB16)
+                    acc += _predict(f, mx, mean, sb, pt, row, valid, inside, flux_ptr, w_out,
+                                    wpf, wpm, wpa, wp2, bp2, wp3, bp3, zero_b, BQ, CH, C, P1, P2, DT, PREC, STORE_W, SUM)
             c4 = tl.arange(0, 4)
             if SUM:
                 tl.store(e_out + q[:, None] * 3 + c4[None, :], acc, mask=qin[:, None] & (c4[None, :] < 3))
@@ -242,20 +266,18 @@ class FusedNetwork:
     ``DPM.forward``), ``(features, mask, n_photons, log_scale, k)`` -> tone-mapped radiance [B, 3]
     for the direct baseline (as ``Direct.forward``). ``kernel_sum`` also returns Eqn. 2's sum.
     The weights are copied at construction: a model trained further needs a new FusedNetwork.
-    ``tile`` = (points per program, rows per chunk, warps[, pb16]) overrides ``default_tile``;
-    ``pb16``: the context's part of the predictor's first layer once per point (a 16-row product)
-    instead of once per photon row.
+    ``tile`` = (points per program, rows per chunk, warps) overrides ``default_tile``.
     """
 
     def __init__(self, model: torch.nn.Module, precision: str = "fp16", tile: tuple | None = None,
-                 pb16: bool = False, single_pass: bool = True):
+                 single_pass: bool = True):
         if triton is None:
             raise RuntimeError("dpm_core.nn.fused needs Triton (it ships with CUDA builds of torch)")
         if precision not in PRECISIONS:
             raise ValueError(f"precision: expected one of {list(PRECISIONS)}, got {precision!r}")
         if not isinstance(model, (DPM, Direct)):
             raise TypeError(f"FusedNetwork: expected a DPM or Direct model, got {type(model).__name__}")
-        self.model, self.cfg, self.precision, self.tile, self.pb16 = model, model.cfg, precision, tile, bool(pb16)
+        self.model, self.cfg, self.precision, self.tile = model, model.cfg, precision, tile
         self.single_pass = bool(single_pass)
         self.mask_dtype = torch.int8   # of the mask the kernel reads (any dtype: it tests != 0)
         self.direct = isinstance(model, Direct)
@@ -294,8 +316,7 @@ class FusedNetwork:
         ctx = None if predict else torch.zeros(B, 2 * self.C, dtype=torch.float32, device=dev)
         if B == 0 or K == 0:
             return w, e, ctx
-        bq, ch, warps, pb16 = (tuple(self.tile) + (self.pb16,))[:4] if self.tile else (
-            *default_tile(K, max(self.H1, self.H2, self.P1)), self.pb16)
+        bq, ch, warps = tuple(self.tile) if self.tile else default_tile(K, max(self.H1, self.H2, self.P1))
         nch = math.ceil(K / ch)
         dt = {"fp16": tl.float16, "bf16": tl.bfloat16}.get(self.precision, tl.float32)
         opt = lambda t: dummy if t is None else t  # noqa: E731
@@ -305,7 +326,7 @@ class FusedNetwork:
             *self.ext, *self.pred, self.zero_b, opt(w), opt(e), opt(ctx), B, K,
             NCH=nch, BQ=bq, CH=ch, H1=self.H1, H2=self.H2, C=self.C, P1=self.P1, P2=self.P2, DT=dt,
             PREC=self.precision, SINGLE=self.single_pass and nch == 1, PREDICT=predict, STORE_W=store_w,
-            SUM=flux is not None, PB16=pb16 and bq <= 16, REP=max(1, 16 // bq), num_warps=warps)
+            SUM=flux is not None, num_warps=warps)
         return w, e, ctx
 
     def _scalars(self, n_photons, B: int, k: int, device) -> torch.Tensor:

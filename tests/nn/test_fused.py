@@ -55,14 +55,13 @@ def eager_sum(w, mask, flux):
 CASES = [("dpm", 1), ("dpm", 5), ("dpm", 16), ("dpm", 50), ("dpm", 130), ("dpm_l", 50), ("dpm_l", 70)]
 
 
-@pytest.mark.parametrize("pb16", [False, True], ids=["ctx-per-row", "ctx-per-point"])
 @pytest.mark.parametrize("arch,K", CASES)
-def test_ieee_matches_eager_float32(arch, K, pb16):
+def test_ieee_matches_eager_float32(arch, K):
     m = perturbed(preset(arch))
     x, mask, flux, n = inputs(9, K, seed=K)
     with torch.no_grad():
         ref = m(x, mask, n)
-    net = FusedNetwork(m, "ieee", pb16=pb16)
+    net = FusedNetwork(m, "ieee")
     w = net(x, mask, n)
     assert torch.isfinite(w).all()
     assert torch.equal(w[~mask], torch.zeros_like(w[~mask]))      # padding gets weight 0
