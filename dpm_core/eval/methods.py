@@ -178,6 +178,7 @@ class Budget:
         self._map: tuple[DevicePhotons, float] | None = None
         self._starts: list[int] = []
         self._knn: dict[int, tuple] = {}
+        self._features: dict[tuple, tuple] = {}
         self._prog: dict[str, "Result"] = {}
 
     def photon_map(self) -> tuple[DevicePhotons, float]:
@@ -200,6 +201,20 @@ class Budget:
             self._knn[k] = (nb, flux, _sync(p.device) - t0)
             self.wall["search"] += self._knn[k][2]
         return self._knn[k]
+
+    def features(self, k: int, make: Callable):
+        """(network input ``make(points, map, neighbours)``, its seconds) for this budget's K
+        neighbours: made once and shared by every learned method with the same K and ``make``
+        (each charges the seconds to its own estimation time; ``wall`` counts them once)."""
+        key = (k, make)
+        if key not in self._features:
+            pm, _ = self.photon_map()
+            nb, _, _ = self.neighbours(k)
+            t0 = _sync(self.points.device)
+            out = make(self.points, pm, nb)
+            self._features[key] = (out, _sync(self.points.device) - t0)
+            self.wall["estimate"] += self._features[key][1]
+        return self._features[key]
 
     def passes(self) -> list[int]:
         """Emitted paths of each progressive pass (sums to the budget)."""
@@ -294,7 +309,8 @@ def register_learned(name: str, predict_weights: Callable, k: int, features: Cal
     """Register a learned estimator under ``name``: ``predict_weights(features, mask, *, radius,
     n_emitted, n_photons, k) -> [Q, K]`` kernel weights (numpy or torch), given ``features``
     [Q, K, 9] float32 and ``mask`` [Q, K] bool (numpy). ``features(points, photon_map, knn)``
-    builds the features; default :func:`network_features` (``dpm_core.nn.features``, as in training).
+    builds the features; default :func:`network_features` (``dpm_core.nn.features``, as in training),
+    made once per budget and K for every learned method that uses the same ``features``.
     ``tag`` (e.g. the checkpoint's sha256) is recorded with the method, so an evaluation whose
     weights changed is not skipped as up to date. ``direct=True``: the callable returns the
     irradiance itself, [Q, 3] W/m^2 (the paper's direct-prediction baseline), not kernel weights."""
@@ -317,8 +333,8 @@ def _learned(predict: Callable, k: int, features: Callable | None, direct: bool)
     def run(b: Budget) -> Result:
         pm, t_trace = b.photon_map()
         nb, flux, t_search = b.neighbours(k)
+        (feats, mask, r), t_feat = b.features(k, features or network_features)
         t0 = _sync(b.points.device)
-        feats, mask, r = (features or network_features)(b.points, pm, nb)
         kw = dict(radius=r, n_emitted=float(b.n_paths), n_photons=float(pm.n_photons), k=k)
         if direct:   # the callable returns the irradiance itself (it needs the albedo for its scale)
             E = _host(predict(feats, mask, albedo=b.points.albedo, **kw)).astype(np.float64).reshape(-1, 3)
@@ -333,9 +349,9 @@ def _learned(predict: Callable, k: int, features: Callable | None, direct: bool)
                 w = np.where(_host(mask), np.asarray(w, np.float32), 0.0).astype(np.float32)
                 E = learned_estimate(w, flux.numpy(), nb.dist2.numpy(), b.n_paths)
         L = np.asarray(b.points.albedo, np.float64) / math.pi * np.asarray(E, np.float64)
-        t_est = _sync(b.points.device) - t0
-        b.wall["estimate"] += t_est
-        return Result(L, pm.n_photons, b.n_paths, t_trace, t_search, t_est, {"k": k})
+        t_net = _sync(b.points.device) - t0
+        b.wall["estimate"] += t_net
+        return Result(L, pm.n_photons, b.n_paths, t_trace, t_search, t_feat + t_net, {"k": k})
     return run
 
 

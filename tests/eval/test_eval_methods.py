@@ -3,6 +3,7 @@ closed-form planar-mirror caustic as photons grow; the learned-method hook with 
 exactly uniform PM; chunked tracing equals one launch; budget conversions."""
 
 
+import time
 import numpy as np
 import pytest
 
@@ -193,3 +194,33 @@ def test_torch_weights_stay_on_the_device_and_give_the_same_estimate(mirror):
     finally:
         M.unregister_learned("unit_torch")
     np.testing.assert_allclose(got.radiance, ref.radiance, rtol=1e-9, atol=1e-300)
+
+
+def test_learned_methods_of_one_k_share_the_features_and_each_pays_for_them(mirror):
+    """The network input is made once per (budget, K) and shared; every learned method's
+    estimation time includes its making (what it would pay alone); the budget's wall counts it once."""
+    ds, pts, _ = mirror
+    made = []
+
+    def features(points, pm, nb):
+        made.append(nb.index.shape)
+        time.sleep(0.05)   # a cost the timings must show
+        return M.network_features(points, pm, nb)
+
+    def unit(f, mask, **kw):
+        return np.ones(mask.shape, np.float32)
+
+    for name in ("unit_a", "unit_b"):
+        M.register_learned(name, unit, k=8, features=features)
+    try:
+        settings = M.Settings(ks=(8,))
+        b = M.Budget(ds, pts, 20_000, seed=2, settings=settings)
+        ra, rb = (m.run(b) for m in M.select(["unit_a", "unit_b"], settings))
+        M.Budget(ds, pts, 20_000, seed=2, settings=settings).features(16, features)   # another K: made again
+    finally:
+        for name in ("unit_a", "unit_b"):
+            M.unregister_learned(name)
+    assert made == [(len(pts.position), 8), (len(pts.position), 16)]
+    np.testing.assert_array_equal(ra.radiance, rb.radiance)
+    assert ra.t_estimate >= 0.05 and rb.t_estimate >= 0.05
+    assert 0.05 <= b.wall["estimate"] < ra.t_estimate + rb.t_estimate
