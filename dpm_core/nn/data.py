@@ -401,33 +401,60 @@ class ShardDataset(IterableDataset):
         return nbytes
 
     def __iter__(self):
-        """One epoch (``self.epoch``) from step ``self.position`` on, for this rank and worker:
-        :class:`PackedBatch` items (or, in a :class:`ShardLoader` worker, references to the slot of
-        the loader's shared ring holding one)."""
+        """One epoch (``self.epoch``) from step ``self.position`` on, for this rank and worker, as
+        :class:`PackedBatch` items."""
+        return self._stream(None, endless=False)
+
+    def _stream(self, ring, endless: bool):
+        """The batches of this rank and worker from (``self.epoch``, ``self.position``) on: one
+        epoch, or with ``endless`` every later epoch after it (each from step 0, the worker keeping
+        its stream: module doc, point 4, holds across the epoch boundary because each worker yields
+        the same number of batches per epoch). With ``ring`` (a :class:`ShardLoader` worker), items
+        are references to the slot of the loader's shared ring holding the batch."""
         info = get_worker_info()
         W, w = (1, 0) if info is None else (info.num_workers, info.id)
         if info is not None and info.num_workers != max(self.num_workers, 1):
             raise ValueError(f"ShardDataset: built for num_workers={self.num_workers}, run with {info.num_workers} "
                              f"(pass num_workers to the dataset, or use ShardLoader)")
-        ring = getattr(self, "_ring", None) if info is not None else None
+        ring = ring if info is not None else None
         n_b = self.batches_per_worker()
-        p = self.position
+        epoch, p = self.epoch, self.position
         stream_local = (w + p) % W                       # so the DataLoader's first batch is step p
         first = max(0, -(-(p - stream_local) // W))      # first batch i with step l + W i >= p
         stream = self.rank * W + stream_local
-        # a worker's row-group decode runs on its own core; threads help only the single process
-        for m, (i, pieces) in enumerate(self._windows(self.epoch, stream, first, n_b, use_threads=info is None)):
-            k = self.k_of_step(self.epoch, stream_local + W * i)
-            if ring is None:
-                buf = torch.empty(packed_layout(self.batch_size, k, self.k_max)[1], dtype=torch.uint8)
-                self._pack(pieces, k, buf.numpy())
-                yield PackedBatch(buf, self.batch_size, k, self.k_max)
-                continue
+        if ring is not None:
             ring_id, slots, done, S = ring[0], ring[1].numpy(), ring[2].numpy(), ring[3]
-            while m - int(done[w]) >= S:                  # slot m % S still unread by the main process
-                time.sleep(2e-4)
-            nbytes = self._pack(pieces, k, slots[w, m % S])
-            yield _SlotRef(ring_id, w, m % S, self.batch_size, k, self.k_max, nbytes)
+        m = 0                                            # batches yielded (slot m % S)
+        while True:
+            # a worker's row-group decode runs on its own core; threads help only the single process
+            for i, pieces in self._windows(epoch, stream, first, n_b, use_threads=info is None):
+                k = self.k_of_step(epoch, stream_local + W * i)
+                if ring is None:
+                    buf = torch.empty(packed_layout(self.batch_size, k, self.k_max)[1], dtype=torch.uint8)
+                    self._pack(pieces, k, buf.numpy())
+                    yield PackedBatch(buf, self.batch_size, k, self.k_max)
+                else:
+                    while m - int(done[w]) >= S:          # slot m % S still unread by the main process
+                        time.sleep(2e-4)
+                    nbytes = self._pack(pieces, k, slots[w, m % S])
+                    yield _SlotRef(ring_id, w, m % S, self.batch_size, k, self.k_max, nbytes)
+                m += 1
+            if not endless or n_b == 0:
+                return
+            epoch, first = epoch + 1, 0
+
+
+class _Endless(IterableDataset):
+    """What a :class:`ShardLoader`'s DataLoader iterates: the dataset's batches from its position
+    on, epoch after epoch (``ShardDataset._stream(endless=True)``), so one DataLoader iterator and
+    its workers serve every epoch; the loader cuts the stream into epochs."""
+
+    def __init__(self, dataset: "ShardDataset", ring):
+        super().__init__()
+        self.dataset, self.ring = dataset, ring
+
+    def __iter__(self):
+        return self.dataset._stream(self.ring, endless=True)
 
 
 class ShardLoader:
@@ -449,6 +476,7 @@ class ShardLoader:
         self.prefetch_factor = 2 if prefetch_factor is None else int(prefetch_factor)
         self.device = device
         self._ring = None
+        self._live = None    # [DataLoader iterator, the (epoch, position) of its next batch]
 
     def __len__(self) -> int:
         return len(self.dataset)
@@ -478,25 +506,51 @@ class ShardLoader:
         done.zero_()
         return rid, slots, done, S
 
-    def __iter__(self):
+    def _start(self):
+        """A fresh DataLoader iterator over the batches from the dataset's (epoch, position) on."""
         ds = self.dataset
-        kw = {}
+        kw, ring = {}, None
         if self.num_workers > 0:
             kw = {"prefetch_factor": self.prefetch_factor, "pin_memory": self.pin_memory}
-            ds._ring = self._ring_for(self.num_workers)
-        try:
-            dl = DataLoader(ds, batch_size=None, num_workers=self.num_workers, **kw)
-            for batch in dl:
-                if isinstance(batch, _SlotRef):       # no pin thread (pin_memory off, or no CUDA)
-                    batch = batch.materialize(pin=False)
-                elif self.num_workers == 0 and self.pin_memory:
-                    batch = batch.pin_memory()
-                ds.position += 1
-                yield batch if self.device is None else batch.to(self.device)
-        finally:
-            ds._ring = None
+            ring = self._ring_for(self.num_workers)
+        return iter(DataLoader(_Endless(ds, ring), batch_size=None, num_workers=self.num_workers, **kw))
+
+    def close(self) -> None:
+        """Stop the workers of the running iterator (a later iteration starts new ones)."""
+        live, self._live = self._live, None
+        if live is not None and hasattr(live[0], "_shutdown_workers"):
+            live[0]._shutdown_workers()
+
+    def __iter__(self):
+        """The rest of the current epoch. The DataLoader iterator (and its workers) outlives the
+        epoch: the next epoch continues it without a restart (worker start-up, file opening and
+        the first reads cost 0.2-0.3 s per epoch on the 2-core dev box, more than 30 batches), as
+        long as nobody moved the position in between (``load_state_dict``, or setting
+        ``dataset.epoch``/``position``); then a fresh one starts there."""
+        ds = self.dataset
+        n = len(ds)
+        if self._live is None or self._live[1] != (ds.epoch, ds.position):
+            self.close()
+            self._live = [self._start(), (ds.epoch, ds.position)]
+        live = self._live
+        while ds.position < n:
+            try:
+                batch = next(live[0])
+            except BaseException:
+                self.close()                          # a worker's error: that iterator is done
+                raise
+            if isinstance(batch, _SlotRef):           # no pin thread (pin_memory off, or no CUDA)
+                batch = batch.materialize(pin=False)
+            elif self.num_workers == 0 and self.pin_memory:
+                batch = batch.pin_memory()
+            ds.position += 1
+            live[1] = (ds.epoch, ds.position)
+            yield batch if self.device is None else batch.to(self.device)
         ds.epoch, ds.position = ds.epoch + 1, 0
+        live[1] = (ds.epoch, ds.position)
 
     def __del__(self):
+        if getattr(self, "_live", None) is not None:
+            self.close()                              # its pin thread reads the ring: stop it first
         if getattr(self, "_ring", None) is not None:
             _RINGS.pop(self._ring[0], None)
