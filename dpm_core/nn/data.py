@@ -83,6 +83,22 @@ def packed_layout(batch_size: int, k: int, k_max: int) -> tuple[dict[str, tuple[
     return out, off
 
 
+@functools.lru_cache(maxsize=4096)
+def _sections(batch_size: int, k: int, k_max: int) -> dict[str, tuple[int, int, torch.dtype, tuple]]:
+    """:func:`packed_layout` as {name: (byte offset, bytes, torch dtype, view shape)}, neighbour
+    blocks shaped [B, w, 28]: what ``unpack`` slices, one slice and two views per section."""
+    out = {}
+    for name, (off, dt, shape) in packed_layout(batch_size, k, k_max)[0].items():
+        n = dt.itemsize * math.prod(shape)
+        out[name] = (off, n, _TORCH_DTYPE[dt], (shape[0], -1, RECORD_BYTES) if name.startswith("nbr_") else shape)
+    return out
+
+
+@functools.lru_cache(maxsize=4096)
+def _block_sections(k: int, k_max: int) -> tuple[str, ...]:
+    return tuple(block_name(lo, hi) for lo, hi in neighbour_blocks(k_max) if lo < k)
+
+
 @dataclass
 class ShardBatch:
     """One training step's rows (CONTRACT.md): ``features`` [B,K,9] float32, ``flux`` [B,K,3]
@@ -127,10 +143,10 @@ class PackedBatch:
     k_max: int
 
     def section(self, name: str) -> torch.Tensor:
-        """One section of the buffer as a typed tensor view (on the buffer's device)."""
-        off, dt, shape = packed_layout(self.batch_size, self.k, self.k_max)[0][name]
-        n = dt.itemsize * math.prod(shape)
-        return self.data[off:off + n].view(_TORCH_DTYPE[dt]).view(shape)
+        """One section of the buffer as a typed tensor view (on the buffer's device; neighbour blocks
+        as records [B, w, 28])."""
+        off, n, dt, shape = _sections(self.batch_size, self.k, self.k_max)[name]
+        return self.data[off:off + n].view(dt).view(shape)
 
     @property
     def radius(self) -> torch.Tensor:   # r at K_max, as stored (the loop counts points with it)
@@ -151,18 +167,16 @@ class PackedBatch:
         if device is not None and torch.device(device) != data.device:
             nb = data.is_pinned() if non_blocking is None else non_blocking
             data = data.to(device, non_blocking=nb)
-        p = PackedBatch(data, self.batch_size, self.k, self.k_max)
         B, k = self.batch_size, self.k
-        blocks = [p.section(block_name(lo, hi)).view(B, -1, RECORD_BYTES)
-                  for lo, hi in neighbour_blocks(self.k_max) if lo < k]
+        v = {name: data[off:off + n].view(dt).view(shape)
+             for name, (off, n, dt, shape) in _sections(B, k, self.k_max).items()}
+        blocks = [v[name] for name in _block_sections(k, self.k_max)]          # [B, w, 28] uint8 each
         rec = blocks[0] if len(blocks) == 1 else torch.cat(blocks, 1)         # [B, k, 28] uint8
         dist, flux, feats = record_fields(rec)
-        n_emitted = p.section("n_emitted").double()
-        radius_kmax = p.section("radius")
-        features, flux, mask, radius = retake_k(feats, flux, dist, p.section("valid"), radius_kmax, n_emitted, k)
+        n_emitted = v["n_emitted"].double()
+        features, flux, mask, radius = retake_k(feats, flux, dist, v["valid"], v["radius"], n_emitted, k)
         return ShardBatch(features=features, flux=flux, mask=mask, radius=radius, n_emitted=n_emitted,
-                          n_photons=p.section("n_photons").double(), albedo=p.section("albedo"),
-                          gt=p.section("gt"), weight=p.section("weight"), k=k)
+                          n_photons=v["n_photons"].double(), albedo=v["albedo"], gt=v["gt"], weight=v["weight"], k=k)
 
     def to(self, device, non_blocking: bool | None = None) -> ShardBatch:
         """:meth:`unpack` on ``device`` (what ``dpm_core.nn.train`` calls on every batch)."""
@@ -310,19 +324,21 @@ class ShardDataset(IterableDataset):
         return read_row_group(f, info, g, ROW_COLUMNS + block_columns(info.k_max, self.k_range[1]),
                               use_threads=use_threads)
 
-    def _windows(self, epoch: int, stream: int, first_batch: int, n_batches: int, use_threads: bool = True):
+    def _windows(self, epoch: int, stream: int, first_batch: int, n_batches: int, use_threads: bool = True,
+                 files: dict | None = None):
         """Yield (batch index, pieces) for this stream's batches from ``first_batch`` on, where a
         batch's rows are ``pieces``: a list of (window, window positions), usually one, two where
         the batch straddles a window boundary.
 
         A window is never concatenated: the shuffle permutes row indices and each batch is one
         gather of its rows from the window's parts (views of the row groups read): one copy per
-        row served, straight into the batch buffer (:meth:`_pack`)."""
+        row served, straight into the batch buffer (:meth:`_pack`). ``files`` caches the opened
+        shards {file index: open_shard(...)} (the caller's, to keep them across epochs)."""
         B, M = self.batch_size, (self.shuffle_rows if self.shuffle else self.batch_size)
         R = n_batches * B
         segs = self._segments(epoch, stream, R)
         seg_start = np.concatenate([[0], np.cumsum([hi - lo for _, _, lo, hi in segs])])
-        files: dict[int, tuple] = {}
+        files = {} if files is None else files
         cached: tuple | None = None                       # last row group read (windows share it)
         carry: list = []                                  # < B rows left over from the last window
         n_carry = 0
@@ -425,9 +441,10 @@ class ShardDataset(IterableDataset):
         if ring is not None:
             ring_id, slots, done, S = ring[0], ring[1].numpy(), ring[2].numpy(), ring[3]
         m = 0                                            # batches yielded (slot m % S)
+        files: dict[int, tuple] = {}                     # opened once per worker, not per epoch
         while True:
             # a worker's row-group decode runs on its own core; threads help only the single process
-            for i, pieces in self._windows(epoch, stream, first, n_b, use_threads=info is None):
+            for i, pieces in self._windows(epoch, stream, first, n_b, info is None, files):
                 k = self.k_of_step(epoch, stream_local + W * i)
                 if ring is None:
                     buf = torch.empty(packed_layout(self.batch_size, k, self.k_max)[1], dtype=torch.uint8)

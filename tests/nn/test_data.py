@@ -184,3 +184,35 @@ def test_pinned_batches_unpack_on_cuda_as_on_the_cpu(shard_dir):
         assert got.features.is_cuda and got.k == want.k
         for f in ("features", "flux", "mask", "radius", "n_emitted", "n_photons", "albedo", "gt", "weight"):
             torch.testing.assert_close(getattr(got, f).cpu(), getattr(want, f), atol=0, rtol=0)
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_the_next_epoch_continues_the_same_workers_with_the_same_batches(shard_dir, workers):
+    """One DataLoader iterator serves every epoch (no worker restart): epoch 1 after epoch 0, and
+    epoch 1 after a resume at an odd step of epoch 0 (the workers then play shifted streams), are
+    the batches a fresh loader gives for epoch 1; breaking out of an epoch and iterating again
+    carries on at the next step."""
+    want = [b for b in _epoch(shard_dir, 1, 2, workers, epoch=1)[0]]
+    ds = ShardDataset(shard_dir, 8, k=(2, K_MAX), seed=3, rank=1, world_size=2, shuffle_rows=50)
+    loader = ShardLoader(ds, num_workers=workers)
+    loader.load_state_dict({"epoch": 0, "position": 7})
+    first = []
+    for b in loader:
+        first.append(b)
+        if len(first) == 3:
+            break
+    assert loader.state_dict()["position"] == 10
+    first += list(loader)
+    assert len(first) == len(loader) - 7
+    assert (loader.state_dict()["epoch"], loader.state_dict()["position"]) == (1, 0)
+    it = loader._live[0] if workers else None
+    got = [b.to("cpu") for b in loader]
+    assert workers == 0 or loader._live[0] is it                 # the same workers went on
+    assert [b.k for b in got] == [b.k for b in want] and len(got) == len(want)
+    for x, y in zip(got, want):
+        torch.testing.assert_close(x.n_photons, y.n_photons, atol=0, rtol=0)
+        torch.testing.assert_close(x.features, y.features, atol=0, rtol=0)
+    loader.load_state_dict({"epoch": 1, "position": 5})           # a moved position: a fresh iterator
+    again = [b.to("cpu") for b in loader]
+    assert [b.n_photons.tolist() for b in again] == [b.n_photons.tolist() for b in want[5:]]
+    loader.close()
