@@ -10,7 +10,11 @@ device-to-host copy of the record bytes (CUDA), and Parquet from host memory (``
 file bytes / those seconds). Loading: points/s out of ShardLoader at K = 50 and K = 500 from
 K_max = 500 shards for each ``--workers`` count, steady state after the first batch (worker
 start-up and file opening shown apart), as PackedBatch ('packed') and after ``batch.to(device)``
-(the one host-to-device copy and the K retake on the device: what a training step receives).
+(the one host-to-device copy and the K retake on the device: what a training step receives),
+with the main process's CPU ms per batch (all its threads, not the workers': the budget is ~2 ms
+at 500 batches/s). ``--profile``: where a batch's time goes, in one process, ms per batch: the
+worker's read (row groups with page CRCs), pack (shuffle gather) and the rest, and ``to(device)``.
+``--no-write`` skips the writing rows.
 Training: points/s of ``dpm_core.nn.train.Trainer.train_step`` (DPM, batch ``--batch``) on a
 synthetic batch already on the device, and fed by ShardLoader with the most workers: the rate
 the loader must beat (3x is the issue's target). float16: p99 over neighbours of
@@ -18,6 +22,7 @@ the loader must beat (3x is the issue's target). float16: p99 over neighbours of
 positions would have (why distance stays float32).
 
     python benchmarks/shard.py --device cpu --photons 200000 --queries 4096 --rows 8192
+    python benchmarks/shard.py --device cpu --no-write --profile --rows 16384 --workers 1 2 --train-steps 0
     python benchmarks/shard.py --device cuda --photons 4000000 --queries 262144 --rows 65536
     python benchmarks/shard.py --device cuda --photons 4000000 --queries 262144 --rows 262144 \
         --workers 1 4 8 12 --writer-threads 8 --load-batches 400 --train-steps 200 --amp
@@ -139,13 +144,15 @@ def _sync(device) -> None:
 
 def bench_load(directory, k, workers, batch, device, n_batches, unpack=True):
     """Steady-state points/s out of ShardLoader over ``n_batches`` batches (epochs repeated as
-    needed), after the first batch (worker start-up and file opening, returned separately).
+    needed), after the first batch (worker start-up and file opening, returned separately), and
+    the main process's CPU ms per batch over the same batches (all its threads: the DataLoader's
+    pin thread with the slot copy, and ``to(device)``; not the workers').
     ``unpack``: each batch also goes through ``batch.to(device)`` (the one host-to-device copy and
     the K retake on the device: what a training step receives), synchronised."""
     ds = ShardDataset(directory, batch, k=k, seed=0, shuffle_rows=4 * batch, num_workers=workers)
     loader = ShardLoader(ds, num_workers=workers, prefetch_factor=2 if workers else None)
     t0 = time.perf_counter()
-    n, first, t1 = 0, None, None
+    n, first, t1, c1 = 0, None, None, None
     while n < n_batches + 1:
         for b in loader:
             if unpack:
@@ -153,10 +160,55 @@ def bench_load(directory, k, workers, batch, device, n_batches, unpack=True):
                 _sync(device)
             n += 1
             if first is None:
-                first, t1 = time.perf_counter() - t0, time.perf_counter()
+                first, t1, c1 = time.perf_counter() - t0, time.perf_counter(), time.process_time()
             if n >= n_batches + 1:
                 break
-    return (n - 1) * batch / (time.perf_counter() - t1), first
+    rate, main_ms = (n - 1) * batch / (time.perf_counter() - t1), (time.process_time() - c1) / (n - 1) * 1e3
+    loader.close()
+    return rate, first, main_ms
+
+
+def profile_load(directory, k, batch, device, n_batches) -> dict:
+    """Where a batch's time goes, in one process (no workers, one torch thread), ms per batch:
+    the worker's part (row-group reads incl. page CRCs; the shuffle gather and pack into the
+    PackedBatch buffer; the rest: windows, K draw, Python) and the main process's ``to(device)``
+    (copy, views, retake_k; synchronised)."""
+    ds = ShardDataset(directory, batch, k=k, seed=0, shuffle_rows=4 * batch)
+    spent = {"read": 0.0, "pack": 0.0, "to": 0.0}
+
+    def timed(name, fn):
+        def wrapper(*a, **kw):
+            t = time.perf_counter()
+            out = fn(*a, **kw)
+            spent[name] += time.perf_counter() - t
+            return out
+        return wrapper
+
+    ds._read_piece, ds._pack = timed("read", ds._read_piece), timed("pack", ds._pack)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        loader = ShardLoader(ds, num_workers=0, pin_memory=False)
+        n, t0 = -1, 0.0
+        while n < n_batches:
+            for b in loader:
+                if n < 0:                                    # the first batch (file opening) apart
+                    spent.update(read=0.0, pack=0.0, to=0.0)
+                    t0 = time.perf_counter()
+                else:
+                    t = time.perf_counter()
+                    b.to(device)
+                    _sync(device)
+                    spent["to"] += time.perf_counter() - t
+                n += 1
+                if n >= n_batches:
+                    break
+        total = time.perf_counter() - t0
+    finally:
+        torch.set_num_threads(threads)
+    out = {key: v / n * 1e3 for key, v in spent.items()}
+    out["other"] = total / n * 1e3 - sum(out.values())
+    return out
 
 
 def bench_train_rate(device, k, batch, steps, amp):
@@ -218,6 +270,9 @@ def main() -> None:
     ap.add_argument("--load-batches", type=int, default=40, help="batches timed per loader row (after the first)")
     ap.add_argument("--train-steps", type=int, default=20, help="steps timed for the training rates (0: skip)")
     ap.add_argument("--amp", action="store_true", help="bfloat16 autocast in the training rates (CUDA)")
+    ap.add_argument("--no-write", action="store_true", help="skip the writing rows (loader and training only)")
+    ap.add_argument("--profile", action="store_true", help="also: ms per batch of read / pack / to(device), "
+                    "in one process")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     photons = floor_photons(args.photons, rng)
@@ -237,7 +292,7 @@ def run(args, photons, tmp: Path, rng) -> None:
           "ParallelShardWriter; the other columns are each part alone")
     print(f"{'K':>5} {'points/s written':>17} {'kNN+feat+copy s':>16} {'D2H alone s':>12} {'Parquet s':>10} "
           f"{'Parquet MB/s':>13} {'bytes/row':>10} {'fp16 |p|r/d-1 p99':>18}")
-    for k in (50, 500):
+    for k in (() if args.no_write else (50, 500)):
         rate, tc, td, tw, size, rows = bench_write(photons, args.queries, k, args.device, tmp, rng,
                                                    args.row_group_rows, args.writer_threads, args.compression,
                                                    args.repeat)
@@ -259,12 +314,21 @@ def run(args, photons, tmp: Path, rng) -> None:
           f"({(load_dir / 'part-0.parquet').stat().st_size / 2**20:.0f} MiB on disk)")
     print(f"loader points/s, steady state after the first batch; 'packed' = PackedBatch out of ShardLoader, "
           f"'+ to({args.device})' = with the copy and the K retake on the device (what a step gets)")
-    print(f"{'K':>5} {'workers':>8} {'packed':>10} {'+ to(dev)':>10} {'batches/s':>10} {'first batch s':>14}")
+    print(f"{'K':>5} {'workers':>8} {'packed':>10} {'+ to(dev)':>10} {'batches/s':>10} {'first batch s':>14} "
+          f"{'main ms/batch':>14}")
     for k in (50, 500):
         for wk in args.workers:
-            raw, _ = bench_load(load_dir, k, wk, args.batch, args.device, args.load_batches, unpack=False)
-            rate, first = bench_load(load_dir, k, wk, args.batch, args.device, args.load_batches)
-            print(f"{k:>5} {wk:>8} {raw:>10.4g} {rate:>10.4g} {rate / args.batch:>10.3g} {first:>14.2f}")
+            raw, _, _ = bench_load(load_dir, k, wk, args.batch, args.device, args.load_batches, unpack=False)
+            rate, first, main_ms = bench_load(load_dir, k, wk, args.batch, args.device, args.load_batches)
+            print(f"{k:>5} {wk:>8} {raw:>10.4g} {rate:>10.4g} {rate / args.batch:>10.3g} {first:>14.2f} "
+                  f"{main_ms:>14.2f}")
+    if args.profile:
+        print(f"\nper batch in one process (no workers, 1 torch thread), ms: read = row groups with page CRCs, "
+              f"pack = shuffle gather into the buffer, other = windows/K/Python, to = to({args.device}) synchronised")
+        print(f"{'K':>5} {'read':>7} {'pack':>7} {'other':>7} {'to':>7}")
+        for k in (50, 500):
+            pr = profile_load(load_dir, k, args.batch, args.device, args.load_batches)
+            print(f"{k:>5} {pr['read']:>7.2f} {pr['pack']:>7.2f} {pr['other']:>7.2f} {pr['to']:>7.2f}")
     if args.train_steps:
         print(f"\ntraining consumption (DPM, batch {args.batch}, {'bf16' if args.amp else 'fp32'}, {args.device}), "
               f"points/s: synthetic batch on the device / fed by ShardLoader with {max(args.workers)} workers")

@@ -28,7 +28,9 @@ of shards, training and inference) run batched on the training device, not per w
 A worker's per-batch work is the shuffle gather of stored bytes into the buffer, nothing else.
 
 :class:`ShardLoader` wraps a ``torch.utils.data.DataLoader`` and keeps the (epoch, position)
-bookkeeping that :meth:`ShardDataset.state_dict` returns. With workers, each worker packs its
+bookkeeping that :meth:`ShardDataset.state_dict` returns. One DataLoader iterator serves epoch
+after epoch (its workers go on into the next epoch: no start-up, file opening and first reads per
+epoch, and the next epoch's batches are prefetched during validation). With workers, each worker packs its
 batches into a ring of shared-memory slots allocated once by the loader, and only a small slot
 reference crosses the process boundary: moving a fresh multi-MB tensor through the DataLoader's
 queue costs a new shared-memory segment, a copy and page faults per batch (12-20 ms for 3.6 MB on
@@ -482,7 +484,9 @@ class ShardLoader:
     Yields :class:`PackedBatch` (CPU, pinned when ``pin_memory``; default: when CUDA is
     available); ``batch.to(device)`` is the training-ready :class:`ShardBatch` there. With
     ``device`` set, yields that ShardBatch directly. Workers fill a shared ring of
-    ``prefetch_factor + 2`` slots each (allocated on the first epoch, reused after)."""
+    ``prefetch_factor + 2`` slots each (allocated on the first epoch, reused after). The workers
+    live from the first iteration until :meth:`close`, a moved position or the loader's end,
+    like ``persistent_workers``: a training and a validation loader hold theirs at once."""
 
     def __init__(self, dataset: ShardDataset, num_workers: int | None = None, pin_memory: bool | None = None,
                  prefetch_factor: int | None = None, device: str | torch.device | None = None):
