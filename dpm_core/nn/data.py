@@ -28,7 +28,9 @@ of shards, training and inference) run batched on the training device, not per w
 A worker's per-batch work is the shuffle gather of stored bytes into the buffer, nothing else.
 
 :class:`ShardLoader` wraps a ``torch.utils.data.DataLoader`` and keeps the (epoch, position)
-bookkeeping that :meth:`ShardDataset.state_dict` returns. With workers, each worker packs its
+bookkeeping that :meth:`ShardDataset.state_dict` returns. One DataLoader iterator serves epoch
+after epoch (its workers go on into the next epoch: no start-up, file opening and first reads per
+epoch, and the next epoch's batches are prefetched during validation). With workers, each worker packs its
 batches into a ring of shared-memory slots allocated once by the loader, and only a small slot
 reference crosses the process boundary: moving a fresh multi-MB tensor through the DataLoader's
 queue costs a new shared-memory segment, a copy and page faults per batch (12-20 ms for 3.6 MB on
@@ -83,6 +85,22 @@ def packed_layout(batch_size: int, k: int, k_max: int) -> tuple[dict[str, tuple[
     return out, off
 
 
+@functools.lru_cache(maxsize=4096)
+def _sections(batch_size: int, k: int, k_max: int) -> dict[str, tuple[int, int, torch.dtype, tuple]]:
+    """:func:`packed_layout` as {name: (byte offset, bytes, torch dtype, view shape)}, neighbour
+    blocks shaped [B, w, 28]: what ``unpack`` slices, one slice and two views per section."""
+    out = {}
+    for name, (off, dt, shape) in packed_layout(batch_size, k, k_max)[0].items():
+        n = dt.itemsize * math.prod(shape)
+        out[name] = (off, n, _TORCH_DTYPE[dt], (shape[0], -1, RECORD_BYTES) if name.startswith("nbr_") else shape)
+    return out
+
+
+@functools.lru_cache(maxsize=4096)
+def _block_sections(k: int, k_max: int) -> tuple[str, ...]:
+    return tuple(block_name(lo, hi) for lo, hi in neighbour_blocks(k_max) if lo < k)
+
+
 @dataclass
 class ShardBatch:
     """One training step's rows (CONTRACT.md): ``features`` [B,K,9] float32, ``flux`` [B,K,3]
@@ -127,10 +145,10 @@ class PackedBatch:
     k_max: int
 
     def section(self, name: str) -> torch.Tensor:
-        """One section of the buffer as a typed tensor view (on the buffer's device)."""
-        off, dt, shape = packed_layout(self.batch_size, self.k, self.k_max)[0][name]
-        n = dt.itemsize * math.prod(shape)
-        return self.data[off:off + n].view(_TORCH_DTYPE[dt]).view(shape)
+        """One section of the buffer as a typed tensor view (on the buffer's device; neighbour blocks
+        as records [B, w, 28])."""
+        off, n, dt, shape = _sections(self.batch_size, self.k, self.k_max)[name]
+        return self.data[off:off + n].view(dt).view(shape)
 
     @property
     def radius(self) -> torch.Tensor:   # r at K_max, as stored (the loop counts points with it)
@@ -151,18 +169,16 @@ class PackedBatch:
         if device is not None and torch.device(device) != data.device:
             nb = data.is_pinned() if non_blocking is None else non_blocking
             data = data.to(device, non_blocking=nb)
-        p = PackedBatch(data, self.batch_size, self.k, self.k_max)
         B, k = self.batch_size, self.k
-        blocks = [p.section(block_name(lo, hi)).view(B, -1, RECORD_BYTES)
-                  for lo, hi in neighbour_blocks(self.k_max) if lo < k]
+        v = {name: data[off:off + n].view(dt).view(shape)
+             for name, (off, n, dt, shape) in _sections(B, k, self.k_max).items()}
+        blocks = [v[name] for name in _block_sections(k, self.k_max)]          # [B, w, 28] uint8 each
         rec = blocks[0] if len(blocks) == 1 else torch.cat(blocks, 1)         # [B, k, 28] uint8
         dist, flux, feats = record_fields(rec)
-        n_emitted = p.section("n_emitted").double()
-        radius_kmax = p.section("radius")
-        features, flux, mask, radius = retake_k(feats, flux, dist, p.section("valid"), radius_kmax, n_emitted, k)
+        n_emitted = v["n_emitted"].double()
+        features, flux, mask, radius = retake_k(feats, flux, dist, v["valid"], v["radius"], n_emitted, k)
         return ShardBatch(features=features, flux=flux, mask=mask, radius=radius, n_emitted=n_emitted,
-                          n_photons=p.section("n_photons").double(), albedo=p.section("albedo"),
-                          gt=p.section("gt"), weight=p.section("weight"), k=k)
+                          n_photons=v["n_photons"].double(), albedo=v["albedo"], gt=v["gt"], weight=v["weight"], k=k)
 
     def to(self, device, non_blocking: bool | None = None) -> ShardBatch:
         """:meth:`unpack` on ``device`` (what ``dpm_core.nn.train`` calls on every batch)."""
@@ -310,19 +326,21 @@ class ShardDataset(IterableDataset):
         return read_row_group(f, info, g, ROW_COLUMNS + block_columns(info.k_max, self.k_range[1]),
                               use_threads=use_threads)
 
-    def _windows(self, epoch: int, stream: int, first_batch: int, n_batches: int, use_threads: bool = True):
+    def _windows(self, epoch: int, stream: int, first_batch: int, n_batches: int, use_threads: bool = True,
+                 files: dict | None = None):
         """Yield (batch index, pieces) for this stream's batches from ``first_batch`` on, where a
         batch's rows are ``pieces``: a list of (window, window positions), usually one, two where
         the batch straddles a window boundary.
 
         A window is never concatenated: the shuffle permutes row indices and each batch is one
         gather of its rows from the window's parts (views of the row groups read): one copy per
-        row served, straight into the batch buffer (:meth:`_pack`)."""
+        row served, straight into the batch buffer (:meth:`_pack`). ``files`` caches the opened
+        shards {file index: open_shard(...)} (the caller's, to keep them across epochs)."""
         B, M = self.batch_size, (self.shuffle_rows if self.shuffle else self.batch_size)
         R = n_batches * B
         segs = self._segments(epoch, stream, R)
         seg_start = np.concatenate([[0], np.cumsum([hi - lo for _, _, lo, hi in segs])])
-        files: dict[int, tuple] = {}
+        files = {} if files is None else files
         cached: tuple | None = None                       # last row group read (windows share it)
         carry: list = []                                  # < B rows left over from the last window
         n_carry = 0
@@ -401,33 +419,61 @@ class ShardDataset(IterableDataset):
         return nbytes
 
     def __iter__(self):
-        """One epoch (``self.epoch``) from step ``self.position`` on, for this rank and worker:
-        :class:`PackedBatch` items (or, in a :class:`ShardLoader` worker, references to the slot of
-        the loader's shared ring holding one)."""
+        """One epoch (``self.epoch``) from step ``self.position`` on, for this rank and worker, as
+        :class:`PackedBatch` items."""
+        return self._stream(None, endless=False)
+
+    def _stream(self, ring, endless: bool):
+        """The batches of this rank and worker from (``self.epoch``, ``self.position``) on: one
+        epoch, or with ``endless`` every later epoch after it (each from step 0, the worker keeping
+        its stream: module doc, point 4, holds across the epoch boundary because each worker yields
+        the same number of batches per epoch). With ``ring`` (a :class:`ShardLoader` worker), items
+        are references to the slot of the loader's shared ring holding the batch."""
         info = get_worker_info()
         W, w = (1, 0) if info is None else (info.num_workers, info.id)
         if info is not None and info.num_workers != max(self.num_workers, 1):
             raise ValueError(f"ShardDataset: built for num_workers={self.num_workers}, run with {info.num_workers} "
                              f"(pass num_workers to the dataset, or use ShardLoader)")
-        ring = getattr(self, "_ring", None) if info is not None else None
+        ring = ring if info is not None else None
         n_b = self.batches_per_worker()
-        p = self.position
+        epoch, p = self.epoch, self.position
         stream_local = (w + p) % W                       # so the DataLoader's first batch is step p
         first = max(0, -(-(p - stream_local) // W))      # first batch i with step l + W i >= p
         stream = self.rank * W + stream_local
-        # a worker's row-group decode runs on its own core; threads help only the single process
-        for m, (i, pieces) in enumerate(self._windows(self.epoch, stream, first, n_b, use_threads=info is None)):
-            k = self.k_of_step(self.epoch, stream_local + W * i)
-            if ring is None:
-                buf = torch.empty(packed_layout(self.batch_size, k, self.k_max)[1], dtype=torch.uint8)
-                self._pack(pieces, k, buf.numpy())
-                yield PackedBatch(buf, self.batch_size, k, self.k_max)
-                continue
+        if ring is not None:
             ring_id, slots, done, S = ring[0], ring[1].numpy(), ring[2].numpy(), ring[3]
-            while m - int(done[w]) >= S:                  # slot m % S still unread by the main process
-                time.sleep(2e-4)
-            nbytes = self._pack(pieces, k, slots[w, m % S])
-            yield _SlotRef(ring_id, w, m % S, self.batch_size, k, self.k_max, nbytes)
+        m = 0                                            # batches yielded (slot m % S)
+        files: dict[int, tuple] = {}                     # opened once per worker, not per epoch
+        while True:
+            # a worker's row-group decode runs on its own core; threads help only the single process
+            for i, pieces in self._windows(epoch, stream, first, n_b, info is None, files):
+                k = self.k_of_step(epoch, stream_local + W * i)
+                if ring is None:
+                    buf = torch.empty(packed_layout(self.batch_size, k, self.k_max)[1], dtype=torch.uint8)
+                    self._pack(pieces, k, buf.numpy())
+                    yield PackedBatch(buf, self.batch_size, k, self.k_max)
+                else:
+                    while m - int(done[w]) >= S:          # slot m % S still unread by the main process
+                        time.sleep(2e-4)
+                    nbytes = self._pack(pieces, k, slots[w, m % S])
+                    yield _SlotRef(ring_id, w, m % S, self.batch_size, k, self.k_max, nbytes)
+                m += 1
+            if not endless or n_b == 0:
+                return
+            epoch, first = epoch + 1, 0
+
+
+class _Endless(IterableDataset):
+    """What a :class:`ShardLoader`'s DataLoader iterates: the dataset's batches from its position
+    on, epoch after epoch (``ShardDataset._stream(endless=True)``), so one DataLoader iterator and
+    its workers serve every epoch; the loader cuts the stream into epochs."""
+
+    def __init__(self, dataset: "ShardDataset", ring):
+        super().__init__()
+        self.dataset, self.ring = dataset, ring
+
+    def __iter__(self):
+        return self.dataset._stream(self.ring, endless=True)
 
 
 class ShardLoader:
@@ -438,7 +484,9 @@ class ShardLoader:
     Yields :class:`PackedBatch` (CPU, pinned when ``pin_memory``; default: when CUDA is
     available); ``batch.to(device)`` is the training-ready :class:`ShardBatch` there. With
     ``device`` set, yields that ShardBatch directly. Workers fill a shared ring of
-    ``prefetch_factor + 2`` slots each (allocated on the first epoch, reused after)."""
+    ``prefetch_factor + 2`` slots each (allocated on the first epoch, reused after). The workers
+    live from the first iteration until :meth:`close`, a moved position or the loader's end,
+    like ``persistent_workers``: a training and a validation loader hold theirs at once."""
 
     def __init__(self, dataset: ShardDataset, num_workers: int | None = None, pin_memory: bool | None = None,
                  prefetch_factor: int | None = None, device: str | torch.device | None = None):
@@ -449,6 +497,7 @@ class ShardLoader:
         self.prefetch_factor = 2 if prefetch_factor is None else int(prefetch_factor)
         self.device = device
         self._ring = None
+        self._live = None    # [DataLoader iterator, the (epoch, position) of its next batch]
 
     def __len__(self) -> int:
         return len(self.dataset)
@@ -478,25 +527,51 @@ class ShardLoader:
         done.zero_()
         return rid, slots, done, S
 
-    def __iter__(self):
+    def _start(self):
+        """A fresh DataLoader iterator over the batches from the dataset's (epoch, position) on."""
         ds = self.dataset
-        kw = {}
+        kw, ring = {}, None
         if self.num_workers > 0:
             kw = {"prefetch_factor": self.prefetch_factor, "pin_memory": self.pin_memory}
-            ds._ring = self._ring_for(self.num_workers)
-        try:
-            dl = DataLoader(ds, batch_size=None, num_workers=self.num_workers, **kw)
-            for batch in dl:
-                if isinstance(batch, _SlotRef):       # no pin thread (pin_memory off, or no CUDA)
-                    batch = batch.materialize(pin=False)
-                elif self.num_workers == 0 and self.pin_memory:
-                    batch = batch.pin_memory()
-                ds.position += 1
-                yield batch if self.device is None else batch.to(self.device)
-        finally:
-            ds._ring = None
+            ring = self._ring_for(self.num_workers)
+        return iter(DataLoader(_Endless(ds, ring), batch_size=None, num_workers=self.num_workers, **kw))
+
+    def close(self) -> None:
+        """Stop the workers of the running iterator (a later iteration starts new ones)."""
+        live, self._live = self._live, None
+        if live is not None and hasattr(live[0], "_shutdown_workers"):
+            live[0]._shutdown_workers()
+
+    def __iter__(self):
+        """The rest of the current epoch. The DataLoader iterator (and its workers) outlives the
+        epoch: the next epoch continues it without a restart (worker start-up, file opening and
+        the first reads cost 0.2-0.3 s per epoch on the 2-core dev box, more than 30 batches), as
+        long as nobody moved the position in between (``load_state_dict``, or setting
+        ``dataset.epoch``/``position``); then a fresh one starts there."""
+        ds = self.dataset
+        n = len(ds)
+        if self._live is None or self._live[1] != (ds.epoch, ds.position):
+            self.close()
+            self._live = [self._start(), (ds.epoch, ds.position)]
+        live = self._live
+        while ds.position < n:
+            try:
+                batch = next(live[0])
+            except BaseException:
+                self.close()                          # a worker's error: that iterator is done
+                raise
+            if isinstance(batch, _SlotRef):           # no pin thread (pin_memory off, or no CUDA)
+                batch = batch.materialize(pin=False)
+            elif self.num_workers == 0 and self.pin_memory:
+                batch = batch.pin_memory()
+            ds.position += 1
+            live[1] = (ds.epoch, ds.position)
+            yield batch if self.device is None else batch.to(self.device)
         ds.epoch, ds.position = ds.epoch + 1, 0
+        live[1] = (ds.epoch, ds.position)
 
     def __del__(self):
+        if getattr(self, "_live", None) is not None:
+            self.close()                              # its pin thread reads the ring: stop it first
         if getattr(self, "_ring", None) is not None:
             _RINGS.pop(self._ring[0], None)
