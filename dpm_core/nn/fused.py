@@ -25,6 +25,12 @@ faulted or differed with padded ones (below), in code whose addresses do not dep
 and Triton's 3-D layouts of tensor-core results are its least-tested path (reshape/reduce layout
 bugs: triton-lang/triton#4116, #5616). The rewrite is unverified on a GPU so far.
 
+``num_stages=1``: Triton's software pipelining of the chunk loops multi-buffers every load in
+them in shared memory, the weights too, though they are the same in every chunk. Compiled for
+sm_90 (Triton 3.6.0), DPM-L at K = 500 needed 1.44 MB with the default 3 stages and 204 KB with
+one (the card has 227 KB), DPM at K = 500 109 KB and 22 KB; single-chunk tiles are unaffected
+(DPM-L K <= 64: 132 KB). Its cost in time is unmeasured.
+
 When K > CH the point's rows are taken in chunks: a first pass pools the context, a second
 recomputes the extractor chunk by chunk (cheaper than writing the features out and reading them
 back). The direct baseline uses the first pass only (its head works on the pooled context, per
@@ -44,7 +50,7 @@ says whether it can run; callers fall back to the eager model otherwise.
 on full neighbourhoods (K = 50, 262,144 points: 1e-4 of the peak, 3.65 ms on an H100) and at
 K = 500, but faulted (illegal address) or differed with padded neighbourhoods at K = 50
 (``tools/gpu/fused_check.py``; ``tools/gpu/fused_diag.sh`` runs the variants that localise it),
-and DPM-L's tiles need more shared memory than the card has. The
+and DPM-L's tiles needed more shared memory than the card has (before ``num_stages=1``). The
 evaluation uses it only when asked (``evaluate.fused=true``). ``single_pass=False`` recomputes the
 extractor in a second pass even when one chunk holds all K rows.
 """
@@ -326,7 +332,7 @@ class FusedNetwork:
             *self.ext, *self.pred, self.zero_b, opt(w), opt(e), opt(ctx), B, K,
             NCH=nch, BQ=bq, CH=ch, H1=self.H1, H2=self.H2, C=self.C, P1=self.P1, P2=self.P2, DT=dt,
             PREC=self.precision, SINGLE=self.single_pass and nch == 1, PREDICT=predict, STORE_W=store_w,
-            SUM=flux is not None, num_warps=warps)
+            SUM=flux is not None, num_warps=warps, num_stages=1)
         return w, e, ctx
 
     def _scalars(self, n_photons, B: int, k: int, device) -> torch.Tensor:
