@@ -14,17 +14,17 @@ one() {  # one variant: its arguments, then its result line or the last line of 
 }
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee -a $log
 TRITON_CACHE_DIR=/tmp/tc_fail one dpm_k50 1001 50
+one dpm_k50 1001 50 --mask-dtype float32
 one dpm_k50 1001 50 --full
-one dpm_k50 1024 50 --full
-one dpm_k50 1024 50
 one dpm_k50 1001 50 --multi-pass
 one dpm_k50 1001 50 --precision ieee
-one dpm_k50 1001 50 --mask-dtype float32
+one dpm_k50 1024 50 --full
+one dpm_k50 1024 50
 one dpm_k50 1001 64
 one direct_k50 1001 50 --mask-dtype float32
 one dpm_k500 1001 500
 CS=$(command -v compute-sanitizer || ls /usr/local/cuda*/bin/compute-sanitizer 2>/dev/null | head -1)
-if [ -n "$CS" ]; then
+if [ -n "$CS" ] && [ "${SANITIZER:-1}" = 1 ]; then
   timeout 90 $CS --tool memcheck --show-backtrace no python3 $C dpm_k50 1001 50 2>&1 | grep -v "^Warp" | head -40 >> $log
 else
   echo "no compute-sanitizer in the image" | tee -a $log
