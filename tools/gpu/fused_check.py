@@ -1,7 +1,7 @@
 """The fused kernel (dpm_core.nn.fused) against the eager network on the GPU, one committed model:
 
     CUDA_LAUNCH_BLOCKING=1 python3 tools/gpu/fused_check.py dpm_k50 1001 50 [--tile 2 64 4]
-        [--precision fp16] [--multi-pass] [--full] [--mask-dtype int8|float32|uint8]
+        [--precision fp16] [--multi-pass] [--full] [--mask-dtype int8|float32|uint8] [--tol 0.01]
 
 B points with K photons each, random valid counts 0..K (padded neighbourhoods; ``--full``: all K
 valid), random features in [-1, 1]. Prints the largest difference from the float32 eager model
@@ -12,6 +12,7 @@ for every K = 50 case and passed for dpm_k500 (K = 500, 1 x 128-row chunks).
 """
 
 import argparse
+import sys
 
 import torch
 
@@ -29,6 +30,7 @@ ap.add_argument("--multi-pass", action="store_true")
 ap.add_argument("--full", action="store_true")
 ap.add_argument("--mask-dtype", default="int8")
 ap.add_argument("--device", default="cuda")
+ap.add_argument("--tol", type=float, help="exit 1 unless max |fused - eager| <= tol x the eager peak")
 a = ap.parse_args()
 dev, B, K = a.device, a.B, a.K
 m, _ = load_model(f"data/models/{a.name}/model.safetensors", device=dev)
@@ -56,3 +58,5 @@ d = (out - ref).abs()
 worst = int(d.reshape(B, -1).max(-1).values.argmax())
 print(vars(a), "max |fused - eager|", float(d.max()), "peak", float(ref.abs().max()),
       "worst point", worst, "its valid count", int(count[worst]))
+if a.tol is not None and not float(d.max()) <= a.tol * float(ref.abs().max()):
+    sys.exit(1)
