@@ -125,7 +125,32 @@ def bench_write(photons, q, k, device, tmp, rng, row_group_rows, threads, compre
         size = write_files(rows, k, paths, row_group_rows, compression)
         tw = min(tw, time.perf_counter() - t0)
     rec_bytes = sum(v.nbytes for c, v in rows.items() if c.startswith("nbr_"))
-    return q / te, tc, d2h_seconds(rec_bytes, device), tw, size, rows
+    return q / te, tc, d2h_seconds(rec_bytes, device), tw, size, rows, plain_write_seconds(paths, size, repeat)
+
+
+def plain_write_seconds(paths, size: int, repeat: int) -> float:
+    """Seconds to write ``size`` bytes as plain files (one thread per path, as the writer), best of
+    ``repeat``: the storage's own rate, the floor under the Parquet column."""
+    import threading
+
+    chunk = np.random.default_rng(1).integers(0, 256, 1 << 24, dtype=np.uint8).tobytes()   # 16 MiB
+    per = size // len(paths)
+
+    def one(path):
+        with open(path, "wb") as f:
+            for lo in range(0, per, len(chunk)):
+                f.write(chunk[: min(len(chunk), per - lo)])
+
+    best = math.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        ts = [threading.Thread(target=one, args=(p.with_suffix(".raw"),)) for p in paths]
+        [t.start() for t in ts]
+        [t.join() for t in ts]
+        best = min(best, time.perf_counter() - t0)
+    for p in paths:
+        p.with_suffix(".raw").unlink(missing_ok=True)
+    return best
 
 
 def fp16_distance_error(rows, k: int) -> float:
@@ -135,6 +160,18 @@ def fp16_distance_error(rows, k: int) -> float:
     d = np.linalg.norm(rec["features"][..., :3].astype(np.float64), axis=-1) * rows["radius"][:, None]
     rel = np.abs(d[m] / rec["distance"][m].astype(np.float64) - 1.0)
     return float(np.quantile(rel, 0.99)) if rel.size else 0.0
+
+
+def _filesystem(path: Path) -> str:
+    """The type of the filesystem holding ``path`` (longest mount point in /proc/mounts)."""
+    try:
+        mounts = [line.split()[1:3] for line in Path("/proc/mounts").read_text().splitlines()]
+    except OSError:
+        return "unknown filesystem"
+    p = str(path.resolve())
+    best = max((m for m in mounts if p == m[0] or p.startswith(m[0].rstrip("/") + "/")), key=lambda m: len(m[0]),
+               default=("?", "unknown"))
+    return f"{best[1]} at {best[0]}"
 
 
 def _sync(device) -> None:
@@ -270,13 +307,16 @@ def main() -> None:
     ap.add_argument("--load-batches", type=int, default=40, help="batches timed per loader row (after the first)")
     ap.add_argument("--train-steps", type=int, default=20, help="steps timed for the training rates (0: skip)")
     ap.add_argument("--amp", action="store_true", help="bfloat16 autocast in the training rates (CUDA)")
+    ap.add_argument("--dir", default=None, help="where the shards are written (default: the temp directory; "
+                    "/dev/shm separates the storage's rate from the writer's)")
     ap.add_argument("--no-write", action="store_true", help="skip the writing rows (loader and training only)")
     ap.add_argument("--profile", action="store_true", help="also: ms per batch of read / pack / to(device), "
                     "in one process")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     photons = floor_photons(args.photons, rng)
-    tmp = Path(tempfile.mkdtemp(prefix="bench_shard_"))
+    tmp = Path(tempfile.mkdtemp(prefix="bench_shard_", dir=args.dir))
+    print(f"shards written under {tmp} ({_filesystem(tmp)})")
     try:
         run(args, photons, tmp, rng)
     finally:
@@ -291,13 +331,13 @@ def run(args, photons, tmp: Path, rng) -> None:
     print("end to end = neighbourhood_chunks (kNN + features + pinned copy per chunk) streamed into "
           "ParallelShardWriter; the other columns are each part alone")
     print(f"{'K':>5} {'points/s written':>17} {'kNN+feat+copy s':>16} {'D2H alone s':>12} {'Parquet s':>10} "
-          f"{'Parquet MB/s':>13} {'bytes/row':>10} {'fp16 |p|r/d-1 p99':>18}")
+          f"{'Parquet MB/s':>13} {'plain write MB/s':>17} {'bytes/row':>10} {'fp16 |p|r/d-1 p99':>18}")
     for k in (() if args.no_write else (50, 500)):
-        rate, tc, td, tw, size, rows = bench_write(photons, args.queries, k, args.device, tmp, rng,
+        rate, tc, td, tw, size, rows, tp = bench_write(photons, args.queries, k, args.device, tmp, rng,
                                                    args.row_group_rows, args.writer_threads, args.compression,
                                                    args.repeat)
         err = fp16_distance_error(rows, k)
-        print(f"{k:>5} {rate:>17.4g} {tc:>16.3f} {td:>12.3f} {tw:>10.3f} {size / tw / 1e6:>13.0f} "
+        print(f"{k:>5} {rate:>17.4g} {tc:>16.3f} {td:>12.3f} {tw:>10.3f} {size / tw / 1e6:>13.0f} {size / tp / 1e6:>17.0f} "
               f"{size / args.queries:>10.0f} {err:>18.2e}")
     # loader: shards of K_max = 500 (rows copied from one write to reach --rows cheaply)
     load_dir = tmp / "load"
