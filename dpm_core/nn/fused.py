@@ -11,12 +11,18 @@ Per tile (``M = BQ * CH`` rows; every width padded with zero weights to a power 
 
     x  [M, 16]  features (9 channels, zero-padded; invalid rows read as 0, as the model's where())
     f  = relu(relu(relu(x W1 + b1) W2 + b2) W3 + b3)                  [M, C]   the extractor
-    mx, mean over each point's valid rows (f >= 0: 0 is the max's neutral fill)  [BQ, C] each
-    h  = relu(f Wf + mx Wm + mean Wa + [s Ws + b])                     the predictor's first layer
-                                                                      without the concat ([..] once
-                                                                      per point)
+    mx, mean over each point's valid rows (f >= 0: 0 is the max's neutral fill)  [QP, C] each
+    h  = relu(f Wf + [mx Wm + mean Wa + s Ws + b])                    the predictor's first layer
+                                                                      without the concat; [..] once
+                                                                      per point, as QP-row products
     w  = softplus(relu(h P2 + c2) p3 + c3),   0 on invalid rows       [M]
-    sum_i w_i Phi_i per point                                         [BQ, 3]  (Eqn. 2's sum)
+    sum_i w_i Phi_i per point                                         [QP, 3]  (Eqn. 2's sum)
+
+Point-level tensors have QP = max(16, BQ) rows (the rows past BQ are zero and never stored), so
+the context's part of the predictor's first layer is one tensor-core product per point instead
+of two per photon row and chunk: 2 of its 3 products, ~27 % of DPM's multiply-adds at K = 50,
+and (offline sm_90 compile, ``tools/gpu/fused_aot.py``) DPM K = 50 went from 255 registers with
+spills to 144 without, K = 500 from 255 with spills to 198.
 
 Every tensor is 1-D or 2-D: a point's rows are picked out of the tile by ``row // CH == j``
 (``_by_point``, ``_to_rows``; BQ selections, unrolled) instead of reshaping [M, C] into
@@ -134,12 +140,12 @@ if triton is not None:
         return f * valid[:, None]
 
     @triton.jit
-    def _by_point(x, pt, BQ: tl.constexpr, N: tl.constexpr, MAX: tl.constexpr):
-        """[M, N] per photon row -> [BQ, N] per point of the tile: the max (x >= 0, so 0 is the
-        neutral fill) or the sum of the rows with ``pt == j``. Selections and 2-D reductions only:
-        no reshape into [BQ, CH, N] (module doc)."""
-        jj = tl.arange(0, BQ)
-        out = tl.zeros((BQ, N), tl.float32)
+    def _by_point(x, pt, BQ: tl.constexpr, QP: tl.constexpr, N: tl.constexpr, MAX: tl.constexpr):
+        """[M, N] per photon row -> [QP, N] per point of the tile (rows >= BQ zero): the max (x >= 0,
+        so 0 is the neutral fill) or the sum of the rows with ``pt == j``. Selections and 2-D
+        reductions only: no reshape into [BQ, CH, N] (module doc)."""
+        jj = tl.arange(0, QP)
+        out = tl.zeros((QP, N), tl.float32)
         for j in tl.static_range(BQ):
             xj = tl.where((pt == j)[:, None], x, 0.0)
             if MAX:
@@ -150,9 +156,9 @@ if triton is not None:
         return out
 
     @triton.jit
-    def _to_rows(v, pt, BQ: tl.constexpr, M: tl.constexpr, N: tl.constexpr):
-        """[BQ, N] per point -> [M, N] per photon row (row r gets point ``pt[r]``'s values)."""
-        jj = tl.arange(0, BQ)
+    def _to_rows(v, pt, BQ: tl.constexpr, QP: tl.constexpr, M: tl.constexpr, N: tl.constexpr):
+        """[QP, N] per point -> [M, N] per photon row (row r gets point ``pt[r]``'s values)."""
+        jj = tl.arange(0, QP)
         out = tl.zeros((M, N), tl.float32)
         for j in tl.static_range(BQ):
             vj = tl.sum(tl.where((jj == j)[:, None], v, 0.0), axis=0)
@@ -160,17 +166,15 @@ if triton is not None:
         return out
 
     @triton.jit
-    def _predict(f, mx, mean, sb, pt, row, valid, inside, flux_ptr, w_out,
-                 wpf, wpm, wpa, wp2, bp2, wp3, bp3, zero_b,
-                 BQ: tl.constexpr, CH: tl.constexpr, C: tl.constexpr, P1: tl.constexpr,
+    def _predict(f, pb, pt, row, valid, inside, flux_ptr, w_out, wpf, wp2, bp2, wp3, bp3, zero_b,
+                 BQ: tl.constexpr, QP: tl.constexpr, CH: tl.constexpr, C: tl.constexpr, P1: tl.constexpr,
                  P2: tl.constexpr, DT: tl.constexpr, PREC: tl.constexpr, STORE_W: tl.constexpr,
                  SUM: tl.constexpr):
-        """Kernel weights of one chunk (stored if STORE_W) and its sum_i w_i Phi_i [BQ, 4] (if SUM)."""
+        """Kernel weights of one chunk (stored if STORE_W) and its sum_i w_i Phi_i [QP, 4] (if SUM).
+        ``pb`` [QP, P1]: the per-point part of the predictor's first layer (context, scalars, bias)."""
         M: tl.constexpr = BQ * CH
         h = _dense(f, wpf, zero_b, C, P1, DT, PREC, False)
-        h += _dense(_to_rows(mx, pt, BQ, M, C), wpm, zero_b, C, P1, DT, PREC, False)
-        h += _dense(_to_rows(mean, pt, BQ, M, C), wpa, zero_b, C, P1, DT, PREC, False)
-        h = tl.maximum(h + _to_rows(sb, pt, BQ, M, P1), 0.0)
+        h = tl.maximum(h + _to_rows(pb, pt, BQ, QP, M, P1), 0.0)
         h = _dense(h, wp2, bp2, P1, P2, DT, PREC, True)
         o = tl.sum(h * tl.load(wp3 + tl.arange(0, P2))[None, :], axis=1) + tl.load(bp3)
         # softplus as torch's (threshold 20), written with exp of a non-positive argument
@@ -183,59 +187,62 @@ if triton is not None:
             ok = valid > 0.5
             phi = tl.load(flux_ptr + row[:, None] * 3 + tl.minimum(c4, 2)[None, :],
                           mask=ok[:, None] & (c4[None, :] < 3), other=0.0)
-            return _by_point(w[:, None] * phi, pt, BQ, 4, False)
-        return tl.zeros((BQ, 4), tl.float32)
+            return _by_point(w[:, None] * phi, pt, BQ, QP, 4, False)
+        return tl.zeros((QP, 4), tl.float32)
 
     @triton.jit
-    def _pool(f, valid, pt, mx, sm, count, BQ: tl.constexpr, C: tl.constexpr):
-        """The running (max, sum, count) per point [BQ, C], [BQ, C], [BQ, 1] with one chunk added."""
-        mx = tl.maximum(mx, _by_point(f, pt, BQ, C, True))
-        sm += _by_point(f, pt, BQ, C, False)
-        count += _by_point(valid[:, None], pt, BQ, 1, False)
+    def _pool(f, valid, pt, mx, sm, count, BQ: tl.constexpr, QP: tl.constexpr, C: tl.constexpr):
+        """The running (max, sum, count) per point [QP, C], [QP, C], [QP, 1] with one chunk added."""
+        mx = tl.maximum(mx, _by_point(f, pt, BQ, QP, C, True))
+        sm += _by_point(f, pt, BQ, QP, C, False)
+        count += _by_point(valid[:, None], pt, BQ, QP, 1, False)
         return mx, sm, count
 
     @triton.jit
     def _dpm_kernel(feat_ptr, mask_ptr, flux_ptr, s_ptr,
                     w1, b1, w2, b2, w3, b3, wpf, wpm, wpa, wps, bp1, wp2, bp2, wp3, bp3, zero_b,
                     w_out, e_out, ctx_out, B, K,
-                    NCH: tl.constexpr, BQ: tl.constexpr, CH: tl.constexpr, H1: tl.constexpr, H2: tl.constexpr,
-                    C: tl.constexpr, P1: tl.constexpr, P2: tl.constexpr, DT: tl.constexpr,
+                    NCH: tl.constexpr, BQ: tl.constexpr, QP: tl.constexpr, CH: tl.constexpr, H1: tl.constexpr,
+                    H2: tl.constexpr, C: tl.constexpr, P1: tl.constexpr, P2: tl.constexpr, DT: tl.constexpr,
                     PREC: tl.constexpr, SINGLE: tl.constexpr, PREDICT: tl.constexpr,
                     STORE_W: tl.constexpr, SUM: tl.constexpr):
         pid = tl.program_id(0)
-        qin = pid * BQ + tl.arange(0, BQ) < B
-        q = tl.where(qin, pid * BQ + tl.arange(0, BQ), 0).to(tl.int64)   # clamped into the arrays
+        jj = tl.arange(0, QP)                     # the tile's points, padded to QP >= 16 rows
+        qin = (jj < BQ) & (pid * BQ + jj < B)
+        q = tl.where(qin, pid * BQ + jj, 0).to(tl.int64)   # clamped into the arrays
         pt = tl.arange(0, BQ * CH) // CH          # each photon row's point within the tile
         cc = tl.arange(0, C)
-        mx = tl.zeros((BQ, C), tl.float32)
-        sm = tl.zeros((BQ, C), tl.float32)
-        count = tl.zeros((BQ, 1), tl.float32)
+        mx = tl.zeros((QP, C), tl.float32)
+        sm = tl.zeros((QP, C), tl.float32)
+        count = tl.zeros((QP, 1), tl.float32)
         if SINGLE:
             row, valid, inside = _rows(mask_ptr, pid, 0, B, K, BQ, CH)
             f = _extract(feat_ptr, row, valid, w1, b1, w2, b2, w3, b3, H1, H2, C, DT, PREC)
-            mx, sm, count = _pool(f, valid, pt, mx, sm, count, BQ, C)
+            mx, sm, count = _pool(f, valid, pt, mx, sm, count, BQ, QP, C)
         else:
             for c in range(0, NCH):
                 row, valid, inside = _rows(mask_ptr, pid, c, B, K, BQ, CH)
                 f = _extract(feat_ptr, row, valid, w1, b1, w2, b2, w3, b3, H1, H2, C, DT, PREC)
-                mx, sm, count = _pool(f, valid, pt, mx, sm, count, BQ, C)
+                mx, sm, count = _pool(f, valid, pt, mx, sm, count, BQ, QP, C)
         mean = sm / tl.maximum(count, 1.0)
         if PREDICT:
-            # the scalars' part of the predictor's first layer and its bias, once per point
+            # the per-point part of the predictor's first layer, once per point (not per photon
+            # row, nor per chunk): context [mx, mean] as one QP-row product each, the scalars, the bias
             pp = tl.arange(0, P1)
-            sb = (tl.load(s_ptr + q * 2, mask=qin, other=0.0)[:, None] * tl.load(wps + pp)[None, :]
+            pb = (_dense(mx, wpm, zero_b, C, P1, DT, PREC, False) + _dense(mean, wpa, zero_b, C, P1, DT, PREC, False)
+                  + tl.load(s_ptr + q * 2, mask=qin, other=0.0)[:, None] * tl.load(wps + pp)[None, :]
                   + tl.load(s_ptr + q * 2 + 1, mask=qin, other=0.0)[:, None] * tl.load(wps + P1 + pp)[None, :]
                   + tl.load(bp1 + pp)[None, :])
             if SINGLE:
-                acc = _predict(f, mx, mean, sb, pt, row, valid, inside, flux_ptr, w_out,
-                               wpf, wpm, wpa, wp2, bp2, wp3, bp3, zero_b, BQ, CH, C, P1, P2, DT, PREC, STORE_W, SUM)
+                acc = _predict(f, pb, pt, row, valid, inside, flux_ptr, w_out, wpf, wp2, bp2, wp3, bp3, zero_b,
+                               BQ, QP, CH, C, P1, P2, DT, PREC, STORE_W, SUM)
             else:
-                acc = tl.zeros((BQ, 4), tl.float32)
+                acc = tl.zeros((QP, 4), tl.float32)
                 for c in range(0, NCH):
                     row, valid, inside = _rows(mask_ptr, pid, c, B, K, BQ, CH)
                     f = _extract(feat_ptr, row, valid, w1, b1, w2, b2, w3, b3, H1, H2, C, DT, PREC)
-                    acc += _predict(f, mx, mean, sb, pt, row, valid, inside, flux_ptr, w_out,
-                                    wpf, wpm, wpa, wp2, bp2, wp3, bp3, zero_b, BQ, CH, C, P1, P2, DT, PREC, STORE_W, SUM)
+                    acc += _predict(f, pb, pt, row, valid, inside, flux_ptr, w_out, wpf, wp2, bp2, wp3, bp3,
+                                    zero_b, BQ, QP, CH, C, P1, P2, DT, PREC, STORE_W, SUM)
             c4 = tl.arange(0, 4)
             if SUM:
                 tl.store(e_out + q[:, None] * 3 + c4[None, :], acc, mask=qin[:, None] & (c4[None, :] < 3))
@@ -330,7 +337,7 @@ class FusedNetwork:
             features.float().contiguous(), mask.to(self.mask_dtype).contiguous(),
             opt(flux if flux is None else flux.float().contiguous()), opt(s if s is None else s.float().contiguous()),
             *self.ext, *self.pred, self.zero_b, opt(w), opt(e), opt(ctx), B, K,
-            NCH=nch, BQ=bq, CH=ch, H1=self.H1, H2=self.H2, C=self.C, P1=self.P1, P2=self.P2, DT=dt,
+            NCH=nch, BQ=bq, QP=_pow2(bq), CH=ch, H1=self.H1, H2=self.H2, C=self.C, P1=self.P1, P2=self.P2, DT=dt,
             PREC=self.precision, SINGLE=self.single_pass and nch == 1, PREDICT=predict, STORE_W=store_w,
             SUM=flux is not None, num_warps=warps, num_stages=1)
         return w, e, ctx

@@ -43,7 +43,7 @@ ptrs = ["feat_ptr", "mask_ptr", "flux_ptr", "s_ptr", "w1", "b1", "w2", "b2", "w3
         "wps", "bp1", "wp2", "bp2", "wp3", "bp3", "zero_b", "w_out", "e_out", "ctx_out"]
 sig = {p: "*i8" if p == "mask_ptr" else "*fp16" if p in fp16 else "*fp32" for p in ptrs}
 sig.update(B="i32", K="i32")
-const = dict(NCH=nch, BQ=bq, CH=ch, H1=net.H1, H2=net.H2, C=net.C, P1=net.P1, P2=net.P2, DT=tl.float16,
+const = dict(NCH=nch, BQ=bq, QP=fused._pow2(bq), CH=ch, H1=net.H1, H2=net.H2, C=net.C, P1=net.P1, P2=net.P2, DT=tl.float16,
              PREC="fp16", SINGLE=nch == 1, PREDICT=not net.direct, STORE_W=True, SUM=a.sum and not net.direct)
 sig.update({k: "constexpr" for k in const})
 names = list(sig)
