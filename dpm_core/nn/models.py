@@ -2,7 +2,7 @@
 photons of a shading point, its large variant, the direct-regression baseline, and one network for
 every K.
 
-Inputs are plain tensors (the fields of ``dpm_core.nn.data.ShardBatch``):
+Inputs are plain tensors (the fields of ``dpm_core.nn.batch.ShardBatch``):
 
 * ``features`` [B, K, 9] float32 in [-1, 1]: photon position in the shading point's local frame / r
   (3), incoming direction in that frame (3), mapped RGB flux (3); see ``dpm_core.nn.features``.

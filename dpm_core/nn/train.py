@@ -1,7 +1,7 @@
 """One training step, validation and the resumable trainer state (no Hydra, no folders: the
 stage ``pipeline/train.py`` drives this).
 
-A batch is anything with the ``dpm_core.nn.data.ShardBatch`` fields (features, flux, mask, radius,
+A batch is anything with the ``dpm_core.nn.batch.ShardBatch`` fields (features, flux, mask, radius,
 n_emitted, n_photons, albedo, gt, weight, k) and ``.to(device)``. The loss is the sample-weighted
 L1 or L2 distance of mu-law tone-mapped radiance (``dpm_core.nn.loss``).
 
@@ -44,7 +44,7 @@ import torch.distributed as dist
 from dpm_core.errors import InputError
 from dpm_core.nn.checkpoint import unwrap
 from dpm_core.nn.config import TrainConfig  # noqa: F401  (re-exported)
-from dpm_core.nn.data import ShardBatch
+from dpm_core.nn.batch import ShardBatch
 from dpm_core.nn.loss import inverse_mulaw, mulaw, tonemapped_loss
 from dpm_core.nn.models import direct_log_scale, estimate_irradiance
 

@@ -13,7 +13,8 @@ from test_shards import random_rows  # noqa: E402  (one row generator for both f
 
 from dpm_core.errors import ArtifactError
 from dpm_core.io.shards import ShardWriter, read_shard
-from dpm_core.nn.data import PackedBatch, ShardBatch, ShardDataset, ShardLoader, packed_layout
+from dpm_core.nn.batch import PackedBatch, ShardBatch, packed_layout
+from dpm_core.nn.data import ShardDataset, ShardLoader
 from dpm_core.nn.features import retake_k
 
 K_MAX = 6

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from dpm_core.nn.checkpoint import load_training_state, save_checkpoint
-from dpm_core.nn.data import ShardBatch
+from dpm_core.nn.batch import ShardBatch
 from dpm_core.nn.models import build_model, preset
 from dpm_core.nn.train import BadBatchError, Trainer, TrainConfig
 
