@@ -329,18 +329,24 @@ class FusedNetwork:
         ctx = None if predict else torch.zeros(B, 2 * self.C, dtype=torch.float32, device=dev)
         if B == 0 or K == 0:
             return w, e, ctx
+        const, options = self.launch_config(K, predict, store_w, flux is not None)
+        opt = lambda t: dummy if t is None else t  # noqa: E731
+        _dpm_kernel[(triton.cdiv(B, const["BQ"]),)](
+            features.float().contiguous(), mask.to(self.mask_dtype).contiguous(),
+            opt(flux if flux is None else flux.float().contiguous()), opt(s if s is None else s.float().contiguous()),
+            *self.ext, *self.pred, self.zero_b, opt(w), opt(e), opt(ctx), B, K, **const, **options)
+        return w, e, ctx
+
+    def launch_config(self, K: int, predict: bool = True, store_w: bool = True, with_sum: bool = False):
+        """(the kernel's constexpr arguments, its launch options) for K photons a point: what a
+        launch passes, and what ``tools/gpu/fused_aot.py`` compiles offline."""
         bq, ch, warps = tuple(self.tile) if self.tile else default_tile(K, max(self.H1, self.H2, self.P1))
         nch = math.ceil(K / ch)
         dt = {"fp16": tl.float16, "bf16": tl.bfloat16}.get(self.precision, tl.float32)
-        opt = lambda t: dummy if t is None else t  # noqa: E731
-        _dpm_kernel[(triton.cdiv(B, bq),)](
-            features.float().contiguous(), mask.to(self.mask_dtype).contiguous(),
-            opt(flux if flux is None else flux.float().contiguous()), opt(s if s is None else s.float().contiguous()),
-            *self.ext, *self.pred, self.zero_b, opt(w), opt(e), opt(ctx), B, K,
-            NCH=nch, BQ=bq, QP=_pow2(bq), CH=ch, H1=self.H1, H2=self.H2, C=self.C, P1=self.P1, P2=self.P2, DT=dt,
-            PREC=self.precision, SINGLE=self.single_pass and nch == 1, PREDICT=predict, STORE_W=store_w,
-            SUM=flux is not None, num_warps=warps, num_stages=1)
-        return w, e, ctx
+        const = dict(NCH=nch, BQ=bq, QP=_pow2(bq), CH=ch, H1=self.H1, H2=self.H2, C=self.C, P1=self.P1,
+                     P2=self.P2, DT=dt, PREC=self.precision, SINGLE=self.single_pass and nch == 1,
+                     PREDICT=predict, STORE_W=store_w, SUM=with_sum)
+        return const, {"num_warps": warps, "num_stages": 1}
 
     def _scalars(self, n_photons, B: int, k: int, device) -> torch.Tensor:
         """[B, 2] the network's scalar inputs (the second 0 unless any_k)."""

@@ -11,14 +11,12 @@ Triton wheel's own ptxas on the PTX. Use the Triton of the target machine (the G
 """
 
 import argparse
-import math
 import re
 import subprocess
 import tempfile
 from pathlib import Path
 
 import triton
-import triton.language as tl
 from triton.backends.compiler import GPUTarget
 from triton.compiler import ASTSource
 
@@ -35,21 +33,21 @@ ap.add_argument("--stages", type=int, default=1, help="num_stages (the launch us
 ap.add_argument("--out")
 a = ap.parse_args()
 
-net = fused.FusedNetwork(load_model(f"data/models/{a.name}/model.safetensors", device="cpu")[0])
-bq, ch, warps = a.tile or fused.default_tile(a.K, max(net.H1, net.H2, net.P1))
-nch = math.ceil(a.K / ch)
+net = fused.FusedNetwork(load_model(f"data/models/{a.name}/model.safetensors", device="cpu")[0],
+                         tile=tuple(a.tile) if a.tile else None)
+const, options = net.launch_config(a.K, predict=not net.direct, with_sum=a.sum and not net.direct)
+options["num_stages"] = a.stages
+bq, ch, warps = const["BQ"], const["CH"], options["num_warps"]
 fp16 = ["w1", "w2", "w3"] + ([] if net.direct else ["wpf", "wpm", "wpa", "wp2"])
 ptrs = ["feat_ptr", "mask_ptr", "flux_ptr", "s_ptr", "w1", "b1", "w2", "b2", "w3", "b3", "wpf", "wpm", "wpa",
         "wps", "bp1", "wp2", "bp2", "wp3", "bp3", "zero_b", "w_out", "e_out", "ctx_out"]
 sig = {p: "*i8" if p == "mask_ptr" else "*fp16" if p in fp16 else "*fp32" for p in ptrs}
 sig.update(B="i32", K="i32")
-const = dict(NCH=nch, BQ=bq, QP=fused._pow2(bq), CH=ch, H1=net.H1, H2=net.H2, C=net.C, P1=net.P1, P2=net.P2, DT=tl.float16,
-             PREC="fp16", SINGLE=nch == 1, PREDICT=not net.direct, STORE_W=True, SUM=a.sum and not net.direct)
 sig.update({k: "constexpr" for k in const})
 names = list(sig)
 src = ASTSource(fn=fused._dpm_kernel, signature=sig, constexprs={(names.index(k),): v for k, v in const.items()},
                 attrs={(i,): [["tt.divisibility", 16]] for i in range(len(ptrs))})
-k = triton.compile(src, target=GPUTarget("cuda", a.arch, 32), options={"num_warps": warps, "num_stages": a.stages})
+k = triton.compile(src, target=GPUTarget("cuda", a.arch, 32), options=options)
 out = Path(a.out or tempfile.mkdtemp(prefix="fused_aot_"))
 out.mkdir(parents=True, exist_ok=True)
 for ir in ("ttir", "ttgir", "llir", "ptx"):
