@@ -38,7 +38,8 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from dpm_core.density import GroundTruth, convergence, initial_radius, pass_schedule, pixel_footprint
+from dpm_core.density import (GroundTruth, convergence, initial_radius, pass_schedule, pixel_footprint,
+                              relative_change)
 from dpm_core.io import read_exr, write_exr
 from dpm_core.render import PhotonBuffers, build_device_scene, trace_photons_device
 from dpm_core.scene import load_scene
@@ -98,8 +99,7 @@ def _passes(gt: GroundTruth, albedo: np.ndarray, rows: list, g: DictConfig, scen
         elapsed = time.time() - t0
         if p % int(g.log_every) == 0 or gt.done:
             cur = gt.radiance(albedo)
-            change = (float(np.abs(cur - prev).sum() / max(np.abs(cur).sum(), 1e-300))
-                      if prev is not None else math.nan)
+            change = relative_change(cur, prev) if prev is not None else math.nan
             prev = cur
             mean_r = float(gt.state.radius.numpy().mean()) if len(gt) else 0.0
             rows.append([p, gt.n_emitted, photons, mean_r, change, wall0 + elapsed])

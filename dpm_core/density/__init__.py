@@ -16,7 +16,8 @@ from dpm_core.density.kernels import (
     second_moment,
     uniform_estimate,
 )
-from dpm_core.density.groundtruth import GroundTruth, convergence, initial_radius, pass_schedule, pixel_footprint
+from dpm_core.density.groundtruth import (GroundTruth, convergence, initial_radius, pass_schedule, pixel_footprint,
+                                          relative_change)
 from dpm_core.density.knn import (KnnResult, KnnTuning, default_variant, gather_neighbours, knn, knn_hashgrid,
                                   knn_kdtree)
 from dpm_core.density.progressive import (
@@ -35,5 +36,5 @@ __all__ = [
     "cone_estimate", "convergence", "default_variant", "epanechnikov_estimate", "gather_neighbours", "initial_radius",
     "irradiance", "kernel_estimate", "kernel_value", "knn", "knn_hashgrid", "knn_kdtree", "learned_estimate",
     "normalisation", "pass_schedule", "pixel_footprint", "ppm_accumulate", "ppm_pass", "progressive_init",
-    "radiance", "second_moment", "sppm_pass", "uniform_estimate",
+    "radiance", "relative_change", "second_moment", "sppm_pass", "uniform_estimate",
 ]

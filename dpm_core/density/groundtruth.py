@@ -185,6 +185,12 @@ class GroundTruth:
         return gt
 
 
+def relative_change(L: np.ndarray, ref: np.ndarray) -> float:
+    """``sum |L - ref| / sum |L|`` over every point and channel (0 for two black images): how
+    much an image moved since ``ref``, the ground truth's convergence measure."""
+    return float(np.abs(L - ref).sum() / max(float(np.abs(L).sum()), 1e-300))
+
+
 def convergence(gt: GroundTruth, albedo, footprint: np.ndarray) -> dict:
     """How converged ``gt`` is, as a dict:
 
@@ -204,7 +210,7 @@ def convergence(gt: GroundTruth, albedo, footprint: np.ndarray) -> dict:
     px = gt.state.radius.numpy()[lit] / np.maximum(np.asarray(footprint)[lit], 1e-300)
     total = float(np.abs(L).sum())
     half = gt.half_image
-    change = (float(np.abs(L - half).sum() / total)
+    change = (relative_change(L, half)
               if half is not None and total > 0 and gt.half_emitted < gt.n_emitted else math.nan)
     return {"radius_px_median": float(np.median(px)) if px.size else math.nan,
             "radius_px_p90": float(np.percentile(px, 90)) if px.size else math.nan,
@@ -263,4 +269,5 @@ def check_checkpoint(d, source: str = "checkpoint") -> dict:
     return out
 
 
-__all__ = ["GroundTruth", "check_checkpoint", "convergence", "initial_radius", "pass_schedule", "pixel_footprint"]
+__all__ = ["GroundTruth", "check_checkpoint", "convergence", "initial_radius", "pass_schedule", "pixel_footprint",
+           "relative_change"]
