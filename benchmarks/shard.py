@@ -35,6 +35,7 @@ import math
 import shutil
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -131,8 +132,6 @@ def bench_write(photons, q, k, device, tmp, rng, row_group_rows, threads, compre
 def plain_write_seconds(paths, size: int, repeat: int) -> float:
     """Seconds to write ``size`` bytes as plain files (one thread per path, as the writer), best of
     ``repeat``: the storage's own rate, the floor under the Parquet column."""
-    import threading
-
     chunk = np.random.default_rng(1).integers(0, 256, 1 << 24, dtype=np.uint8).tobytes()   # 16 MiB
     per = size // len(paths)
 
