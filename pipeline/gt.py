@@ -177,6 +177,8 @@ def run(cfg: DictConfig) -> None:
         _write(d, gt, mask, albedo, rows, float(g.alpha))
         if gt.done:
             ckpt.unlink(missing_ok=True)
+        else:
+            stopped.append(scene_id)
         # else: stopped by the time budget; the checkpoint stays, and the next run (with a
         # larger budget or none) resumes from it instead of counting the scene as done.
         conv = _record(convergence(gt, albedo, pixel_footprint(scene.camera, position)), float(g.initial_radius_px))
@@ -186,10 +188,13 @@ def run(cfg: DictConfig) -> None:
                                                                     "passes": gt.passes, "complete": gt.done,
                                                                     "convergence": conv}
 
+    stopped: list[str] = []
     done, skipped = for_each_scene(stage, lambda d: {"scene": d / "scene.yaml", "gbuffer": d / "gbuffer.exr"},
                                    work)
     stage.finish()
-    log(NAME, f"{done} converged, {skipped} up to date -> {stage.out / 'scenes'}")
+    budget = f" ({', '.join(stopped)}: rerun to resume)" if stopped else ""
+    log(NAME, f"{done - len(stopped)} complete, {len(stopped)} stopped by gt.time_budget_s{budget}, "
+              f"{skipped} up to date -> {stage.out / 'scenes'}")
 
 
 main = entry_point(run)

@@ -66,7 +66,7 @@ def _gt_section(out: Path, sid: str) -> list:
              [[meta.get("n_emitted", "?"), meta.get("passes", "?"), summary.fmt(r0) if r0 is not None else "n/a",
                summary.fmt(c["radius_px_median"]), summary.fmt(c["radius_px_p90"]),
                summary.fmt(measured) if measured is not None else "n/a",
-               summary.fmt(c["change_last_doubling"]), summary.fmt(c["change_last_pass"])]]),
+               summary.fmt(c["change_bound_last_doubling"]), summary.fmt(c["change_last_pass"])]]),
             ("p", "A PPM ground truth is biased where its radius straddles a caustic edge; its uniform kernel has "
                   "compact support, so pixels farther from an edge than the initial radius are not biased by it "
                   "(measured against a closed form by benchmarks/gt_bias.py, table in docs/benchmarks.md). The change over the last doubling is what "

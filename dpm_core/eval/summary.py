@@ -172,7 +172,7 @@ def gt_convergence(radius_m: np.ndarray, footprint_m: np.ndarray, emitted: np.nd
     late = (emitted > emitted.max() / 2) & np.isfinite(change) if emitted.size else np.zeros(0, bool)
     return {"radius_px_median": float(np.median(px)) if px.size else math.nan,
             "radius_px_p90": float(np.percentile(px, 90)) if px.size else math.nan,
-            "change_last_doubling": float(change[late].sum()) if emitted.size > 1 and late.any() else math.nan,
+            "change_bound_last_doubling": float(change[late].sum()) if emitted.size > 1 and late.any() else math.nan,
             "change_last_pass": float(change[-1]) if change.size and math.isfinite(change[-1]) else math.nan}
 
 

@@ -73,3 +73,17 @@ def test_speedups_of_two_power_laws():
     assert out["B"][1][2] == pytest.approx(1.0)   # so more than 1x A's need (a bound, not 16x)
     a, slope = C.power_law_fit(costs, _law(4.0, 0.5, costs))
     assert a == pytest.approx(4.0) and slope == pytest.approx(-0.5)
+
+
+def test_gt_convergence_on_known_radii_and_log():
+    """Radii of exactly k pixel footprints give the known median and 90th percentile; the bound
+    over the last doubling sums the logged changes after half the final path count."""
+    from dpm_core.eval.summary import gt_convergence
+    k = np.arange(1, 11, dtype=np.float64)
+    c = gt_convergence(0.01 * k, np.full(10, 0.01), [1e6, 2e6, 4e6, 8e6, 1.6e7], [math.nan, 0.2, 0.1, 0.05, 0.03])
+    assert c["radius_px_median"] == pytest.approx(5.5) and c["radius_px_p90"] == pytest.approx(9.1)
+    assert c["change_bound_last_doubling"] == pytest.approx(0.03) and c["change_last_pass"] == pytest.approx(0.03)
+    c = gt_convergence(np.ones(1), np.ones(1), [1e6, 1.2e7, 1.6e7], [math.nan, 0.1, 0.02])
+    assert c["change_bound_last_doubling"] == pytest.approx(0.12)
+    one = gt_convergence(np.ones(1), np.ones(1), [1e6], [math.nan])
+    assert math.isnan(one["change_bound_last_doubling"]) and math.isnan(one["change_last_pass"])

@@ -39,5 +39,5 @@ def test_smoke_experiment_end_to_end(tmp_path):
         assert (tmp_path / "stages" / stage / "_manifest.json").is_file()
     # The demo is resumable: a second run does nothing.
     again = run_cli("pipeline.run", "experiment=smoke", f"paths.out={tmp_path}")
-    assert "0 traced, 3 up to date" in again.stdout and "0 converged, 3 up to date" in again.stdout
+    assert "0 traced, 3 up to date" in again.stdout and "0 complete, 0 stopped by gt.time_budget_s, 3 up to date" in again.stdout
     assert "0 sharded, 3 up to date" in again.stdout and "0 evaluated, 3 up to date" in again.stdout

@@ -145,6 +145,7 @@ def test_gt_time_budget_stops_early_and_the_next_run_continues(tmp_path):
     assert 0 < first < 5000 and (d / "gt_state.npz").exists()
     again = run_cli("pipeline.gt", *common, "gt.time_budget_s=0.5")
     assert "resuming at pass" in again.stdout
+    assert "0 complete, 1 stopped by gt.time_budget_s (mirror_closed_form: rerun to resume)" in again.stdout
     _, header, _ = _gt(tmp_path / "run")
     assert int(header["passes"]) > first and int(header["n_emitted"]) == 20000 * int(header["passes"])
 
