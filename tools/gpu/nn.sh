@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# Issue 15 on one GPU, one device call that needs no Warp library (so it can share the first,
+# staging call of a session): the fused kernel checked against the eager networks on padded
+# neighbourhoods (tools/gpu/fused_check.py, within 1% of the peak), its timing at 512x512 points,
+# then the training-step modes at batch 2000, K = 50 (`legacy` is the same-run baseline). If a
+# check fails, tools/gpu/fused_diag.sh localises it. Results under $OUT; /tmp/fused_ok holds
+# true/false for a later `FUSED=$(cat /tmp/fused_ok) bash tools/gpu/eval.sh` on the same machine.
+#   run: bash tools/gpu/nn.sh        (PYTHONPATH=/tmp/site holds hydra etc., as in eval.sh)
+set -u
+export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
+T0=$(date +%s)
+quiet() { grep -v "^Warp\|^   "; }
+nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee $OUT/card.txt
+python3 -c "import triton, torch; print('triton', triton.__version__, 'torch', torch.__version__)" | tee -a $OUT/card.txt
+ok=true
+for c in "dpm_k50 1001 50" "direct_k50 1001 50" "dpm_l_k500 257 500" "dpm_k500 1001 500"; do
+  out=$(timeout 60 python3 tools/gpu/fused_check.py $c --tol 0.01 2>&1); rc=$?
+  echo "fused_check $c: rc=$rc $(echo "$out" | quiet | tail -1)" | tee -a $OUT/fused_check.txt
+  [ $rc = 0 ] || ok=false
+done
+echo $ok > /tmp/fused_ok
+echo "checks: $(( $(date +%s) - T0 )) s"
+timeout 60 python3 benchmarks/train.py --device cuda --points 262144 --k 50 500 --arch dpm dpm_l --fused-only \
+  --precisions fp16 --repeat 3 2>&1 | quiet > $OUT/fused_bench.txt
+tail -14 $OUT/fused_bench.txt
+echo "fused timing: $(( $(date +%s) - T0 )) s"
+[ $ok = true ] || { SANITIZER=0 timeout 90 bash tools/gpu/fused_diag.sh > /dev/null 2>&1; cat $OUT/fused_diag.txt; }
+timeout 110 python3 benchmarks/train.py --device cuda --batch 2000 --points 4096 --k 50 --arch dpm --amp \
+  --train-steps 200 --repeat 2 --train-modes legacy eager-sync eager graphed compiled compiled+graphed 2>&1 \
+  | quiet > $OUT/train_k50.txt
+tail -20 $OUT/train_k50.txt
+echo "all: $(( $(date +%s) - T0 )) s"
