@@ -406,12 +406,26 @@ def progressive_of(methods: list[Method]) -> tuple[str, ...]:
     return tuple(m.name for m in methods if m.family == "progressive")
 
 
-def warm_up(dscene, points: Points, methods: list[Method], settings: Settings, paths: int = 2048) -> None:
+def warm_up(dscene, points: Points, methods: list[Method], settings: Settings, paths: int = 2048,
+            max_points: int = 256) -> None:
     """Run every method once on a tiny budget, untimed: Warp compiles its kernels on first use
-    (seconds), which must not land in any method's measured time."""
-    b = Budget(dscene, points, paths, 0x7EA, settings, progressive_of(methods))
+    (seconds), which must not land in any method's measured time. Compilation does not depend
+    on the number of shading points, the work does (a 512x512 image through DPM-L at K = 500 is
+    the cost of a real budget), so it runs on a prefix of them: :func:`warm_up_points`."""
+    b = Budget(dscene, warm_up_points(points, max_points), paths, 0x7EA, settings, progressive_of(methods))
     for m in methods:
         m.run(b)
+
+
+def warm_up_points(points: Points, max_points: int = 256) -> Points:
+    """The first ~``max_points`` shading points (all of them if there are fewer). The count keeps
+    the full count's residue mod 16: Triton specialises integer arguments divisible by 16, so the
+    fused kernel compiled here is the one the timed run launches."""
+    q = len(points.position)
+    n = max_points + q % 16
+    if q <= n:
+        return points
+    return Points(points.position[:n], points.normal[:n], points.albedo[:n], points.camera, points.device)
 
 
 def calibrate(dscene, n_paths: int, seed: int, settings: Settings, min_seconds: float = 0.0,

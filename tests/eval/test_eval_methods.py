@@ -224,3 +224,19 @@ def test_learned_methods_of_one_k_share_the_features_and_each_pays_for_them(mirr
     np.testing.assert_array_equal(ra.radiance, rb.radiance)
     assert ra.t_estimate >= 0.05 and rb.t_estimate >= 0.05
     assert 0.05 <= b.wall["estimate"] < ra.t_estimate + rb.t_estimate
+
+
+def test_warm_up_runs_on_a_prefix_that_keeps_the_count_class(mirror):
+    """The untimed warm-up runs every method on at most ~256 shading points (the first ones), and
+    the count keeps the full count's residue mod 16 (Triton's integer specialisation)."""
+    _, pts, _ = mirror
+    for q in (100, 256, 272, 1000, 1003):
+        reps = -(-q // len(pts.position))
+        full = M.Points(np.tile(pts.position, (reps, 1))[:q], np.tile(pts.normal, (reps, 1))[:q],
+                        np.tile(pts.albedo, (reps, 1))[:q], pts.camera, "cpu")
+        sub = M.warm_up_points(full)
+        n = len(sub.position)
+        assert n == min(q, 256 + q % 16) and n % 16 == q % 16
+        np.testing.assert_array_equal(sub.position, full.position[:n])
+        np.testing.assert_array_equal(sub.albedo, full.albedo[:n])
+        assert (sub is full) == (n == q)
