@@ -177,10 +177,9 @@ def run(cfg: DictConfig) -> None:
         _write(d, gt, mask, albedo, rows, float(g.alpha))
         if gt.done:
             ckpt.unlink(missing_ok=True)
-        else:
+        else:  # stopped by the time budget: the checkpoint stays, and the next run (with a
+            # larger budget or none) resumes from it instead of counting the scene as done.
             stopped.append(scene_id)
-        # else: stopped by the time budget; the checkpoint stays, and the next run (with a
-        # larger budget or none) resumes from it instead of counting the scene as done.
         conv = _record(convergence(gt, albedo, pixel_footprint(scene.camera, position)), float(g.initial_radius_px))
         log(NAME, f"{scene_id}: final radius {conv['radius_px_median']} px (median of {conv['lit_points']} lit "
                   f"points, p90 {conv['radius_px_p90']}), change over the last doubling {conv['change_last_doubling']}")
