@@ -44,18 +44,11 @@ python3 -m pipeline.gt device=$DEVICE paths.out=$R gt.paths=$GT_PATHS gt.paths_p
 mark "gt" $T
 
 # The fused kernel (dpm_core.nn.fused, experimental) only where it matches the eager networks on
-# this card: FUSED=auto (default) checks dpm_k50, direct_k50 and dpm_l_k500 on padded
+# this card: FUSED=auto (default) checks dpm_k50, direct_k50, dpm_l_k500 and dpm_k500 on padded
 # neighbourhoods (tools/gpu/fused_check.py, within 1% of the peak) and turns it on if all pass;
 # FUSED=true / false force it.
 FUSED=${FUSED:-auto}
-if [ "$FUSED" = auto ]; then
-  FUSED=true
-  for c in "dpm_k50 1001 50" "direct_k50 1001 50" "dpm_l_k500 257 500"; do
-    out=$(timeout 60 python3 tools/gpu/fused_check.py $c --tol 0.01 2>&1); rc=$?
-    echo "fused_check $c: rc=$rc $(echo "$out" | grep -v "^Warp\|^   " | tail -1)" >> $OUT/timing.txt
-    [ $rc = 0 ] || FUSED=false
-  done
-fi
+[ "$FUSED" = auto ] && FUSED=$(bash tools/gpu/fused_ok.sh)   # or the result of nn.sh on this machine
 echo "evaluate.fused=$FUSED" | tee -a $OUT/timing.txt
 EVAL_ARGS="evaluate.fused=$FUSED $EVAL_ARGS"
 

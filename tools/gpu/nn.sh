@@ -12,13 +12,7 @@ T0=$(date +%s)
 quiet() { grep -v "^Warp\|^   "; }
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee $OUT/card.txt
 python3 -c "import triton, torch; print('triton', triton.__version__, 'torch', torch.__version__)" | tee -a $OUT/card.txt
-ok=true
-for c in "dpm_k50 1001 50" "direct_k50 1001 50" "dpm_l_k500 257 500" "dpm_k500 1001 500"; do
-  out=$(timeout 60 python3 tools/gpu/fused_check.py $c --tol 0.01 2>&1); rc=$?
-  echo "fused_check $c: rc=$rc $(echo "$out" | quiet | tail -1)" | tee -a $OUT/fused_check.txt
-  [ $rc = 0 ] || ok=false
-done
-echo $ok > /tmp/fused_ok
+ok=$(bash tools/gpu/fused_ok.sh); cat $OUT/fused_check.txt
 echo "checks: $(( $(date +%s) - T0 )) s"
 timeout 60 python3 benchmarks/train.py --device cuda --points 262144 --k 50 500 --arch dpm dpm_l --fused-only \
   --precisions fp16 --repeat 3 2>&1 | quiet > $OUT/fused_bench.txt
