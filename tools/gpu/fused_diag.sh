@@ -24,7 +24,9 @@ one dpm_k50 1001 64
 one direct_k50 1001 50 --mask-dtype float32
 one dpm_k500 1001 500
 CS=$(command -v compute-sanitizer || ls /usr/local/cuda*/bin/compute-sanitizer 2>/dev/null | head -1)
-if [ -n "$CS" ] && [ "${SANITIZER:-1}" = 1 ]; then
+if [ "${SANITIZER:-1}" != 1 ]; then
+  echo "compute-sanitizer skipped (SANITIZER=${SANITIZER})" | tee -a $log
+elif [ -n "$CS" ]; then
   timeout 90 $CS --tool memcheck --show-backtrace no python3 $C dpm_k50 1001 50 2>&1 | grep -v "^Warp" | head -40 >> $log
 else
   echo "no compute-sanitizer in the image" | tee -a $log
