@@ -146,6 +146,8 @@ def test_gt_time_budget_stops_early_and_the_next_run_continues(tmp_path):
     again = run_cli("pipeline.gt", *common, "gt.time_budget_s=0.5")
     assert "resuming at pass" in again.stdout
     assert "0 complete, 1 stopped by gt.time_budget_s (mirror_closed_form: rerun to resume)" in again.stdout
+    # stopped long before half the paths: no earlier image to measure the change against
+    assert "change over the last doubling not measured (no image at fewer paths yet" in again.stdout
     _, header, _ = _gt(tmp_path / "run")
     assert int(header["passes"]) > first and int(header["n_emitted"]) == 20000 * int(header["passes"])
 
