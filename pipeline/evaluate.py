@@ -298,22 +298,23 @@ def run(cfg: DictConfig) -> None:
         done = _run_scenes(stage, todo, e, settings, methods, pool)
     finally:
         pool.shutdown(wait=True)
-    _combine(stage, todo)
+    _combine(stage)
     stage.finish(hardware=hardware(device))
     log(NAME, f"{done} evaluated, {len(todo) - done} up to date -> {stage.out / 'eval'}")
 
 
-def _combine(stage: Stage, todo: list[str]) -> None:
-    """``eval/metrics.{parquet,csv}`` and ``eval/timing.{parquet,csv}`` from the scenes' tables:
-    rewritten after every scene, so a run stopped partway leaves a table of the scenes it did."""
+def _combine(stage: Stage) -> None:
+    """``eval/metrics.{parquet,csv}`` and ``eval/timing.{parquet,csv}`` from the tables of every
+    evaluated scene that still has its ground truth, whichever run evaluated it (a run on one
+    ``scenes.file`` adds to the tables, it does not replace them): rewritten after every scene, so
+    a run stopped partway leaves a table of the scenes it did."""
     ev = stage.out / "eval"
-    tables = [pq.read_table(p) for p in sorted(ev.glob("*/metrics.parquet"))
-              if (stage.scene_dir(p.parent.name) / "gt.exr").is_file()]
-    rows = pa.concat_tables(tables, promote_options="default").to_pylist() if tables else []
-    _write_table(ev / "metrics.parquet", rows, ev / "metrics.csv")
-    timing = [pq.read_table(p) for p in sorted(ev.glob("*/timing.parquet")) if p.parent.name in todo]
-    if timing:
-        _write_table(ev / "timing.parquet", pa.concat_tables(timing).to_pylist(), ev / "timing.csv")
+    for name in ("metrics", "timing"):
+        tables = [pq.read_table(p) for p in sorted(ev.glob(f"*/{name}.parquet"))
+                  if (stage.scene_dir(p.parent.name) / "gt.exr").is_file()]
+        rows = pa.concat_tables(tables, promote_options="default").to_pylist() if tables else []
+        if rows or name == "metrics":
+            _write_table(ev / f"{name}.parquet", rows, ev / f"{name}.csv")
 
 
 def _run_scenes(stage: Stage, todo: list[str], e, settings: M.Settings, methods: list[M.Method], pool) -> int:
@@ -329,7 +330,7 @@ def _run_scenes(stage: Stage, todo: list[str], e, settings: M.Settings, methods:
         rows, files, cal = evaluate_scene(stage, sid, e, settings, methods, pool)
         rel = [f"../../eval/{sid}/{f}" for f in files]   # outputs live under <out>/eval/<sid>/
         stage.record_scene(sid, inputs, rel, time.time() - t0, **cal)
-        _combine(stage, todo)
+        _combine(stage)
         done += 1
     return done
 

@@ -10,6 +10,7 @@ import re
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 import pytest
@@ -131,6 +132,39 @@ def test_rerun_skips_and_keeps_the_table(tiny, capsys):
         M.unregister_learned("unit")
     assert "0 evaluated, 1 up to date" in capsys.readouterr().out
     assert (out / "eval" / "metrics.csv").read_bytes() == before
+
+
+def test_tables_keep_the_scenes_of_earlier_runs(tiny, tmp_path):
+    """A run on one scenes.file adds to eval/metrics.csv and eval/timing.csv: the scenes an
+    earlier run evaluated (here a copy, renamed) stay in both tables while their gt.exr exists."""
+    import shutil
+
+    out, scene = tiny
+    run2 = tmp_path / "run"
+    shutil.copytree(out, run2)
+    shutil.copytree(run2 / "scenes" / "glass_ball", run2 / "scenes" / "other")
+    ev = run2 / "eval"
+    shutil.copytree(ev / "glass_ball", ev / "other")
+    for name in ("metrics", "timing"):
+        t = pq.read_table(ev / "other" / f"{name}.parquet")
+        pq.write_table(t.set_column(t.schema.get_field_index("scene"), "scene",
+                                    pa.array(["other"] * len(t))), ev / "other" / f"{name}.parquet")
+    cfg = make_cfg(run2, scene)
+    try:
+        run(cfg, "evaluate")
+    finally:
+        M.unregister_learned("unit")
+    metrics = pacsv.read_csv(ev / "metrics.csv").to_pylist()
+    assert {r["scene"] for r in metrics} == {"glass_ball", "other"}
+    assert [r["scene"] for r in pacsv.read_csv(ev / "timing.csv").to_pylist()] == ["glass_ball", "other"]
+    (run2 / "scenes" / "other" / "gt.exr").unlink()       # its ground truth gone: out of both tables
+    cfg = make_cfg(run2, scene)
+    try:
+        run(cfg, "evaluate")
+    finally:
+        M.unregister_learned("unit")
+    assert {r["scene"] for r in pacsv.read_csv(ev / "metrics.csv").to_pylist()} == {"glass_ball"}
+    assert [r["scene"] for r in pacsv.read_csv(ev / "timing.csv").to_pylist()] == ["glass_ball"]
 
 
 def test_bad_config_and_missing_inputs(tiny, tmp_path):
