@@ -5,7 +5,7 @@
 # then the training-step modes at batch 2000, K = 50 (`legacy` is the same-run baseline). If a
 # check fails, tools/gpu/fused_diag.sh localises it. Results under $OUT; /tmp/fused_ok holds
 # true/false for a later `FUSED=$(cat /tmp/fused_ok) bash tools/gpu/eval.sh` on the same machine.
-#   run: bash tools/gpu/nn.sh        (PYTHONPATH=/tmp/site holds hydra etc., as in eval.sh)
+#   run: [TRAIN=0] bash tools/gpu/nn.sh        (PYTHONPATH=/tmp/site holds hydra etc., as in eval.sh)
 set -u
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 T0=$(date +%s)
@@ -19,6 +19,8 @@ timeout 60 python3 benchmarks/train.py --device cuda --points 262144 --k 50 500 
 tail -14 $OUT/fused_bench.txt
 echo "fused timing: $(( $(date +%s) - T0 )) s"
 [ $ok = true ] || { SANITIZER=0 timeout 90 bash tools/gpu/fused_diag.sh > /dev/null 2>&1; cat $OUT/fused_diag.txt; }
+# TRAIN=0 leaves the training-step modes (~2 min) for a later call when device time is short
+[ "${TRAIN:-1}" = 0 ] && { echo "all (no training modes): $(( $(date +%s) - T0 )) s"; exit 0; }
 timeout 110 python3 benchmarks/train.py --device cuda --batch 2000 --points 4096 --k 50 --arch dpm --amp \
   --train-steps 200 --repeat 2 --train-modes legacy eager-sync eager graphed compiled compiled+graphed 2>&1 \
   | quiet > $OUT/train_k50.txt
