@@ -313,8 +313,7 @@ def _combine(stage: Stage) -> None:
         tables = [pq.read_table(p) for p in sorted(ev.glob(f"*/{name}.parquet"))
                   if (stage.scene_dir(p.parent.name) / "gt.exr").is_file()]
         rows = pa.concat_tables(tables, promote_options="default").to_pylist() if tables else []
-        if rows or name == "metrics":
-            _write_table(ev / f"{name}.parquet", rows, ev / f"{name}.csv")
+        _write_table(ev / f"{name}.parquet", rows, ev / f"{name}.csv")
 
 
 def _run_scenes(stage: Stage, todo: list[str], e, settings: M.Settings, methods: list[M.Method], pool) -> int:
