@@ -294,7 +294,50 @@ def validate(cfg: DictConfig) -> DictConfig:
             raise UserError(f"{key}: unknown key") from None
         raise UserError(f"{key}: {_short(msg)}") from None
     _check_ranges(RootConfig, typed, "")
+    _check_shard(typed)
+    _check_networks(typed)
     return typed
+
+
+SPLITS = ("train", "val", "test")
+COMPRESSIONS = ("zstd", "lz4", "snappy", "none")
+
+
+def _check_shard(cfg: DictConfig) -> None:
+    """``shard``'s cross-field checks (each field's own range is in its metadata)."""
+    s = cfg.shard
+    fr = [float(s.split[k]) for k in SPLITS]
+    if not math.isclose(sum(fr), 1.0, abs_tol=1e-9):
+        raise UserError(f"shard.split: train + val + test must sum to 1, got {fr}")
+    if str(s.compression) not in COMPRESSIONS:
+        raise UserError(f"shard.compression: expected one of {list(COMPRESSIONS)}, got {s.compression!r}")
+    known = ", ".join(map(str, cfg.trace.sets))
+    unknown = [str(r) for r in s.roles if str(r) not in cfg.trace.sets]
+    if unknown:   # no photon set of that role: every scene's shard files would be replaced by none
+        raise UserError(f"shard.roles: {unknown} not among the photon-set roles of trace.sets ({known})")
+    if not s.roles:
+        raise UserError(f"shard.roles: empty (choose among the photon-set roles of trace.sets: {known})")
+
+
+AUTO_FLAGS = ("amp", "compile", "cuda_graphs")   # train: true | false | auto
+
+
+def _check_networks(cfg: DictConfig) -> None:
+    """``model`` and ``train`` through the library's own checks (``dpm_core.nn.config``) at
+    start-up, so that a bad learning rate fails before the first stage runs, not after ``shard``."""
+    for key in AUTO_FLAGS:
+        if str(cfg.train[key]).lower() not in ("auto", "true", "false"):
+            raise UserError(f"train.{key}: expected true, false or auto, got {cfg.train[key]!r}")
+    kr = cfg.model.k_range
+    if kr is not None and (len(kr) != 2 or not 1 <= kr[0] <= kr[1] <= 4096):
+        raise UserError(f"model.k_range: expected [lo, hi] with 1 <= lo <= hi <= 4096, got {list(kr)}")
+    model = {f.name: cfg.model[f.name] for f in dataclasses.fields(ModelConfig) if f.name != "preprocessing"}
+    train = {f.name: cfg.train[f.name] for f in dataclasses.fields(TrainConfig) if f.name not in AUTO_FLAGS}
+    try:
+        ModelConfig(**model)
+        TrainConfig(**train)
+    except ValueError as e:
+        raise UserError(str(e)) from None
 
 
 def _integral_floats(cls: type, node: Any) -> Any:

@@ -35,22 +35,12 @@ from dpm_core.io.photons import read_photons
 from dpm_core.io.shards import ParallelShardWriter, row_bytes
 from dpm_core.nn.features import neighbourhood_chunks, sample_points
 from .artifacts import read_json
+from .config import SPLITS
 from .errors import UserError
 from .stage import Stage, derive_seed, entry_point, for_each_scene, log, stage_device
 
 NAME = "shard"
-SPLITS = ("train", "val", "test")
-COMPRESSIONS = ("zstd", "lz4", "snappy", "none")
 PROCEDURAL_ID = re.compile(r"p\d+_\d+")
-
-
-def _check(s: DictConfig) -> None:
-    """Cross-field checks (each field's range is checked by pipeline.config at start-up)."""
-    fr = [float(s.split[k]) for k in SPLITS]
-    if not math.isclose(sum(fr), 1.0, abs_tol=1e-9):
-        raise UserError(f"shard.split: train + val + test must sum to 1, got {fr}")
-    if str(s.compression) not in COMPRESSIONS:
-        raise UserError(f"shard.compression: expected one of {list(COMPRESSIONS)}, got {s.compression!r}")
 
 
 def split_of(scene_id: str, s: DictConfig) -> str:
@@ -71,8 +61,7 @@ def _photon_files(d: Path, roles) -> list[tuple[str, str]]:
 
 
 def run(cfg: DictConfig) -> None:
-    s = cfg.shard
-    _check(s)
+    s = cfg.shard   # cross-field checks (split fractions, roles, codec): config.validate
     device = stage_device(cfg)
     k_max, search = int(s.k_max), (math.inf if s.search_radius is None else float(s.search_radius))
     hashed = {"shard": OmegaConf.to_container(s, resolve=True), "seed": int(cfg.seed), "device": device}

@@ -74,10 +74,7 @@ def _k(cfg: DictConfig):
 def model_config(cfg: DictConfig, preprocessing: str) -> ModelConfig:
     m = OmegaConf.to_container(cfg.model, resolve=True)
     m.pop("k_range", None)  # a training setting kept beside the model it belongs to
-    try:
-        return ModelConfig(**{**m, "preprocessing": preprocessing})
-    except (TypeError, ValueError) as e:
-        raise UserError(f"model: {e}") from None
+    return ModelConfig(**{**m, "preprocessing": preprocessing})  # checked by config.validate
 
 
 def preprocessing_version(info) -> str:
@@ -116,8 +113,11 @@ def _datasets(cfg, shards: Path, k, world: int, rank: int):
         d = shards / split
         if not d.is_dir() or not any(d.glob("*.parquet")):
             raise UserError(f"{d}: no shard files (run the shard stage first)")
-        ds = ShardDataset(d, per_rank, k, seed=derive_seed(cfg.seed, NAME, split), shuffle=shuffle,
-                          rank=rank, world_size=world, num_workers=int(t.num_workers))
+        try:   # a K beyond the shards' k_max: the dataset says so
+            ds = ShardDataset(d, per_rank, k, seed=derive_seed(cfg.seed, NAME, split), shuffle=shuffle,
+                              rank=rank, world_size=world, num_workers=int(t.num_workers))
+        except ValueError as e:
+            raise UserError(f"{d}: {e}") from None
         if len(ds) == 0 and split == "val":  # few held-out rows: smaller batches, all of them used
             ds = ShardDataset(d, max(1, ds.rows // world), k, seed=ds.seed, shuffle=False, rank=rank,
                               world_size=world, num_workers=0)
@@ -248,9 +248,7 @@ def _train_loop(cfg, stage, trainer, loader, val_loader, history, checkpoint, ra
 
 def _auto(flag, device: str) -> bool:
     """train.amp / compile / cuda_graphs: true, false, or auto (on for CUDA, off on the CPU)."""
-    flag = str(flag).lower()
-    if flag not in ("auto", "true", "false"):
-        raise UserError(f"train.amp/compile/cuda_graphs: expected true, false or auto, got {flag!r}")
+    flag = str(flag).lower()   # one of the three: config.validate checked it
     return device.startswith("cuda") if flag == "auto" else flag == "true"
 
 

@@ -4,9 +4,18 @@ configs (``pipeline/config.py``) and checkpoint headers can use them without loa
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
 ARCHS = ("dpm", "dpm_l", "direct")
+NORMS = ("l1", "l2")  # the loss's distance on tone-mapped radiance
+BAD_BATCH = ("error", "skip")
+
+
+def _positive(key: str, v) -> None:
+    """A finite number > 0, else a ValueError naming the config key (the mu-law's mu, a rate)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+        raise ValueError(f"{key}: must be a finite number > 0, got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -28,6 +37,7 @@ class ModelConfig:
         if len(self.extractor) != 3 or len(self.predictor) != 2 or min(self.extractor + self.predictor) < 1:
             raise ValueError(f"model: extractor needs 3 and predictor 2 positive widths (six layers), "
                              f"got {self.extractor}, {self.predictor}")
+        _positive("model.mu", self.mu)
 
     @property
     def n_scalars(self) -> int:
@@ -66,5 +76,13 @@ class TrainConfig:
     cuda_graphs: bool = False  # opt-in: never yet run on a GPU (docs/benchmarks.md, owed)
 
     def __post_init__(self) -> None:
-        if self.on_bad_batch not in ("error", "skip"):
-            raise ValueError(f"train.on_bad_batch: expected error or skip, got {self.on_bad_batch!r}")
+        """Every field checked, each error naming its ``train.`` key: a negative rate or gradient
+        clip would train uphill (``clip_grad_norm_`` flips the gradient for a negative max norm)."""
+        _positive("train.lr", self.lr)
+        _positive("train.mu", self.mu)
+        if self.grad_clip is not None:
+            _positive("train.grad_clip", self.grad_clip)
+        if self.loss not in NORMS:
+            raise ValueError(f"train.loss: expected one of {list(NORMS)}, got {self.loss!r}")
+        if self.on_bad_batch not in BAD_BATCH:
+            raise ValueError(f"train.on_bad_batch: expected one of {list(BAD_BATCH)}, got {self.on_bad_batch!r}")

@@ -13,8 +13,9 @@ import math
 
 import torch
 
+from dpm_core.nn.config import NORMS
+
 MU = 5000.0
-NORMS = ("l1", "l2")
 
 
 def mulaw(v: torch.Tensor, mu: float = MU) -> torch.Tensor:

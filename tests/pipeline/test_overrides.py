@@ -68,6 +68,26 @@ BAD = [
     ("scenes.shard=-1", "scenes.shard: must be >= 0, got -1"),
     ("procedural.count=0", "procedural.count: must be in [1, 1e+07], got 0"),
     ("procedural.count=-3", "procedural.count: must be in [1, 1e+07], got -3"),
+    # the networks' and training's settings, checked by the library's own dataclasses at start-up
+    # (a negative lr or grad_clip would train uphill; mu <= 0 breaks the mu-law)
+    ("train.lr=-1", "train.lr: must be a finite number > 0, got -1.0"),
+    ("train.lr=0", "train.lr: must be a finite number > 0, got 0.0"),
+    ("train.grad_clip=-1", "train.grad_clip: must be a finite number > 0, got -1.0"),
+    ("train.mu=0", "train.mu: must be a finite number > 0, got 0.0"),
+    ("model.mu=-5", "model.mu: must be a finite number > 0, got -5.0"),
+    ("train.loss=l3", "train.loss: expected one of ['l1', 'l2'], got 'l3'"),
+    ("train.on_bad_batch=ignore", "train.on_bad_batch: expected one of ['error', 'skip'], got 'ignore'"),
+    ("train.amp=maybe", "train.amp: expected true, false or auto, got 'maybe'"),
+    ("train.compile=2", "train.compile: expected true, false or auto, got '2'"),
+    ("model.arch=transformer", "model.arch: expected one of ['dpm', 'dpm_l', 'direct'], got 'transformer'"),
+    ("model.extractor=[0,1,1]", "model: extractor needs 3 and predictor 2 positive widths"),
+    ("model.k_range=[500,8]", "model.k_range: expected [lo, hi] with 1 <= lo <= hi <= 4096, got [500, 8]"),
+    ("model.k_range=[8]", "model.k_range: expected [lo, hi]"),
+    # shard: cross-field (an unknown role would replace every scene's shards by none)
+    ("shard.roles=[validation]", "shard.roles: ['validation'] not among the photon-set roles of trace.sets (train, eval)"),
+    ("shard.roles=[]", "shard.roles: empty"),
+    ("shard.split.train=0.9", "shard.split: train + val + test must sum to 1"),
+    ("shard.compression=gzip", "shard.compression: expected one of"),
     # unknown keys (a misspelling must not be silently ignored)
     ("+gt.alpah=0.5", "gt.alpah: unknown key"),
     ("+trace.max_depht=3", "trace.max_depht: unknown key"),
