@@ -294,13 +294,52 @@ def validate(cfg: DictConfig) -> DictConfig:
             raise UserError(f"{key}: unknown key") from None
         raise UserError(f"{key}: {_short(msg)}") from None
     _check_ranges(RootConfig, typed, "")
+    _check_photon_slots(typed)
     _check_shard(typed)
     _check_networks(typed)
+    _check_evaluate(typed)
     return typed
 
 
 SPLITS = ("train", "val", "test")
 COMPRESSIONS = ("zstd", "lz4", "snappy", "none")
+PHOTON_SLOTS = 2**31   # photon slots per launch (paths x photons.max_stored): the tracer's int32 limit
+
+
+def _check_photon_slots(cfg: DictConfig) -> None:
+    """Every launch size times ``photons.max_stored`` below 2^31: trace's and evaluate's chunks
+    here, gt's pass schedule by the library's own check (``pass_schedule``)."""
+    from dpm_core.density.groundtruth import pass_schedule
+
+    stored = int(cfg.photons.max_stored)
+    for key in ("trace.chunk_paths", "evaluate.chunk_paths"):
+        group, name = key.split(".")
+        if int(cfg[group][name]) * stored >= PHOTON_SLOTS:
+            raise UserError(f"{key}: at most {(PHOTON_SLOTS - 1) // stored} paths per chunk (x photons.max_stored"
+                            f"={stored} photon slots < 2^31), got {cfg[group][name]}")
+    try:
+        pass_schedule(int(cfg.gt.paths), int(cfg.gt.paths_per_pass), stored)
+    except ValueError as e:
+        raise UserError(f"gt.{e} (x photons.max_stored={stored})") from None
+
+
+def _check_evaluate(cfg: DictConfig) -> None:
+    """``evaluate``'s lists (config ranges cover scalars only) and the metric names of ``evaluate``
+    and ``report``. The methods and models are checked by the stage, which knows the registry."""
+    from dpm_core.eval.metrics import METRICS
+
+    e = cfg.evaluate
+    for key in ("k", "time_budgets_s", "photon_budgets"):
+        for v in e[key]:
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise UserError(f"evaluate.{key}: every entry must be a finite number > 0, got {v}")
+    if not (len(e.time_budgets_s) or len(e.photon_budgets)):
+        raise UserError("evaluate.time_budgets_s/photon_budgets: no budget to evaluate")
+    bad = sorted(set(map(str, e.metrics)) - set(METRICS))
+    if bad:
+        raise UserError(f"evaluate.metrics: unknown {bad} (known: {list(METRICS)})")
+    if str(cfg.report.metric) not in METRICS:
+        raise UserError(f"report.metric: expected one of {list(METRICS)}, got {cfg.report.metric!r}")
 
 
 def _check_shard(cfg: DictConfig) -> None:

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import glob
 import importlib
-import math
 import multiprocessing
 import os
 import platform
@@ -66,15 +65,6 @@ EXTRA_PACKAGES = ("scipy", "matplotlib", "scikit-image", "flip-evaluator")
 
 
 def _settings(cfg: DictConfig, e) -> M.Settings:
-    for key in ("k", "time_budgets_s", "photon_budgets"):   # lists: config.validate checks scalars only
-        for v in e[key]:
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise UserError(f"evaluate.{key}: every entry must be a finite number > 0, got {v}")
-    bad = sorted(set(e.metrics) - set(METRICS))
-    if bad:
-        raise UserError(f"evaluate.metrics: unknown {bad} (known: {list(METRICS)})")
-    if not (len(e.time_budgets_s) or len(e.photon_budgets)):
-        raise UserError("evaluate.time_budgets_s/photon_budgets: no budget to evaluate")
     for spec in e.plugins:   # each registers learned methods with dpm_core.eval.methods.register_learned
         mod, _, fn = str(spec).partition(":")
         try:

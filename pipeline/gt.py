@@ -38,15 +38,13 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from dpm_core.density import (GroundTruth, convergence, initial_radius, pass_schedule, pixel_footprint,
-                              relative_change)
+from dpm_core.density import GroundTruth, convergence, initial_radius, pixel_footprint, relative_change
 from dpm_core.io import read_exr, write_exr
 from dpm_core.render import PhotonBuffers, build_device_scene, trace_photons_device
 from dpm_core.scene import load_scene
 from dpm_core.tonemap import preview_srgb8
 from .artifacts import atomic_path, file_hash, write_text_atomic
 from .config import path_settings
-from .errors import UserError
 from .images import write_png
 from .stage import Stage, derive_seed, entry_point, for_each_scene, log, stage_device
 
@@ -139,10 +137,6 @@ def run(cfg: DictConfig) -> None:
     device = stage_device(cfg)
     g = cfg.gt
     trace_kw = path_settings(cfg)
-    try:  # the 2^31 photon-slot limit lives in the library
-        pass_schedule(int(g.paths), int(g.paths_per_pass), trace_kw["max_stored"])
-    except ValueError as e:
-        raise UserError(f"gt.{e} (x photons.max_stored={trace_kw['max_stored']})") from None
     # The time budget and checkpoint cadence do not change a converged image's definition
     # (paths, seeds, alpha do), so they stay out of the hash.
     budget_keys = ("time_budget_s", "checkpoint_every_s")

@@ -26,7 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 from PIL import Image
 
 from dpm_core.eval import figures, summary
-from dpm_core.eval.metrics import METRICS, brightest_window
+from dpm_core.eval.metrics import brightest_window
 from dpm_core.density import pixel_footprint
 from dpm_core.io import read_exr
 from dpm_core.scene import load_scene
@@ -142,9 +142,7 @@ def build(out: Path, rc) -> list:
         raise UserError(f"{path}: unreadable Parquet ({e}); rerun evaluate with force=true") from None
     if not rows:
         raise UserError(f"{path}: no rows (evaluate found no scene with ground truth)")
-    metric = str(rc.metric)
-    if metric not in METRICS:
-        raise UserError(f"report.metric: expected one of {list(METRICS)}, got {metric!r}")
+    metric = str(rc.metric)   # one of METRICS: config.validate checked it
     try:
         ref, why = summary.pick_reference(rows, metric, rc.reference)
     except ValueError as e:

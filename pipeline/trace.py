@@ -20,7 +20,6 @@ from dpm_core.io import PhotonWriter, write_exr
 from dpm_core.render import build_device_scene, gbuffer_preview, iter_photon_chunks, render_gbuffer
 from dpm_core.scene import load_scene
 from .config import path_settings
-from .errors import UserError
 from .images import write_png
 from .stage import Stage, derive_seed, entry_point, for_each_scene, log, stage_device
 
@@ -39,9 +38,6 @@ def run(cfg: DictConfig) -> None:
     device = stage_device(cfg)
     t = cfg.trace
     path_kw = path_settings(cfg)
-    if int(t.chunk_paths) * path_kw["max_stored"] >= 2**31:
-        raise UserError(f"trace.chunk_paths: at most {(2**31 - 1) // path_kw['max_stored']} paths per chunk "
-                        f"(x photons.max_stored photon slots < 2^31), got {t.chunk_paths}")
     sets = photon_sets(cfg)
     hashed = {"trace": {**OmegaConf.to_container(t, resolve=True), **path_kw}, "seed": int(cfg.seed),
               "device": device}

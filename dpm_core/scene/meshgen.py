@@ -156,7 +156,7 @@ def tube(curve: np.ndarray, radius: float, segments: int) -> tuple[np.ndarray, n
     V = p[:, None, :] + radius * (np.cos(th)[None, :, None] * u[:, None, :] + np.sin(th)[None, :, None] * w[:, None, :])
     idx = np.arange(N * segments).reshape(N, segments)
     i0, i1 = idx, np.roll(idx, -1, 0)                 # along the curve
-    j0, j1 = i0, np.roll(i0, -1, 1)                    # around
+    j1 = np.roll(i0, -1, 1)                            # around
     k1 = np.roll(i1, -1, 1)
     F = np.concatenate([np.stack([i0, j1, k1], -1).reshape(-1, 3), np.stack([i0, k1, i1], -1).reshape(-1, 3)])
     return V.reshape(-1, 3), F

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from dpm_core.io.shards import COLUMNS, NEIGHBOUR_FIELDS, ParallelShardWriter, ShardWriter, open_shard, read_shard
+from dpm_core.io.shards import ParallelShardWriter, open_shard, read_shard
 
 from test_shards import random_rows
 

@@ -161,7 +161,7 @@ def test_killed_runs_temporaries_are_cleaned_live_ones_kept(baseline, tmp_path):
     host = socket.gethostname().replace("-", "_")
     dead = d / f".gt.exr.tmp-{host}-{2**22 + 12345}-abcd.exr"   # above Linux's default pid_max
     live = d / f".gt.exr.tmp-{host}-{os.getpid()}-efgh.exr"
-    foreign = d / f".gt.exr.tmp-otherhost-1-ijkl.exr"
+    foreign = d / ".gt.exr.tmp-otherhost-1-ijkl.exr"
     for p in (dead, live, foreign):
         p.write_bytes(b"x" * 100)
     run_stages(out, stages=("gt",))

@@ -88,6 +88,16 @@ BAD = [
     ("shard.roles=[]", "shard.roles: empty"),
     ("shard.split.train=0.9", "shard.split: train + val + test must sum to 1"),
     ("shard.compression=gzip", "shard.compression: expected one of"),
+    # photon slots per launch (paths x photons.max_stored < 2^31), checked for every stage at start-up
+    ("trace.chunk_paths=500000000", "trace.chunk_paths: at most 429496729 paths per chunk"),
+    ("evaluate.chunk_paths=268435456 photons.max_stored=16", "evaluate.chunk_paths: at most 134217727 paths per chunk"),
+    ("gt.paths=1e9 gt.paths_per_pass=5e8", "gt.paths_per_pass: at most 429496729 paths per pass"),
+    # evaluate's lists and the metric names
+    ("evaluate.k=[50,0]", "evaluate.k: every entry must be a finite number > 0, got 0"),
+    ("evaluate.photon_budgets=[-1]", "evaluate.photon_budgets: every entry must be a finite number > 0, got -1"),
+    ("evaluate.time_budgets_s=[] evaluate.photon_budgets=[]", "evaluate.time_budgets_s/photon_budgets: no budget"),
+    ("evaluate.metrics=[mse]", "evaluate.metrics: unknown ['mse']"),
+    ("report.metric=mse", "report.metric: expected one of ['relmse', 'psnr', 'ssim', 'flip'], got 'mse'"),
     # unknown keys (a misspelling must not be silently ignored)
     ("+gt.alpah=0.5", "gt.alpah: unknown key"),
     ("+trace.max_depht=3", "trace.max_depht: unknown key"),
@@ -102,7 +112,7 @@ BAD = [
 @pytest.mark.parametrize("override,message", BAD, ids=[b[0] for b in BAD])
 def test_bad_override_is_one_line_naming_the_key(override, message):
     with pytest.raises(UserError) as e:
-        _validate(override)
+        _validate(*override.split(" "))
     text = str(e.value)
     assert "\n" not in text and len(text) < 300, text
     assert text.startswith(message), text
