@@ -164,3 +164,21 @@ def test_config_validation():
         ModelConfig(arch="transformer")
     with pytest.raises(ValueError, match="six layers"):
         ModelConfig(extractor=(64, 32))
+    with pytest.raises(ValueError, match="model.mu: must be a finite number > 0"):
+        ModelConfig(mu=0.0)
+
+
+@pytest.mark.parametrize("kw,message", [
+    ({"lr": -1e-4}, "train.lr: must be a finite number > 0"),
+    ({"lr": float("nan")}, "train.lr: must be a finite number > 0"),
+    ({"mu": 0.0}, "train.mu: must be a finite number > 0"),
+    ({"grad_clip": -1.0}, "train.grad_clip: must be a finite number > 0"),   # would flip the gradient
+    ({"loss": "huber"}, r"train.loss: expected one of \['l1', 'l2'\]"),
+    ({"on_bad_batch": "ignore"}, r"train.on_bad_batch: expected one of \['error', 'skip'\]"),
+])
+def test_train_config_refuses_settings_that_cannot_train(kw, message):
+    from dpm_core.nn.config import TrainConfig
+
+    with pytest.raises(ValueError, match=message):
+        TrainConfig(**kw)
+    TrainConfig(grad_clip=1.0)   # the field's valid values still pass
