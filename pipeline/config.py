@@ -303,13 +303,12 @@ def validate(cfg: DictConfig) -> DictConfig:
 
 SPLITS = ("train", "val", "test")
 COMPRESSIONS = ("zstd", "lz4", "snappy", "none")
-PHOTON_SLOTS = 2**31   # photon slots per launch (paths x photons.max_stored): the tracer's int32 limit
 
 
 def _check_photon_slots(cfg: DictConfig) -> None:
     """Every launch size times ``photons.max_stored`` below 2^31: trace's and evaluate's chunks
     here, gt's pass schedule by the library's own check (``pass_schedule``)."""
-    from dpm_core.density.groundtruth import pass_schedule
+    from dpm_core.density.groundtruth import PHOTON_SLOTS, pass_schedule   # the tracer's int32 limit
 
     stored = int(cfg.photons.max_stored)
     for key in ("trace.chunk_paths", "evaluate.chunk_paths"):
