@@ -25,6 +25,17 @@ def kind_of(x) -> str:
     return "numpy"
 
 
+def same_rows(func: str, **arrays) -> int:
+    """The common number of rows (first dimension) of ``arrays`` of any kind; a ValueError naming
+    them otherwise. Every kernel indexes its arrays by one thread index: a shorter array would be
+    read past its end (garbage on the CPU, a fault or garbage on the GPU), never reported."""
+    rows = {name: int(a.shape[0]) if getattr(a, "ndim", 1) else 0 for name, a in arrays.items()}
+    if len(set(rows.values())) > 1:
+        raise ValueError(f"{func}: {', '.join(rows)}: expected the same number of rows, got "
+                         + ", ".join(map(str, rows.values())))
+    return next(iter(rows.values()))
+
+
 def device_of(device: str, like=None) -> str:
     """``auto`` resolves to the device a wp.array/torch input already lives on, if any."""
     if device == "auto" and like is not None:

@@ -251,7 +251,7 @@ def _estimate(flux, dist2, weights, n_emitted, kernel_id, radius, min_radius, co
     else:
         r = to_wp(radius, wp.float64, device).numpy() if not isinstance(radius, np.ndarray) else radius
         r2 = wp.array(np.broadcast_to(np.asarray(r, np.float64) ** 2, (Q,)).copy(), dtype=wp.float64, device=device)
-    if n_emitted <= 0:
+    if not 0 < n_emitted < math.inf:   # NaN fails too
         raise ValueError(f"n_emitted: expected the number of emitted light paths (> 0), got {n_emitted}")
     E = wp.empty(Q, dtype=wp.vec3d, device=device)
     if Q:

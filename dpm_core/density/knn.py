@@ -35,7 +35,7 @@ import numpy as np
 import warp as wp
 
 from dpm_core.density import knn_warp
-from dpm_core.density._arrays import device_of, kind_of, to_kind, to_wp
+from dpm_core.density._arrays import device_of, kind_of, same_rows, to_kind, to_wp
 from dpm_core.density.cellgrid import (INF32, build_cell_grid, cell_width_floor, grid_layout, max_grid_cells,
                                        photon_bbox)
 from dpm_core.density.knn_thread import knn_thread
@@ -118,6 +118,8 @@ def knn(query_position, query_normal, photon_position, photon_normal, k: int, *,
     """
     if k < 1:
         raise ValueError(f"knn: k must be >= 1, got {k}")
+    same_rows("knn", query_position=query_position, query_normal=query_normal)
+    same_rows("knn", photon_position=photon_position, photon_normal=photon_normal)
     kind = kind_of(query_position)
     device = device_of(device, query_position)
     if method == "auto":
@@ -159,7 +161,8 @@ def knn_hashgrid(query_position: wp.array, query_normal: wp.array, photon_positi
     if variant == "warp" and not (wp.get_device(device).is_cuda and k <= knn_warp.max_warp_k()):
         raise ValueError(f"knn_hashgrid: tuning.variant='warp' needs a CUDA device and k <= "
                          f"{knn_warp.max_warp_k()}, got {device} and k={k}")
-    Q, P = query_position.shape[0], photon_position.shape[0]
+    Q = same_rows("knn_hashgrid", query_position=query_position, query_normal=query_normal)
+    P = same_rows("knn_hashgrid", photon_position=photon_position, photon_normal=photon_normal)
     index = wp.empty((Q, k), dtype=wp.int32, device=device)
     dist2 = wp.empty((Q, k), dtype=wp.float32, device=device)
     count = wp.zeros(Q, dtype=wp.int32, device=device)
@@ -187,13 +190,15 @@ def knn_hashgrid(query_position: wp.array, query_normal: wp.array, photon_positi
 
 @wp.kernel
 def gather_neighbours_kernel(index: wp.array2d(dtype=int), values: wp.array(dtype=wp.vec3),
-                             out: wp.array2d(dtype=wp.vec3)):
+                             out: wp.array2d(dtype=wp.vec3), beyond: wp.array(dtype=int)):
     q, j = wp.tid()
     i = index[q, j]
-    if i >= 0:
+    if i >= 0 and i < values.shape[0]:
         out[q, j] = values[i]
     else:
         out[q, j] = wp.vec3()
+        if i >= values.shape[0]:   # never read past the end: flagged, raised by the caller
+            beyond[0] = 1
 
 
 def gather_neighbours(index, values, *, device: str = "auto"):
@@ -208,7 +213,11 @@ def gather_neighbours(index, values, *, device: str = "auto"):
     vals = to_wp(values, wp.vec3, device, (3,))
     out = wp.empty(idx.shape, dtype=wp.vec3, device=device)
     if idx.size:
-        wp.launch(gather_neighbours_kernel, dim=idx.shape, inputs=[idx, vals], outputs=[out], device=device)
+        beyond = wp.zeros(1, dtype=int, device=device)
+        wp.launch(gather_neighbours_kernel, dim=idx.shape, inputs=[idx, vals], outputs=[out, beyond], device=device)
+        if beyond.numpy()[0]:   # a 4-byte read-back
+            raise ValueError(f"gather_neighbours: index: entries >= the {vals.shape[0]} rows of values "
+                             "(an index from another photon set?)")
     return to_kind(out, kind)
 
 
@@ -225,7 +234,8 @@ def knn_kdtree(query_position, query_normal, photon_position, photon_normal, k: 
     qn = np.asarray(query_normal, np.float64)
     pp = np.asarray(photon_position, np.float32)
     pn = np.asarray(photon_normal, np.float32)
-    Q, P = len(qp), len(pp)
+    Q = same_rows("knn_kdtree", query_position=qp, query_normal=qn)
+    P = same_rows("knn_kdtree", photon_position=pp, photon_normal=pn)
     index = np.full((Q, k), -1, np.int32)
     dist2 = np.full((Q, k), np.inf, np.float32)
     count = np.zeros(Q, np.int32)

@@ -63,7 +63,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from dpm_core.density._arrays import device_of, to_wp
+from dpm_core.density._arrays import device_of, same_rows, to_wp
 from dpm_core.density.cellgrid import (CellGrid, build_cell_grid, cell_index, cell_min_dist2, cell_range_hi,
                                        cell_range_lo, grid_layout, max_grid_cells, photon_bbox)
 from dpm_core.density.search import same_side
@@ -147,8 +147,11 @@ def progressive_init(position, normal, radius, *, alpha: float = 2.0 / 3.0,
     device = device_of(device, position)
     pos = to_wp(position, wp.vec3, device, (3,))
     nrm = to_wp(normal, wp.vec3, device, (3,))
-    Q = pos.shape[0]
-    r0 = np.broadcast_to(np.asarray(radius, np.float64), (Q,)).copy()
+    Q = same_rows("progressive_init", position=pos, normal=nrm)
+    r0 = np.asarray(radius, np.float64)
+    if r0.ndim and r0.shape != (Q,):
+        raise ValueError(f"progressive_init: radius: expected a scalar or [{Q}] radii, got shape {r0.shape}")
+    r0 = np.broadcast_to(r0, (Q,)).copy()
     if Q and not (np.all(np.isfinite(r0)) and np.all(r0 > 0)):
         raise ValueError("radius: expected initial radii > 0 in metres")
     f64 = lambda a: wp.array(a, dtype=wp.float64, device=device)  # noqa: E731
@@ -364,6 +367,8 @@ def _pass(state, shading_position, shading_normal, weight, photon_position, phot
     pp = to_wp(photon_position, wp.vec3, d, (3,))
     pf = to_wp(photon_flux, wp.vec3, d, (3,))
     pn = to_wp(photon_normal, wp.vec3, d, (3,))
+    func = "appm_pass" if mode == "appm" else ("sppm_pass" if shading_position is not None else "ppm_pass")
+    same_rows(func, photon_position=pp, photon_flux=pf, photon_normal=pn)
     sp = state.position if shading_position is None else to_wp(shading_position, wp.vec3, d, (3,))
     sn = state.normal if shading_normal is None else to_wp(shading_normal, wp.vec3, d, (3,))
     if sp.shape[0] != Q or sn.shape[0] != Q:
@@ -374,6 +379,8 @@ def _pass(state, shading_position, shading_normal, weight, photon_position, phot
         weight = state._ones
     else:
         weight = to_wp(weight, wp.vec3, d, (3,))
+        if weight.shape[0] != Q:
+            raise ValueError(f"{func}: weight: expected {Q} rows to match the state, got {weight.shape[0]}")
     state.n_emitted += int(n_emitted or 0)
     state.passes += 1
     if Q == 0:

@@ -160,7 +160,8 @@ def test_bad_arguments():
     Phi = np.zeros((1, 1, 3), np.float32)
     with pytest.raises(ValueError, match="kernel"):
         kernel_estimate(Phi, d2, 1, kernel="gauss")
-    with pytest.raises(ValueError, match="n_emitted"):
-        kernel_estimate(Phi, d2, 0)
+    for n in (0, -5, float("nan"), float("inf")):   # NaN would pass a plain "<= 0" test
+        with pytest.raises(ValueError, match="n_emitted"):
+            kernel_estimate(Phi, d2, n)
     with pytest.raises(ValueError, match="dist2"):
         kernel_estimate(Phi, np.zeros((1, 2), np.float32), 1)

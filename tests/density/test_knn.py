@@ -353,3 +353,27 @@ def test_gather_neighbours_numpy_torch_warp(rng):
     assert isinstance(got_w, wp.array) and got_w.shape == (7, 35)
     np.testing.assert_array_equal(got_w.numpy(), expect)
     assert (res.index == -1).any()
+
+
+def test_mismatched_rows_and_foreign_indices_are_refused_not_read_past(rng):
+    """Every kernel indexes its arrays by one thread index: a shorter normal array, or an index
+    from a larger photon set, would be read past its end (garbage on the CPU, garbage or a fault on
+    a GPU). Each is a ValueError naming the arrays; valid -1 padding still gathers zeros."""
+    from dpm_core.density import gather_neighbours
+
+    qp, pp = rng.random((10, 3)).astype(np.float32), rng.random((100, 3)).astype(np.float32)
+    qn, pn = up(10), up(100)
+    for method in ("hashgrid", "kdtree"):
+        with pytest.raises(ValueError, match="photon_position, photon_normal: expected the same number of rows, got 100, 50"):
+            knn(qp, qn, pp, pn[:50], 4, method=method)
+        with pytest.raises(ValueError, match="query_position, query_normal: expected the same number of rows, got 10, 5"):
+            knn(qp, qn[:5], pp, pn, 4, method=method)
+    with pytest.raises(ValueError, match="knn_kdtree: query_position, query_normal"):
+        knn_kdtree(qp, qn[:5], pp, pn, 4)
+    with pytest.raises(ValueError, match="knn_hashgrid: photon_position, photon_normal"):
+        knn_hashgrid(*(wp.array(a, dtype=wp.vec3, device="cpu") for a in (qp, qn, pp, pn[:99])), 4)
+    flux = rng.random((100, 3)).astype(np.float32)
+    with pytest.raises(ValueError, match="gather_neighbours: index: entries >= the 100 rows of values"):
+        gather_neighbours(np.array([[99, 100]]), flux)
+    got = gather_neighbours(np.array([[99, -1, 0]]), flux)
+    np.testing.assert_array_equal(got[0], [flux[99], [0, 0, 0], flux[0]])

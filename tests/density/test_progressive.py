@@ -147,3 +147,25 @@ def test_appm_radius_is_mse_optimal_at_the_peak():
     R = st.radius.numpy()
     assert R[centre] == pytest.approx(r_opt, rel=0.35)
     assert (R <= R0 * (1 + 1e-12)).all() and (R >= 1e-3 * R0).all()
+
+
+def test_mismatched_rows_are_refused_not_read_past(rng):
+    """A photon array shorter than the others, or per-point radii / weights of another size, is a
+    ValueError naming the array (the pass kernels would read past its end otherwise)."""
+    x, p, flux = rng.random((10, 3)), rng.random((100, 3)), rng.random((100, 3))
+    with pytest.raises(ValueError, match="progressive_init: position, normal: expected the same number of rows, got 10, 5"):
+        D.progressive_init(x, up(5), radius=0.1)
+    with pytest.raises(ValueError, match=r"progressive_init: radius: expected a scalar or \[10\] radii, got shape \(5,\)"):
+        D.progressive_init(x, up(10), radius=np.ones(5))
+    s = D.progressive_init(x, up(10), radius=0.1)
+    for name, call in (("ppm_pass", lambda f: D.ppm_pass(s, p, f, up(100), n_emitted=100)),
+                       ("appm_pass", lambda f: D.appm_pass(s, p, f, up(100), n_emitted=100)),
+                       ("sppm_pass", lambda f: D.sppm_pass(s, x, up(10), p, f, up(100), n_emitted=100))):
+        with pytest.raises(ValueError, match=f"{name}: photon_position, photon_flux, photon_normal: "
+                                             "expected the same number of rows, got 100, 50, 100"):
+            call(flux[:50])
+    with pytest.raises(ValueError, match="sppm_pass: weight: expected 10 rows to match the state, got 3"):
+        D.sppm_pass(s, x, up(10), p, flux, up(100), n_emitted=100, weight=np.ones((3, 3)))
+    assert s.passes == 0 and s.n_emitted == 0   # a refused pass changes nothing
+    D.ppm_pass(s, p, flux, up(100), n_emitted=100)
+    assert s.passes == 1 and np.isfinite(D.radiance(s, 0.5)).all()
