@@ -156,6 +156,8 @@ def render_gbuffer(dscene: DeviceScene, max_depth: int = 16) -> GBuffer:
     """Trace the scene camera's G-buffer (one shading point per pixel, host arrays [H, W, ...]);
     ``max_depth`` bounds the number of surfaces a camera ray visits. See the module
     docstring for the albedo-throughput convention."""
+    if max_depth < 1:
+        raise ValueError(f"max_depth: must be >= 1 (the camera ray's first surface), got {max_depth}")
     cam = camera_record(dscene.scene.camera)
     H, W, dev = cam.height, cam.width, dscene.device
     outs = [wp.empty(H * W, dtype=wp.vec3, device=dev) for _ in range(3)] + [wp.empty(H * W, dtype=float, device=dev)]

@@ -376,6 +376,8 @@ def trace_photons_device(dscene: DeviceScene, n_paths: int, seed: int, *, path_o
     ``tuning``: launch size, CUDA block size and register cap (:class:`TraceTuning`; the
     default is :func:`launch_config`'s per-scene choice); any value gives the same photons."""
     _check(n_paths, path_offset, max_depth, max_stored, rr_depth)
+    if not 0 <= seed < 2**32:   # masking would make seed 2^32 repeat seed 0's photons
+        raise ValueError(f"seed: must be in [0, 2^32) (the tracer's uint32 key), got {seed}")
     if not isinstance(tuning, TraceTuning):
         raise TypeError(f"tuning: must be a TraceTuning, got {type(tuning).__name__}")
     dev = dscene.device
@@ -385,7 +387,7 @@ def trace_photons_device(dscene: DeviceScene, n_paths: int, seed: int, *, path_o
         return DevicePhotons(*out, n_photons=0, n_emitted=0, seed=seed, path_offset=path_offset)
     slot = buffers.slots(n_paths, max_stored)
     count, offset = buffers.count[:n_paths], buffers.offset[:n_paths]
-    key = wp.uint32(int(seed) & 0xFFFFFFFF)
+    key = wp.uint32(int(seed))
     cap, default_threads = launch_config(dscene)
     if tuning.max_registers is not None and dev.startswith("cuda"):  # no cap on the CPU: no recompile
         cap = int(tuning.max_registers)

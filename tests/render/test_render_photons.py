@@ -279,6 +279,21 @@ def test_launch_configuration_does_not_change_photons(mirror_box, device):
     assert len(ref) > 0
 
 
+@pytest.mark.parametrize("seed", [-1, 2**32, 2**70])
+def test_seed_outside_the_uint32_key_is_refused(mirror_box, seed):
+    """The tracer keys its random numbers by a uint32: seed 2^32 would repeat seed 0's photons
+    (two "independent" photon sets identical), so a seed outside [0, 2^32) is an error."""
+    with pytest.raises(ValueError, match=r"seed: must be in \[0, 2\^32\)"):
+        trace_photons(mirror_box[0], 10, seed=seed)
+
+
+def test_gbuffer_needs_a_camera_depth_of_at_least_one(mirror_box):
+    from dpm_core.render import render_gbuffer
+
+    with pytest.raises(ValueError, match="max_depth: must be >= 1"):
+        render_gbuffer(mirror_box[0], max_depth=0)
+
+
 @pytest.mark.parametrize("bad", [dict(threads=0), dict(threads=1.5), dict(block_dim=0), dict(block_dim=2048),
                                  dict(max_registers=-1), dict(max_registers=8), dict(max_registers=256)])
 def test_trace_tuning_rejects_values_no_launch_can_take(bad):
