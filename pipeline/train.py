@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections import Counter
 import sys
 import time
 from pathlib import Path
@@ -112,7 +113,7 @@ def _datasets(cfg, shards: Path, k, world: int, rank: int):
     for split, shuffle in (("train", True), ("val", False)):
         d = shards / split
         if not d.is_dir() or not any(d.glob("*.parquet")):
-            raise UserError(f"{d}: no shard files (run the shard stage first)")
+            raise UserError(_no_shards(shards, split))
         try:   # a K beyond the shards' k_max: the dataset says so
             ds = ShardDataset(d, per_rank, k, seed=derive_seed(cfg.seed, NAME, split), shuffle=shuffle,
                               rank=rank, world_size=world, num_workers=int(t.num_workers))
@@ -125,6 +126,17 @@ def _datasets(cfg, shards: Path, k, world: int, rank: int):
             raise UserError(f"train.batch_size: {t.batch_size} is more than the {ds.rows} rows of {d}")
         out.append(ds)
     return out
+
+
+def _no_shards(shards: Path, split: str) -> str:
+    """Why ``shards/<split>`` is empty: the shard stage has not run, or put no scene there."""
+    man = read_json(shards.parent / "stages" / "shard" / "_manifest.json")
+    if not man:
+        return f"{shards / split}: no shard files (run the shard stage first)"
+    n = Counter(rec.get("split") for rec in (man.get("scenes") or {}).values())
+    return (f"{shards / split}: no shard files: the shard stage put {n['train']} scenes in train, {n['val']} in val "
+            f"and {n['test']} in test (shard.split, by a hash of the scene id; hand-authored scenes are test "
+            "only): use more scenes (procedural.count) or other shard.split fractions")
 
 
 def run(cfg: DictConfig) -> None:

@@ -109,6 +109,19 @@ def test_kill_mid_stage_and_rerun_gives_identical_shards(smoke_run, tmp_path):
         assert (clean / f).read_bytes() == (killed / f).read_bytes(), f
 
 
+def test_train_with_an_empty_split_says_where_the_scenes_went(smoke_run, tmp_path):
+    """Every scene hashed to val: train's error names the split counts, not "run shard first"."""
+    out = _copy(smoke_run, tmp_path / "run")
+    split = ("shard.split.train=0", "shard.split.val=1", "shard.split.test=0")
+    run_cli("pipeline.shard", *SMOKE, *split, f"paths.out={out}")
+    p = run_cli("pipeline.train", *SMOKE, *split, f"paths.out={out}", "k=8", check=False)
+    assert p.returncode == 2, p.stderr[-2000:]
+    assert p.stderr.strip().splitlines()[-1] == (
+        f"error: {out / 'shards' / 'train'}: no shard files: the shard stage put 0 scenes in train, 2 in val "
+        "and 0 in test (shard.split, by a hash of the scene id; hand-authored scenes are test only): use more "
+        "scenes (procedural.count) or other shard.split fractions")
+
+
 def test_split_is_by_scene_hash_and_hand_authored_scenes_are_test():
     from omegaconf import OmegaConf
     from pipeline.shard import split_of
