@@ -44,7 +44,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from dpm_core.eval import methods as M
 from dpm_core.eval.learned import register_model
-from dpm_core.eval.metrics import METRICS, compute_metrics, exposure, relmse_map, tonemap
+from dpm_core.eval.metrics import METRICS, SSIM_MIN_PX, compute_metrics, exposure, relmse_map, tonemap
 from dpm_core.io import read_exr, write_exr
 from dpm_core.render import build_device_scene
 from dpm_core.scene import load_scene
@@ -189,6 +189,9 @@ def evaluate_scene(stage: Stage, sid: str, e, settings: M.Settings, methods: lis
     if gt.shape[:2] != mask.shape:
         raise UserError(f"{d / 'gt.exr'}: RGB: expected {mask.shape} pixels like gbuffer.exr, got {gt.shape[:2]} "
                         f"(rerun gt)")
+    if "ssim" in e.metrics and min(mask.shape) < SSIM_MIN_PX:   # before any tracing, not at the first score
+        raise UserError(f"{d / 'gbuffer.exr'}: {mask.shape[1]}x{mask.shape[0]} pixels: SSIM needs at least "
+                        f"{SSIM_MIN_PX}x{SSIM_MIN_PX} (leave ssim out of evaluate.metrics)")
     dscene = build_device_scene(scene, stage.device)
     pts = M.Points(gb["position.XYZ"][mask], gb["normal.XYZ"][mask], gb["albedo.RGB"][mask], scene.camera, stage.device)
     t1 = time.perf_counter()

@@ -30,6 +30,7 @@ import numpy as np
 RELMSE_EPS = 0.01
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])   # linear sRGB / Rec. 709
 METRICS = ("relmse", "psnr", "ssim", "flip")
+SSIM_MIN_PX = 3   # the smallest SSIM window: images need at least 3x3 pixels
 LOWER_IS_BETTER = {"relmse": True, "psnr": False, "ssim": False, "flip": True}
 
 
@@ -91,8 +92,8 @@ def ssim(x, y, mask=None, range_: float | None = None) -> float:
     x, y, m = _prepare(x, y, mask)
     r = data_range(y, m) if range_ is None else float(range_)
     win = min(7, *(s if s % 2 else s - 1 for s in x.shape[:2]))
-    if win < 3:
-        raise ValueError(f"images: SSIM needs at least 3x3 pixels, got {x.shape[:2]}")
+    if win < SSIM_MIN_PX:
+        raise ValueError(f"images: SSIM needs at least {SSIM_MIN_PX}x{SSIM_MIN_PX} pixels, got {x.shape[:2]}")
     # Non-shading pixels are black in both images (as for FLIP), so whatever the test image holds
     # there cannot reach a shading point's window.
     x, y = np.where(m[..., None], x, 0.0), np.where(m[..., None], y, 0.0)

@@ -167,6 +167,23 @@ def test_tables_keep_the_scenes_of_earlier_runs(tiny, tmp_path):
     assert [r["scene"] for r in pacsv.read_csv(ev / "timing.csv").to_pylist()] == ["glass_ball"]
 
 
+def test_an_image_too_small_for_ssim_is_refused_before_any_tracing(tmp_path):
+    """A 2x2 camera: SSIM's smallest window does not fit; the error names the G-buffer and what to
+    leave out, and comes before the scene's photons are traced (no eval folder for it)."""
+    src = yaml.safe_load((ROOT / "data" / "scenes" / "glass_ball.yaml").read_text())
+    src["camera"]["width"] = src["camera"]["height"] = 2
+    scene = tmp_path / "glass_ball.yaml"
+    scene.write_text(yaml.safe_dump(src))
+    out = tmp_path / "run"
+    run(make_cfg(out, scene), "trace", "gt")
+    with pytest.raises(InputError, match=re.escape("gbuffer.exr: 2x2 pixels: SSIM needs at least 3x3 (leave ssim "
+                                                   "out of evaluate.metrics)")):
+        run(make_cfg(out, scene, {**EVAL, "methods": ["ppm"], "plugins": []}), "evaluate")
+    assert not (out / "eval" / "glass_ball").exists()
+    run(make_cfg(out, scene, {**EVAL, "methods": ["ppm"], "plugins": [], "metrics": ["relmse", "psnr"]}), "evaluate")
+    assert (out / "eval" / "metrics.parquet").is_file()
+
+
 def test_bad_config_and_missing_inputs(tiny, tmp_path):
     out, scene = tiny
     cases = [({**EVAL, "methods": ["pm_gauss"]}, "evaluate.methods: unknown method 'pm_gauss'"),
