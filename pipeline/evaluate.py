@@ -189,6 +189,9 @@ def evaluate_scene(stage: Stage, sid: str, e, settings: M.Settings, methods: lis
     if gt.shape[:2] != mask.shape:
         raise UserError(f"{d / 'gt.exr'}: RGB: expected {mask.shape} pixels like gbuffer.exr, got {gt.shape[:2]} "
                         f"(rerun gt)")
+    if not mask.any():   # every metric is over the shading points
+        raise UserError(f"{d / 'gbuffer.exr'}: mask: no shading points (the camera sees no surface); "
+                        "nothing to evaluate")
     if "ssim" in e.metrics and min(mask.shape) < SSIM_MIN_PX:   # before any tracing, not at the first score
         raise UserError(f"{d / 'gbuffer.exr'}: {mask.shape[1]}x{mask.shape[0]} pixels: SSIM needs at least "
                         f"{SSIM_MIN_PX}x{SSIM_MIN_PX} (leave ssim out of evaluate.metrics)")

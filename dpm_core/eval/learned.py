@@ -54,7 +54,7 @@ def register_model(path: str | Path, ks: tuple[int, ...] = (50,), device: str = 
         """Point ranges of at most CHUNK_ENTRIES photon rows: a 512x512 image at K = 500 through
         DPM-L at once would need ~24 GB of activations (the fused kernel keeps none: one range)."""
         step = Q if net["model"] is not eager else max(1, CHUNK_ENTRIES // max(K, 1))
-        return [slice(i, min(i + step, Q)) for i in range(0, Q, step)]
+        return [slice(i, min(i + step, Q)) for i in range(0, max(Q, 1), step)]   # Q = 0: one empty chunk
 
     def model(*args):
         """The fused network, or the eager one where Triton cannot build the kernel for this card

@@ -4,6 +4,7 @@ exactly uniform PM; chunked tracing equals one launch; budget conversions."""
 
 
 import time
+from pathlib import Path
 import numpy as np
 import pytest
 
@@ -240,3 +241,22 @@ def test_warm_up_runs_on_a_prefix_that_keeps_the_count_class(mirror):
         np.testing.assert_array_equal(sub.position, full.position[:n])
         np.testing.assert_array_equal(sub.albedo, full.albedo[:n])
         assert (sub is full) == (n == q)
+
+
+@pytest.mark.parametrize("model", ["dpm_k50", "direct_k50"])
+def test_committed_network_on_no_shading_points_gives_an_empty_result(model):
+    """A learned method asked for zero points returns zero rows (it used to concatenate an empty
+    list of chunks and raise from torch.cat)."""
+    import torch
+
+    from dpm_core.eval.learned import register_model
+
+    name, = register_model(Path(__file__).parents[2] / "data" / "models" / model / "model.safetensors")
+    try:
+        predict = M._LEARNED[name][0]
+        f, mask = torch.zeros((0, 50, 9)), torch.zeros((0, 50), dtype=torch.bool)
+        kw = dict(radius=torch.zeros(0), n_emitted=1000, n_photons=100, k=50)
+        out = predict(f, mask, **kw, **({"albedo": np.zeros((0, 3))} if model.startswith("direct") else {}))
+        assert tuple(out.shape) == ((0, 3) if model.startswith("direct") else (0, 50))
+    finally:
+        M.unregister_learned(name)

@@ -167,9 +167,9 @@ def test_tables_keep_the_scenes_of_earlier_runs(tiny, tmp_path):
     assert [r["scene"] for r in pacsv.read_csv(ev / "timing.csv").to_pylist()] == ["glass_ball"]
 
 
-def test_an_image_too_small_for_ssim_is_refused_before_any_tracing(tmp_path):
-    """A 2x2 camera: SSIM's smallest window does not fit; the error names the G-buffer and what to
-    leave out, and comes before the scene's photons are traced (no eval folder for it)."""
+def test_an_image_too_small_for_ssim_or_without_shading_points_is_refused_before_any_tracing(tmp_path):
+    """A 2x2 camera: SSIM's smallest window does not fit; a camera that sees no surface: no metric
+    is defined. Each error names the G-buffer and comes before the scene's photons are traced."""
     src = yaml.safe_load((ROOT / "data" / "scenes" / "glass_ball.yaml").read_text())
     src["camera"]["width"] = src["camera"]["height"] = 2
     scene = tmp_path / "glass_ball.yaml"
@@ -182,6 +182,15 @@ def test_an_image_too_small_for_ssim_is_refused_before_any_tracing(tmp_path):
     assert not (out / "eval" / "glass_ball").exists()
     run(make_cfg(out, scene, {**EVAL, "methods": ["ppm"], "plugins": [], "metrics": ["relmse", "psnr"]}), "evaluate")
     assert (out / "eval" / "metrics.parquet").is_file()
+
+    # the camera outside the room, looking away: no shading point at all
+    src["camera"].update(width=4, height=4, eye=[0.0, 2.0, 50.0], look_at=[0.0, 2.0, 100.0])
+    scene.write_text(yaml.safe_dump(src))
+    out = tmp_path / "away"
+    run(make_cfg(out, scene), "trace", "gt")
+    with pytest.raises(InputError, match=re.escape("gbuffer.exr: mask: no shading points (the camera sees no "
+                                                   "surface); nothing to evaluate")):
+        run(make_cfg(out, scene, {**EVAL, "methods": ["ppm"], "plugins": []}), "evaluate")
 
 
 def test_bad_config_and_missing_inputs(tiny, tmp_path):
