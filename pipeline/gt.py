@@ -177,8 +177,9 @@ def run(cfg: DictConfig) -> None:
         conv = _record(convergence(gt, albedo, pixel_footprint(scene.camera, position)), float(g.initial_radius_px))
         change = conv["change_last_doubling"]
         change = change if change is not None else "not measured (no image at fewer paths yet, or a black image)"
-        log(NAME, f"{scene_id}: final radius {conv['radius_px_median']} px (median of {conv['lit_points']} lit "
-                  f"points, p90 {conv['radius_px_p90']}), change over the last doubling {change}")
+        radius = (f"final radius {conv['radius_px_median']} px (median of {conv['lit_points']} lit points, "
+                  f"p90 {conv['radius_px_p90']})" if conv["lit_points"] else "no lit shading point (a black image)")
+        log(NAME, f"{scene_id}: {radius}, change over the last doubling {change}")
         return ["gt.exr", "gt_preview.png", "gt_convergence.csv"], {"n_emitted": gt.n_emitted,
                                                                     "passes": gt.passes, "complete": gt.done,
                                                                     "convergence": conv}

@@ -167,7 +167,7 @@ def test_tables_keep_the_scenes_of_earlier_runs(tiny, tmp_path):
     assert [r["scene"] for r in pacsv.read_csv(ev / "timing.csv").to_pylist()] == ["glass_ball"]
 
 
-def test_an_image_too_small_for_ssim_or_without_shading_points_is_refused_before_any_tracing(tmp_path):
+def test_an_image_too_small_for_ssim_or_without_shading_points_is_refused_before_any_tracing(tmp_path, capsys):
     """A 2x2 camera: SSIM's smallest window does not fit; a camera that sees no surface: no metric
     is defined. Each error names the G-buffer and comes before the scene's photons are traced."""
     src = yaml.safe_load((ROOT / "data" / "scenes" / "glass_ball.yaml").read_text())
@@ -187,7 +187,10 @@ def test_an_image_too_small_for_ssim_or_without_shading_points_is_refused_before
     src["camera"].update(width=4, height=4, eye=[0.0, 2.0, 50.0], look_at=[0.0, 2.0, 100.0])
     scene.write_text(yaml.safe_dump(src))
     out = tmp_path / "away"
+    capsys.readouterr()
     run(make_cfg(out, scene), "trace", "gt")
+    assert "glass_ball: no lit shading point (a black image), change over the last doubling not measured" in \
+        "".join(capsys.readouterr())
     with pytest.raises(InputError, match=re.escape("gbuffer.exr: mask: no shading points (the camera sees no "
                                                    "surface); nothing to evaluate")):
         run(make_cfg(out, scene, {**EVAL, "methods": ["ppm"], "plugins": []}), "evaluate")
