@@ -32,7 +32,7 @@ hydra:
   run:
     # one folder per run (time and process id): a failed run never overwrites the record
     # of the last good one
-    dir: ${paths.out}/logs/${hydra.job.name}/${now:%Y%m%d-%H%M%S}-${dpm_pid:}
+    dir: ${dpm_logs:${paths.out}}/${hydra.job.name}/${now:%Y%m%d-%H%M%S}-${dpm_pid:}
   sweep:
-    dir: ${paths.out}/logs/multirun/${hydra.job.name}/${now:%Y%m%d-%H%M%S}-${dpm_pid:}
+    dir: ${dpm_logs:${paths.out}}/multirun/${hydra.job.name}/${now:%Y%m%d-%H%M%S}-${dpm_pid:}
     subdir: ${hydra.job.num}

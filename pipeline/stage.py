@@ -58,10 +58,23 @@ def entry_point(run: Callable[[DictConfig], Any]) -> Callable[[], Any]:
 
 
 def register_configs() -> None:
-    """The groups' defaults (dataclasses) and the ``dpm_pid`` resolver of the log folders."""
+    """The groups' defaults (dataclasses) and the ``dpm_pid`` / ``dpm_logs`` resolvers of the log folders."""
     config.register()
     if not OmegaConf.has_resolver("dpm_pid"):
         OmegaConf.register_new_resolver("dpm_pid", lambda: os.getpid())
+    if not OmegaConf.has_resolver("dpm_logs"):
+        OmegaConf.register_new_resolver("dpm_logs", _log_root)
+
+
+def _log_root(out: str) -> str:
+    """``<paths.out>/logs``, where Hydra puts each run's folder. Hydra makes that folder before any
+    stage code runs, so a ``paths.out`` that is a file is reported here, in one line (exit 2),
+    not as Hydra's NotADirectoryError."""
+    p = Path(str(out)).expanduser()
+    if p.exists() and not p.is_dir():
+        print(f"error: paths.out: {p.resolve()} exists and is not a folder", file=sys.stderr, flush=True)
+        raise SystemExit(2)
+    return str(p / "logs")
 
 
 def stage_device(cfg: DictConfig) -> str:

@@ -143,3 +143,18 @@ def test_every_experiment_validates():
         cfg = _validate(f"experiment={exp}")
         assert cfg.name == exp
         config.procedural_config(cfg)   # the library accepts the generator settings
+
+
+def test_paths_out_that_is_a_file_is_one_line_before_hydra_makes_its_log_folder(tmp_path):
+    """Hydra makes <paths.out>/logs/... before any stage code runs: a paths.out that is a file
+    must still end in one line and exit 2 (it was Hydra's NotADirectoryError traceback), for a run
+    and for a sweep, and the file is left as it was."""
+    from pipeline_helpers import run_cli
+
+    f = tmp_path / "not_a_folder"
+    f.write_text("keep me")
+    for extra in ((), ("-m", "seed=0,1")):
+        p = run_cli("pipeline.scenes", *extra, "experiment=smoke", f"paths.out={f}", check=False, timeout=120)
+        assert p.returncode == 2, p.stderr[-2000:]
+        assert p.stderr.strip().splitlines()[-1] == f"error: paths.out: {f} exists and is not a folder"
+    assert f.read_text() == "keep me"
