@@ -34,6 +34,7 @@ from .errors import UserError
 # A ground-truth run of more paths than this is almost certainly a typo (1000x the paper's 1e9
 # per scene: ~20 minutes of an H100 per scene); raise it here if you mean it.
 MAX_GT_PATHS = 10**12
+MAX_K = 4096   # nearest photons per shading point: k, model.k_range, shard.k_max
 
 
 def _range(lo=None, hi=None, *, lo_open=False, hi_open=False) -> dict:
@@ -130,7 +131,7 @@ class ShardConfig:
     dpm_core/io/shards.py). Runs on the run's ``device``."""
 
     points_per_scene: int = field(default=4096, metadata=_range(1, 10**8))  # per scene AND per photon set
-    k_max: int = field(default=500, metadata=_range(1, 4096))   # any K <= k_max can be taken at load time
+    k_max: int = field(default=500, metadata=_range(1, MAX_K))   # any K <= k_max can be taken at load time
     caustic_fraction: float = field(default=0.5, metadata=_range(0, 1))  # share drawn where gt > 0
     search_radius: Optional[float] = field(default=None, metadata=_range(0, lo_open=True))  # m; null: unbounded
     roles: list[str] = field(default_factory=lambda: ["train", "eval"])  # trace photon-set roles to shard
@@ -251,7 +252,7 @@ class RootConfig:
     trace: TraceConfig = field(default_factory=TraceConfig)
     gt: GtConfig = field(default_factory=GtConfig)
     shard: ShardConfig = field(default_factory=ShardConfig)
-    k: int = field(default=50, metadata=_range(1, 4096))   # K nearest photons per shading point (train)
+    k: int = field(default=50, metadata=_range(1, MAX_K))   # K nearest photons per shading point (train)
     model: ModelGroup = field(default_factory=ModelGroup)
     train: TrainGroup = field(default_factory=TrainGroup)
     evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
@@ -308,7 +309,8 @@ COMPRESSIONS = ("zstd", "lz4", "snappy", "none")
 def _check_photon_slots(cfg: DictConfig) -> None:
     """Every launch size times ``photons.max_stored`` below 2^31: trace's and evaluate's chunks
     here, gt's pass schedule by the library's own check (``pass_schedule``)."""
-    from dpm_core.density.groundtruth import PHOTON_SLOTS, pass_schedule   # the tracer's int32 limit
+    from dpm_core.density.groundtruth import pass_schedule
+    from dpm_core.render.photons import PHOTON_SLOTS   # the tracer's int32 limit
 
     stored = int(cfg.photons.max_stored)
     for key in ("trace.chunk_paths", "evaluate.chunk_paths"):
@@ -367,8 +369,8 @@ def _check_networks(cfg: DictConfig) -> None:
         if str(cfg.train[key]).lower() not in ("auto", "true", "false"):
             raise UserError(f"train.{key}: expected true, false or auto, got {cfg.train[key]!r}")
     kr = cfg.model.k_range
-    if kr is not None and (len(kr) != 2 or not 1 <= kr[0] <= kr[1] <= 4096):
-        raise UserError(f"model.k_range: expected [lo, hi] with 1 <= lo <= hi <= 4096, got {list(kr)}")
+    if kr is not None and (len(kr) != 2 or not 1 <= kr[0] <= kr[1] <= MAX_K):
+        raise UserError(f"model.k_range: expected [lo, hi] with 1 <= lo <= hi <= {MAX_K}, got {list(kr)}")
     model = {f.name: cfg.model[f.name] for f in dataclasses.fields(ModelConfig) if f.name != "preprocessing"}
     train = {f.name: cfg.train[f.name] for f in dataclasses.fields(TrainConfig) if f.name not in AUTO_FLAGS}
     try:

@@ -70,11 +70,16 @@ def _log_root(out: str) -> str:
     """``<paths.out>/logs``, where Hydra puts each run's folder. Hydra makes that folder before any
     stage code runs, so a ``paths.out`` that is a file is reported here, in one line (exit 2),
     not as Hydra's NotADirectoryError."""
-    p = Path(str(out)).expanduser()
+    with exit_on_user_error():   # SystemExit passes through Hydra's handler of exceptions
+        return str(out_folder(out) / "logs")
+
+
+def out_folder(out) -> Path:
+    """``paths.out`` as an absolute path; a UserError if it exists and is not a folder."""
+    p = Path(str(out)).expanduser().resolve()
     if p.exists() and not p.is_dir():
-        print(f"error: paths.out: {p.resolve()} exists and is not a folder", file=sys.stderr, flush=True)
-        raise SystemExit(2)
-    return str(p / "logs")
+        raise UserError(f"paths.out: {p} exists and is not a folder")
+    return p
 
 
 def stage_device(cfg: DictConfig) -> str:
@@ -248,9 +253,7 @@ class Stage:
     _scenes: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        self.out = Path(str(self.cfg.paths.out)).expanduser().resolve()
-        if self.out.exists() and not self.out.is_dir():
-            raise UserError(f"paths.out: {self.out} exists and is not a folder")
+        self.out = out_folder(self.cfg.paths.out)
         self.config_hash = artifacts.config_hash(self.hashed)
         removed = artifacts.clean_temporaries(self.out)
         if removed:

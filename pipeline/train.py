@@ -27,9 +27,9 @@ from __future__ import annotations
 
 import math
 import os
-from collections import Counter
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import torch

@@ -29,8 +29,8 @@ import numpy as np
 
 from dpm_core.density.progressive import ProgressiveState, ppm_pass, progressive_init, radiance
 from dpm_core.errors import ArtifactError
+from dpm_core.render.photons import PHOTON_SLOTS   # the tracer's int32 slots per launch
 
-PHOTON_SLOTS = 2**31  # int32 photon slots of one trace launch: paths x max_stored must stay below
 SCHEDULE = ("total_paths", "paths_per_pass", "max_stored")
 
 Trace = Callable[[int, int, int], object]

@@ -45,6 +45,7 @@ from .surface import scene_shading_normal, shading_normal, spawn_origin, surface
 wp.set_module_options({"enable_backward": False})  # nothing is differentiated: half the generated code
 
 MAX_PATH_INDEX = 2 ** 32  # path indices are uint32
+PHOTON_SLOTS = 2 ** 31  # int32 photon slots of one launch: paths x max_stored must stay below
 
 # random-number dimensions: 5 for emission, then 4 per bounce
 _DIMS_EMIT = wp.constant(5)
@@ -359,7 +360,7 @@ def _check(n_paths: int, path_offset: int, max_depth: int, max_stored: int, rr_d
                          f"{path_offset} + {n_paths}")
     if max_depth < 1 or max_stored < 1 or rr_depth < 1:
         raise ValueError(f"max_depth, max_stored, rr_depth: must be >= 1, got {max_depth}, {max_stored}, {rr_depth}")
-    if n_paths * max_stored >= 2 ** 31:
+    if n_paths * max_stored >= PHOTON_SLOTS:
         raise ValueError(f"n_paths * max_stored: must be < 2^31 per launch, got {n_paths} * {max_stored}; "
                          "trace in chunks (iter_photon_chunks)")
 
