@@ -273,6 +273,8 @@ def main(argv=None):
     p.add_argument("--fused", action="store_true", help="also the fused kernel's rows (experimental: "
                    "it faults on the GPU with padded neighbourhoods, docs/benchmarks.md)")
     p.add_argument("--fused-only", action="store_true", help="only the PM and fused-kernel rows")
+    p.add_argument("--infer-only", action="store_true", help="no training rows (PM, eager/compiled inference "
+                   "and, with --fused, the fused kernel)")
     args = p.parse_args(argv)
     print(f"# device {args.device}, torch {torch.__version__}, threads {torch.get_num_threads()}", flush=True)
     def emit(rows):   # as each group finishes: a crash later (a CUDA fault kills the process) keeps them
@@ -283,7 +285,8 @@ def main(argv=None):
         emit([bench_pm(K, args)])
         for arch in args.arch:
             if not args.fused_only:
-                emit(bench_train(arch, K, args))
+                if not args.infer_only:
+                    emit(bench_train(arch, K, args))
                 emit(bench_infer(arch, K, args))
             if args.fused or args.fused_only:
                 emit(bench_fused(arch, K, args))

@@ -101,10 +101,15 @@ class DPM(nn.Module):
 
     def forward(self, features, mask, n_photons, k: int | None = None) -> torch.Tensor:
         f, ctx = self.context(features, mask)
-        B, K, _ = f.shape
-        s = scalar_inputs(n_photons, K if k is None else k, self.cfg.any_k, f)
-        x = torch.cat([f, ctx.unsqueeze(1).expand(B, K, -1), s.unsqueeze(1).expand(B, K, -1)], -1)
-        w = F.softplus(self.predictor(x).squeeze(-1))
+        c = f.shape[-1]
+        s = scalar_inputs(n_photons, f.shape[1] if k is None else k, self.cfg.any_k, f)
+        # The predictor's first layer on [f, ctx, s] without building that [B, K, 3C+S] tensor:
+        # ctx and s are the same for every photon of a point, so their part of the product (and
+        # the bias) is taken once per point and broadcast. The same weights as one Linear.
+        first = self.predictor[0]
+        h = F.linear(f, first.weight[:, :c]) + F.linear(torch.cat([ctx, s], -1), first.weight[:, c:],
+                                                         first.bias).unsqueeze(1)
+        w = F.softplus(self.predictor[1:](h).squeeze(-1))
         return torch.where(mask, w, torch.zeros((), dtype=w.dtype, device=w.device))
 
 

@@ -76,6 +76,28 @@ def test_permutation_invariance(cfg):
     torch.testing.assert_close(b, a if cfg.arch == "direct" else a[:, perm], rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("cfg", [preset("dpm"), preset("dpm", any_k=True)], ids=["dpm", "any_k"])
+def test_forward_is_the_predictor_on_the_concatenated_input(cfg):
+    """DPM.forward splits the predictor's first layer into a per-photon and a per-point product;
+    the paper's network is the predictor on [feature, context, scalars] per photon."""
+    torch.manual_seed(2)
+    model = build_model(cfg).eval()
+    with torch.no_grad():  # away from the uniform-kernel start, so every weight matters
+        for p in model.parameters():
+            p.add_(torch.randn_like(p) * 0.3)
+    x = random_inputs(B=6, K=11, valid=[1, 4, 11, 6, 2, 9], seed=5)
+    from dpm_core.nn.models import scalar_inputs
+    with torch.no_grad():
+        f, ctx = model.context(x["features"], x["mask"])
+        s = scalar_inputs(x["n_photons"], 11, cfg.any_k, f)
+        B, K, _ = f.shape
+        full = torch.cat([f, ctx[:, None].expand(B, K, -1), s[:, None].expand(B, K, -1)], -1)
+        want = torch.where(x["mask"], torch.nn.functional.softplus(model.predictor(full).squeeze(-1)), 0.0)
+        got = run(model, x, 11)
+    assert want[x["mask"]].std() > 0.1 * want[x["mask"]].mean()  # weights that differ per photon
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+
+
 def test_unit_weights_reproduce_the_uniform_pm_estimate():
     x = random_inputs(B=7, K=20, seed=3)
     x["flux"] = x["flux"] * torch.logspace(-20, 20, 7)[:, None, None]  # 40 orders of magnitude
