@@ -76,13 +76,11 @@ class PhotonContext(nn.Module):
         m = mask.unsqueeze(-1)
         # torch.where, not a product: a NaN in a padded row times 0 is still NaN.
         f = self.extractor(torch.where(m, features, torch.zeros((), dtype=features.dtype, device=features.device)))
-        zero = torch.zeros((), dtype=f.dtype, device=f.device)
-        count = mask.sum(1, keepdim=True).clamp_min(1).to(f.dtype)
-        mean = torch.where(m, f, zero).sum(1) / count
         # features are >= 0 after the ReLU, so 0 is a neutral fill for the max (and the result
-        # of a point with no photons at all).
-        mx = torch.where(m, f, zero).amax(1)
-        return f, torch.cat([mx, mean], -1)
+        # of a point with no photons at all) as well as for the sum.
+        valid = torch.where(m, f, torch.zeros((), dtype=f.dtype, device=f.device))
+        count = mask.sum(1, keepdim=True).clamp_min(1).to(f.dtype)
+        return f, torch.cat([valid.amax(1), valid.sum(1) / count], -1)
 
 
 class DPM(nn.Module):
