@@ -20,7 +20,20 @@ import numpy as np
 from dpm_core.eval.methods import register_learned
 
 log = logging.getLogger(__name__)
-CHUNK_ENTRIES = 1 << 22   # photon rows (points x K) per forward pass of a network
+CHUNK_ENTRIES = 1 << 22   # photon rows (points x K) per forward pass of a network on a GPU
+# On a CPU, as many rows as keep the widest layer's activations at ~8 MB (cache-sized): 32768 rows
+# for DPM, 8192 for DPM-L. Measured on the 2-core dev CPU against 2^22 rows: 2-4x faster (DPM-L
+# K=500 2.1 s against ~8.6 s for 2048 points; docs/benchmarks.md).
+CPU_LAYER_BYTES = 8 << 20
+
+
+def chunk_entries(cfg, device) -> int:
+    """Photon rows per forward pass of the eager network ``cfg`` on ``device``."""
+    import torch
+
+    if torch.device(device).type != "cpu":
+        return CHUNK_ENTRIES
+    return max(1, CPU_LAYER_BYTES // (4 * max(cfg.extractor + cfg.predictor)))
 
 
 def _sha(path: Path) -> str:
@@ -49,11 +62,12 @@ def register_model(path: str | Path, ks: tuple[int, ...] = (50,), device: str = 
     cfg, tag = eager.cfg, _sha(path) + ("-fused" if fused else "")
     name = name or path.parent.name
     trained_k = header.get("k")
+    rows = chunk_entries(cfg, device)
 
     def chunks(Q: int, K: int):
-        """Point ranges of at most CHUNK_ENTRIES photon rows: a 512x512 image at K = 500 through
-        DPM-L at once would need ~24 GB of activations (the fused kernel keeps none: one range)."""
-        step = Q if net["model"] is not eager else max(1, CHUNK_ENTRIES // max(K, 1))
+        """Point ranges of at most ``rows`` photon rows: a 512x512 image at K = 500 through DPM-L
+        at once would need ~24 GB of activations (the fused kernel keeps none: one range)."""
+        step = Q if net["model"] is not eager else max(1, rows // max(K, 1))
         return [slice(i, min(i + step, Q)) for i in range(0, max(Q, 1), step)]   # Q = 0: one empty chunk
 
     def model(*args):

@@ -260,3 +260,42 @@ def test_committed_network_on_no_shading_points_gives_an_empty_result(model):
         assert tuple(out.shape) == ((0, 3) if model.startswith("direct") else (0, 50))
     finally:
         M.unregister_learned(name)
+
+
+@pytest.mark.parametrize("model", ["dpm_l_k500", "direct_k50"])
+def test_committed_network_in_cpu_chunks_equals_one_pass(model, monkeypatch):
+    """The evaluation runs an eager network on the CPU in cache-sized chunks of points
+    (``chunk_entries``); the result is the network on all points at once."""
+    import torch
+
+    from dpm_core.eval import learned
+    from dpm_core.nn.checkpoint import load_model
+    from dpm_core.nn.models import direct_log_scale
+
+    path = Path(__file__).parents[2] / "data" / "models" / model / "model.safetensors"
+    net, _ = load_model(path)
+    K, Q = 24, 37
+    assert learned.chunk_entries(net.cfg, "cpu") == (8 << 20) // (4 * max(net.cfg.extractor + net.cfg.predictor))
+    assert learned.chunk_entries(net.cfg, "cuda") == learned.CHUNK_ENTRIES
+    monkeypatch.setattr(learned, "CPU_LAYER_BYTES", 4 * max(net.cfg.extractor + net.cfg.predictor) * 5 * K)  # 5 points
+    name, = learned.register_model(path, ks=(K,), name="chunked")
+    g = torch.Generator().manual_seed(0)
+    f = torch.rand(Q, K, 9, generator=g) * 2 - 1
+    mask = torch.arange(K)[None] < torch.randint(0, K + 1, (Q, 1), generator=g)
+    kw = dict(radius=torch.rand(Q, generator=g) * 0.1 + 0.01, n_emitted=1e6, n_photons=3e5, k=K)
+    try:
+        predict = M._LEARNED[name][0]
+        with torch.no_grad():
+            n = torch.full((Q,), 3e5)
+            if model.startswith("direct"):
+                albedo = np.full((Q, 3), 0.5, np.float32)
+                got = predict(f, mask, **kw, albedo=albedo)
+                scale = direct_log_scale(torch.as_tensor(albedo), kw["radius"], torch.full((Q,), 1e6, dtype=torch.float64))
+                t = net(f, mask, n, scale, K).float()
+                from dpm_core.nn.loss import inverse_mulaw
+                want = np.pi * inverse_mulaw(t, net.cfg.mu) / 0.5
+            else:
+                got, want = predict(f, mask, **kw), net(f, mask, n, K)
+    finally:
+        M.unregister_learned(name)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-7)
