@@ -22,8 +22,8 @@ from dpm_core.eval.methods import register_learned
 log = logging.getLogger(__name__)
 CHUNK_ENTRIES = 1 << 22   # photon rows (points x K) per forward pass of a network on a GPU
 # On a CPU, as many rows as keep the widest layer's activations at ~8 MB (cache-sized): 32768 rows
-# for DPM, 8192 for DPM-L. Measured on the 2-core dev CPU against 2^22 rows: 2-4x faster (DPM-L
-# K=500 2.1 s against ~8.6 s for 2048 points; docs/benchmarks.md).
+# for DPM, 8192 for DPM-L. On the 2-core dev CPU 3-5x faster than 2^22 rows (DPM-L K=500, 4096
+# points: 3.5 s against 16.7 s; benchmarks/train.py --infer-only, docs/benchmarks.md).
 CPU_LAYER_BYTES = 8 << 20
 
 

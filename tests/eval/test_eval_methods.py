@@ -270,6 +270,7 @@ def test_committed_network_in_cpu_chunks_equals_one_pass(model, monkeypatch):
 
     from dpm_core.eval import learned
     from dpm_core.nn.checkpoint import load_model
+    from dpm_core.nn.loss import inverse_mulaw
     from dpm_core.nn.models import direct_log_scale
 
     path = Path(__file__).parents[2] / "data" / "models" / model / "model.safetensors"
@@ -292,7 +293,6 @@ def test_committed_network_in_cpu_chunks_equals_one_pass(model, monkeypatch):
                 got = predict(f, mask, **kw, albedo=albedo)
                 scale = direct_log_scale(torch.as_tensor(albedo), kw["radius"], torch.full((Q,), 1e6, dtype=torch.float64))
                 t = net(f, mask, n, scale, K).float()
-                from dpm_core.nn.loss import inverse_mulaw
                 want = np.pi * inverse_mulaw(t, net.cfg.mu) / 0.5
             else:
                 got, want = predict(f, mask, **kw), net(f, mask, n, K)

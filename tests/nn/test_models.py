@@ -14,7 +14,7 @@ from dpm_core.errors import ArtifactError
 from dpm_core.nn.checkpoint import load_checkpoint, load_model, load_training_state, save_checkpoint
 from dpm_core.nn.loss import inverse_mulaw, mulaw, radiance_loss
 from dpm_core.nn.models import (DPM, ModelConfig, build_model, direct_log_scale, estimate_irradiance,
-                                preset)
+                                preset, scalar_inputs)
 
 ARCHS = [preset("dpm"), preset("dpm_l"), preset("direct"), preset("dpm", any_k=True)]
 
@@ -86,7 +86,6 @@ def test_forward_is_the_predictor_on_the_concatenated_input(cfg):
         for p in model.parameters():
             p.add_(torch.randn_like(p) * 0.3)
     x = random_inputs(B=6, K=11, valid=[1, 4, 11, 6, 2, 9], seed=5)
-    from dpm_core.nn.models import scalar_inputs
     with torch.no_grad():
         f, ctx = model.context(x["features"], x["mask"])
         s = scalar_inputs(x["n_photons"], 11, cfg.any_k, f)
