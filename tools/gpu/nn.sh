@@ -2,7 +2,7 @@
 # Issue 15 on one GPU, one device call that needs no Warp library (so it can share the first,
 # staging call of a session): the fused kernel checked against the eager networks on padded
 # neighbourhoods (tools/gpu/fused_check.py, within 1% of the peak), its timing at 512x512 points,
-# then the training-step modes at batch 2000, K = 50 (`legacy` is the same-run baseline). If a
+# the eager network's rows (one pass, and the evaluation's chunks), then the training-step modes at batch 2000, K = 50 (`legacy` is the same-run baseline). If a
 # check fails, tools/gpu/fused_diag.sh localises it. Results under $OUT; /tmp/fused_ok holds
 # true/false for a later `FUSED=$(cat /tmp/fused_ok) bash tools/gpu/eval.sh` on the same machine.
 #   run: [TRAIN=0] bash tools/gpu/nn.sh        (PYTHONPATH=/tmp/site holds hydra etc., as in eval.sh)
@@ -19,6 +19,10 @@ timeout 60 python3 benchmarks/train.py --device cuda --points 262144 --k 50 500 
 tail -14 $OUT/fused_bench.txt
 echo "fused timing: $(( $(date +%s) - T0 )) s"
 [ $ok = true ] || { SANITIZER=0 timeout 90 bash tools/gpu/fused_diag.sh > /dev/null 2>&1; cat $OUT/fused_diag.txt; }
+# the eager network after the split first predictor layer (78c952f), one pass and the evaluation's chunks
+timeout 60 python3 benchmarks/train.py --device cuda --points 262144 --k 50 --arch dpm dpm_l --infer-only --amp \
+  --no-compile --repeat 3 2>&1 | quiet > $OUT/eager_infer.txt
+cat $OUT/eager_infer.txt; echo "eager rows: $(( $(date +%s) - T0 )) s"
 # TRAIN=0 leaves the training-step modes (~2 min) for a later call when device time is short
 [ "${TRAIN:-1}" = 0 ] && { echo "all (no training modes): $(( $(date +%s) - T0 )) s"; exit 0; }
 timeout 110 python3 benchmarks/train.py --device cuda --batch 2000 --points 4096 --k 50 --arch dpm --amp \
