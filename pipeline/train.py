@@ -268,6 +268,31 @@ def _write_log(d: Path, history: list) -> None:
     fmt = lambda v: "" if isinstance(v, float) and math.isnan(v) else f"{v:.8g}"  # noqa: E731
     write_text_atomic(d / "train_log.csv", ",".join(LOG_COLUMNS) + "\n" + "".join(
         f"{int(r[0])},{int(r[1])},{fmt(r[2])},{fmt(r[3])},{r[4]:.6g},{r[5]:.3f}\n" for r in history))
+    plot_losses(d / "loss_curve.png", [("", history)])
+
+
+def read_log(path: str | os.PathLike) -> list[list[float]]:
+    """A ``train_log.csv`` back as history rows (step, epoch, train loss, val loss, points/s,
+    wall s; NaN where a row has no such loss). A missing column or a bad number names the file
+    (and the line)."""
+    import csv
+
+    with open(path, newline="") as f:
+        rows = csv.DictReader(f)
+        missing = set(LOG_COLUMNS) - set(rows.fieldnames or ())
+        if missing:
+            raise UserError(f"{path}: not a train_log.csv (missing columns {sorted(missing)})")
+        try:
+            return [[float(r[c]) if r[c] not in ("", None) else math.nan for c in LOG_COLUMNS] for r in rows]
+        except ValueError as e:
+            raise UserError(f"{path}: line {rows.line_num}: {e}") from None
+
+
+def plot_losses(path: Path, runs: list[tuple[str, list]], title: str | None = None,
+                ylabel: str = "loss (mu-law radiance)") -> None:
+    """Training loss (line) and validation loss (dots) against steps of one or more runs,
+    ``runs`` = [(label, history rows)], on one log-scale plot written atomically to ``path``.
+    The train stage draws its own run; ``tools/plot_train_logs.py`` draws several side by side."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -275,18 +300,22 @@ def _write_log(d: Path, history: list) -> None:
 
     from .artifacts import atomic_path
 
-    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
-    for col, label in ((2, "train"), (3, "validation")):
-        pts = [(r[0], r[col]) for r in history if not math.isnan(r[col])]
-        if pts:
-            ax.plot(*zip(*pts), label=label, marker="o" if col == 3 else None, markersize=3)
+    fig, ax = plt.subplots(figsize=(6, 4) if len(runs) == 1 else (7.2, 4.6), dpi=100)
+    for i, (label, history) in enumerate(runs):
+        for col, kind in ((2, "train"), (3, "validation")):
+            pts = [(r[0], r[col]) for r in history if math.isfinite(r[col])]
+            if pts:
+                ax.plot(*zip(*pts), label=f"{label}, {kind}" if label else kind, color=f"C{i}" if len(runs) > 1 else None,
+                        marker="o" if col == 3 else None, markersize=3, lw=1.8 if col == 3 else 1.0)
     ax.set_xlabel("step")
-    ax.set_ylabel("loss (mu-law radiance)")
+    ax.set_ylabel(ylabel)
     ax.set_yscale("log")
-    ax.legend()
+    if title:
+        ax.set_title(title)
+    ax.legend(fontsize=8 if len(runs) > 1 else None)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    with atomic_path(d / "loss_curve.png") as tmp:
+    with atomic_path(path) as tmp:
         fig.savefig(tmp)
     plt.close(fig)
 
