@@ -34,7 +34,7 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))  # run from a checkout without install
 
-from dpm_core.eval.learned import chunk_entries  # noqa: E402
+from dpm_core.eval.learned import chunk_entries, point_slices  # noqa: E402
 from dpm_core.nn.loss import mulaw, tonemapped_loss  # noqa: E402
 from dpm_core.nn.models import build_model, estimate_irradiance, preset  # noqa: E402
 from dpm_core.nn.train import Trainer, TrainConfig, predict  # noqa: E402
@@ -180,9 +180,10 @@ def bench_infer(arch, K, args):
     eager = run(model)
     rows.append({"what": "infer", "arch": arch, "k": K, "mode": "eager", "points": args.points,
                  "ms": 1e3 * timed(lambda: run(model), args.device, args.repeat)})
-    step = max(1, chunk_entries(model.cfg, args.device) // K)
-    if step < args.points:  # the evaluation's way (dpm_core.eval.learned): chunks of points
-        parts = [b.rows(slice(i, i + step)) for i in range(0, args.points, step)]
+    slices = point_slices(args.points, K, chunk_entries(model.cfg, args.device))
+    if len(slices) > 1:  # the evaluation's way (dpm_core.eval.learned): chunks of points
+        step = slices[0].stop
+        parts = [b.rows(c) for c in slices]
 
         def chunked():
             with torch.no_grad(), (ctx or contextlib.nullcontext()):

@@ -36,6 +36,13 @@ def chunk_entries(cfg, device) -> int:
     return max(1, CPU_LAYER_BYTES // (4 * max(cfg.extractor + cfg.predictor)))
 
 
+def point_slices(Q: int, K: int, rows: int) -> list[slice]:
+    """Ranges of the Q points, each of at most ``rows`` photon rows (points x K); Q = 0 gives one
+    empty range."""
+    step = max(1, rows // max(K, 1))
+    return [slice(i, min(i + step, Q)) for i in range(0, max(Q, 1), step)]
+
+
 def _sha(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
@@ -67,8 +74,7 @@ def register_model(path: str | Path, ks: tuple[int, ...] = (50,), device: str = 
     def chunks(Q: int, K: int):
         """Point ranges of at most ``rows`` photon rows: a 512x512 image at K = 500 through DPM-L
         at once would need ~24 GB of activations (the fused kernel keeps none: one range)."""
-        step = Q if net["model"] is not eager else max(1, rows // max(K, 1))
-        return [slice(i, min(i + step, Q)) for i in range(0, max(Q, 1), step)]   # Q = 0: one empty chunk
+        return point_slices(Q, K, rows if net["model"] is eager else max(Q, 1) * max(K, 1))
 
     def model(*args):
         """The fused network, or the eager one where Triton cannot build the kernel for this card
