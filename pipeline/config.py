@@ -22,6 +22,7 @@ import dataclasses
 import math
 import typing
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Optional
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
@@ -188,6 +189,10 @@ TrainGroup = dataclasses.make_dataclass("TrainGroup", [
     ("log_every", int, field(default=50, metadata=_range(1))),   # steps per CSV row
     ("num_workers", int, field(default=0, metadata=_range(0, 256))),  # DataLoader workers per rank
     ("progress", bool, field(default=True)),  # tqdm bar on a terminal
+    # Fine-tuning: start from these weights (a model.safetensors or checkpoint of the same
+    # architecture and preprocessing; checked) instead of random ones, with a fresh optimizer.
+    # E.g. DPM at K = 500 from the K = 50 network: the architecture does not depend on K.
+    ("init", Optional[str], field(default=None)),
 ])
 
 
@@ -368,6 +373,8 @@ def _check_networks(cfg: DictConfig) -> None:
     for key in AUTO_FLAGS:
         if str(cfg.train[key]).lower() not in ("auto", "true", "false"):
             raise UserError(f"train.{key}: expected true, false or auto, got {cfg.train[key]!r}")
+    if cfg.train.init is not None and not Path(str(cfg.train.init)).expanduser().is_file():
+        raise UserError(f"train.init: {cfg.train.init}: no such file (weights to start from)")
     kr = cfg.model.k_range
     if kr is not None and (len(kr) != 2 or not 1 <= kr[0] <= kr[1] <= MAX_K):
         raise UserError(f"model.k_range: expected [lo, hi] with 1 <= lo <= hi <= {MAX_K}, got {list(kr)}")

@@ -13,9 +13,11 @@ loss (``dpm_core.nn.train``), validates on the held-out scenes after every epoch
     _manifest.json             written last
 
 A killed run restarts from ``checkpoint.state.pt`` and continues the same loss curve (the loader
-resumes at the next batch); ``force=true`` starts over. Usage::
+resumes at the next batch); ``force=true`` starts over. ``train.init=<model.safetensors>`` starts
+from trained weights of the same architecture instead of random ones (fine-tuning). Usage::
 
     python -m pipeline.train model=dpm k=50
+    python -m pipeline.train model=dpm k=500 train.init=data/models/dpm_k50_l2/model.safetensors
     python -m pipeline.train -m model=dpm,dpm_l,direct k=50           # a sweep
     torchrun --standalone --nproc_per_node=8 -m pipeline.train model=dpm_l k=500   # DDP
 
@@ -36,7 +38,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from dpm_core.nn.checkpoint import load_training_state, save_checkpoint, state_path
+from dpm_core.nn.checkpoint import load_checkpoint, load_training_state, save_checkpoint, state_path
 from dpm_core.nn.models import ModelConfig, build_model
 from dpm_core.nn.train import Trainer, TrainConfig
 from .artifacts import read_json, write_text_atomic
@@ -48,8 +50,9 @@ LOG_COLUMNS = ("step", "epoch", "train_loss", "val_loss", "points_per_s", "wall_
 # Not in the hash: they do not change the loss curve (epochs/max_steps only say where it stops, so a
 # run with more epochs resumes the checkpoint of a shorter one).
 # cuda_graphs replays the same kernels.
+# init is hashed by its file's content instead of its name.
 _UNHASHED = ("checkpoint_every", "log_every", "progress", "name", "num_workers", "epochs", "max_steps",
-             "time_budget_s", "cuda_graphs")
+             "time_budget_s", "cuda_graphs", "init")
 
 
 class ModelStage(Stage):
@@ -155,7 +158,8 @@ def run(cfg: DictConfig) -> None:
                        compile=_auto(t.compile, device), cuda_graphs=_auto(t.cuda_graphs, device) and world == 1)
     hashed = {"model": mcfg.to_dict(), "k": k, "seed": int(cfg.seed), "world_size": world,
               "train": {key: v for key, v in OmegaConf.to_container(t, resolve=True).items() if key not in _UNHASHED},
-              "shards": [[str(f.relative_to(out)), f.stat().st_size] for f in train_ds.files + val_ds.files]}
+              "shards": [[str(f.relative_to(out)), f.stat().st_size] for f in train_ds.files + val_ds.files],
+              "init": _file_digest(t.init)}
     stage = ModelStage(NAME, cfg, hashed, device=device)
     stage.model_dir = out / "models" / name
     final = stage.model_dir / "model.safetensors"
@@ -166,9 +170,15 @@ def run(cfg: DictConfig) -> None:
         log(NAME, f"{name}: up to date -> {final}")
         return
 
-    torch.manual_seed(derive_seed(cfg.seed, NAME, name))  # the same initial weights on every rank
-    model = build_model(mcfg).to(device)
-    trainer = Trainer(model, tcfg, device)
+    def fresh() -> Trainer:
+        torch.manual_seed(derive_seed(cfg.seed, NAME, name))  # the same initial weights on every rank
+        model = build_model(mcfg)
+        if t.init is not None:  # fine-tuning: refuses another architecture or preprocessing
+            load_checkpoint(Path(str(t.init)).expanduser(), model, mcfg)
+        return Trainer(model.to(device), tcfg, device)
+
+    trainer = fresh()
+    model = trainer.model
     loader = ShardLoader(train_ds, pin_memory=device.startswith("cuda"))  # copied without a host wait
     val_loader = ShardLoader(val_ds)
     history: list[list[float]] = []
@@ -182,9 +192,7 @@ def run(cfg: DictConfig) -> None:
             log(NAME, f"{name}: resuming at step {trainer.step} (epoch {loader.state_dict()['epoch']})")
         else:
             log(NAME, f"{name}: {state_path(ckpt).name} is from another config; starting over")
-            torch.manual_seed(derive_seed(cfg.seed, NAME, name))
-            model = build_model(mcfg).to(device)
-            trainer = Trainer(model, tcfg, device)
+            trainer = fresh()
     if world > 1:
         trainer.model = torch.nn.parallel.DistributedDataParallel(trainer.model)  # Adam keeps the same tensors
 
@@ -256,6 +264,16 @@ def _train_loop(cfg, stage, trainer, loader, val_loader, history, checkpoint, ra
             log(NAME, f"{name}: epoch {epoch} step {trainer.step} val loss {val:.5g}")
         checkpoint(stage.model_dir / "checkpoint.safetensors")
     bar.close()
+
+
+def _file_digest(path) -> str | None:
+    """sha256 of ``train.init``'s file (the run's hash follows its content, not its name)."""
+    if path is None:
+        return None
+    import hashlib
+
+    with open(Path(str(path)).expanduser(), "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def _auto(flag, device: str) -> bool:

@@ -297,6 +297,38 @@ def test_stage_trains_resumes_and_refuses_another_architecture(tmp_path):
         stage.run(_stage_cfg(tmp_path, *common, "model=dpm_l", "train.name=dpm_k16", "train.epochs=4"))
 
 
+def test_stage_fine_tunes_from_weights_of_the_same_architecture_only(tmp_path):
+    """train.init: the run starts from the file's weights (with lr ~ 0 they come out unchanged,
+    while a run from random weights does not), at another K than they were trained at; weights
+    of another architecture are refused naming the file and the field, a missing file at start-up."""
+    pytest.importorskip("dpm_core.nn.data")
+    from dpm_core.errors import ArtifactError
+    from pipeline import train as stage
+    from pipeline.errors import UserError
+    from safetensors.torch import load_file
+
+    _write_shards(tmp_path)
+    common = ["train.batch_size=32", "train.log_every=1", "train.epochs=1"]
+    stage.run(_stage_cfg(tmp_path, *common, "k=16", "train.lr=1e-2"))
+    src = tmp_path / "models" / "dpm_k16" / "model.safetensors"
+    trained = load_file(src)
+    for name, init in (("tuned", [f"train.init={src}"]), ("scratch", [])):
+        stage.run(_stage_cfg(tmp_path, *common, "k=8", "train.lr=1e-12", f"train.name={name}", *init))
+    tuned = load_file(tmp_path / "models" / "tuned" / "model.safetensors")
+    scratch = load_file(tmp_path / "models" / "scratch" / "model.safetensors")
+    assert tuned.keys() == trained.keys()
+    for key in trained:
+        assert torch.allclose(tuned[key], trained[key], atol=1e-8, rtol=0), key
+    assert any(not torch.allclose(scratch[key], trained[key], atol=1e-4) for key in trained)
+    rows = _log(tmp_path / "models" / "tuned")
+    assert float(rows[-1]["val_loss"]) < float(_log(tmp_path / "models" / "scratch")[-1]["val_loss"])
+
+    with pytest.raises(ArtifactError, match=rf"{src.name}: model\.arch: checkpoint has 'dpm'"):
+        stage.run(_stage_cfg(tmp_path, *common, "k=16", "model=direct", f"train.init={src}"))
+    with pytest.raises(UserError, match=r"train\.init: .*nope\.safetensors: no such file"):
+        _stage_cfg(tmp_path, *common, "k=16", f"train.init={tmp_path / 'nope.safetensors'}")
+
+
 def test_stage_queues_steps_between_log_rows_and_stops_at_a_bad_batch(tmp_path):
     """train.log_every=3: the steps between rows are read back once, and each row is the mean of
     the same per-step losses as a run that reads every step; a NaN in a shard row stops the run
