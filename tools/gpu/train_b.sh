@@ -1,6 +1,9 @@
 #!/usr/bin/env bash
 # Pretrained weights, part B (same warm machine: data/runs/pretrain from part A): K=500 networks,
-# one network for every K, and the training/inference benchmark.
+# one network for every K, and the training/inference benchmark. As run on 2026-12-16 (a minute a
+# network). data/models/dpm_k500 has since been replaced by an 840-step CPU fine-tune from the
+# K = 50 network (train.init, data/models/README.md): copy a GPU dpm_k500 over it only from a run
+# that beats it on the same val rows.
 set -u
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 R=data/runs/pretrain
