@@ -13,7 +13,8 @@ loss (``dpm_core.nn.train``), validates on the held-out scenes after every epoch
     _manifest.json             written last
 
 A killed run restarts from ``checkpoint.state.pt`` and continues the same loss curve (the loader
-resumes at the next batch); ``force=true`` starts over. ``train.init=<model.safetensors>`` starts
+resumes at the next batch); a checkpoint from another configuration is refused, never replaced
+unasked; ``force=true`` starts over. ``train.init=<model.safetensors>`` starts
 from trained weights of the same architecture instead of random ones (fine-tuning). Usage::
 
     python -m pipeline.train model=dpm k=50
@@ -158,8 +159,9 @@ def run(cfg: DictConfig) -> None:
                        compile=_auto(t.compile, device), cuda_graphs=_auto(t.cuda_graphs, device) and world == 1)
     hashed = {"model": mcfg.to_dict(), "k": k, "seed": int(cfg.seed), "world_size": world,
               "train": {key: v for key, v in OmegaConf.to_container(t, resolve=True).items() if key not in _UNHASHED},
-              "shards": [[str(f.relative_to(out)), f.stat().st_size] for f in train_ds.files + val_ds.files],
-              "init": _file_digest(t.init)}
+              "shards": [[str(f.relative_to(out)), f.stat().st_size] for f in train_ds.files + val_ds.files]}
+    if t.init is not None:  # only when set: runs without it keep their hash (and their checkpoints)
+        hashed["init"] = _file_digest(t.init)
     stage = ModelStage(NAME, cfg, hashed, device=device)
     stage.model_dir = out / "models" / name
     final = stage.model_dir / "model.safetensors"
@@ -170,29 +172,26 @@ def run(cfg: DictConfig) -> None:
         log(NAME, f"{name}: up to date -> {final}")
         return
 
-    def fresh() -> Trainer:
-        torch.manual_seed(derive_seed(cfg.seed, NAME, name))  # the same initial weights on every rank
-        model = build_model(mcfg)
-        if t.init is not None:  # fine-tuning: refuses another architecture or preprocessing
-            load_checkpoint(Path(str(t.init)).expanduser(), model, mcfg)
-        return Trainer(model.to(device), tcfg, device)
-
-    trainer = fresh()
-    model = trainer.model
+    torch.manual_seed(derive_seed(cfg.seed, NAME, name))  # the same initial weights on every rank
+    model = build_model(mcfg)
+    if t.init is not None:  # fine-tuning: refuses another architecture or preprocessing
+        load_checkpoint(Path(str(t.init)).expanduser(), model, mcfg)
+    trainer = Trainer(model.to(device), tcfg, device)
     loader = ShardLoader(train_ds, pin_memory=device.startswith("cuda"))  # copied without a host wait
     val_loader = ShardLoader(val_ds)
     history: list[list[float]] = []
     ckpt = stage.model_dir / "checkpoint.safetensors"
     if state_path(ckpt).is_file() and not stage.force:
         state = load_training_state(ckpt, model, mcfg, map_location=device)  # refuses another arch
-        if state["header"].get("config_hash") == stage.config_hash:
-            trainer.load_state_dict(state)
-            loader.load_state_dict(state["loader"])
-            history = [list(r) for r in state["history"]]
-            log(NAME, f"{name}: resuming at step {trainer.step} (epoch {loader.state_dict()['epoch']})")
-        else:
-            log(NAME, f"{name}: {state_path(ckpt).name} is from another config; starting over")
-            trainer = fresh()
+        got = state["header"].get("config_hash")
+        if got != stage.config_hash:  # hours of training: never replaced without being asked
+            raise UserError(f"{state_path(ckpt)}: config_hash: the checkpoint is from another configuration "
+                            f"({got}, this run {stage.config_hash}); force=true starts over and replaces it, "
+                            f"train.name=<other> trains beside it")
+        trainer.load_state_dict(state)
+        loader.load_state_dict(state["loader"])
+        history = [list(r) for r in state["history"]]
+        log(NAME, f"{name}: resuming at step {trainer.step} (epoch {loader.state_dict()['epoch']})")
     if world > 1:
         trainer.model = torch.nn.parallel.DistributedDataParallel(trainer.model)  # Adam keeps the same tensors
 

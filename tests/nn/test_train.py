@@ -296,6 +296,20 @@ def test_stage_trains_resumes_and_refuses_another_architecture(tmp_path):
     with pytest.raises(ArtifactError, match=r"checkpoint\.state\.pt: model\.arch: checkpoint has 'dpm'"):
         stage.run(_stage_cfg(tmp_path, *common, "model=dpm_l", "train.name=dpm_k16", "train.epochs=4"))
 
+    # another learning rate under the same name: refused, the checkpoint kept byte for byte;
+    # force=true starts over
+    from pipeline.errors import UserError
+
+    kept = {f: (d / f).read_bytes() for f in ("checkpoint.state.pt", "checkpoint.safetensors", "model.safetensors")}
+    other_lr = [c for c in common if not c.startswith("train.lr")] + ["train.lr=2e-3", "train.epochs=4"]
+    with pytest.raises(UserError, match=r"checkpoint\.state\.pt: config_hash: .*another configuration.*force=true"):
+        stage.run(_stage_cfg(tmp_path, *other_lr))
+    assert {f: (d / f).read_bytes() for f in kept} == kept
+    stage.run(_stage_cfg(tmp_path, *other_lr, "force=true"))
+    redone = _log(d)   # from step 1 again, and another curve after the first update
+    assert int(redone[0]["step"]) == 1 and int(redone[-1]["step"]) == 12
+    assert redone[0]["train_loss"] == a[0]["train_loss"] and redone[1]["train_loss"] != a[1]["train_loss"]
+
 
 def test_stage_fine_tunes_from_weights_of_the_same_architecture_only(tmp_path):
     """train.init: the run starts from the file's weights (with lr ~ 0 they come out unchanged,
