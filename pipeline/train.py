@@ -265,10 +265,8 @@ def _train_loop(cfg, stage, trainer, loader, val_loader, history, checkpoint, ra
     bar.close()
 
 
-def _file_digest(path) -> str | None:
+def _file_digest(path) -> str:
     """sha256 of ``train.init``'s file (the run's hash follows its content, not its name)."""
-    if path is None:
-        return None
     import hashlib
 
     with open(Path(str(path)).expanduser(), "rb") as f:
