@@ -42,7 +42,7 @@ from tqdm import tqdm
 from dpm_core.nn.checkpoint import load_checkpoint, load_training_state, save_checkpoint, state_path
 from dpm_core.nn.models import ModelConfig, build_model
 from dpm_core.nn.train import Trainer, TrainConfig
-from .artifacts import read_json, write_text_atomic
+from .artifacts import file_hash, read_json, write_text_atomic
 from .errors import UserError
 from .stage import Stage, derive_seed, entry_point, log, stage_device
 
@@ -160,8 +160,9 @@ def run(cfg: DictConfig) -> None:
     hashed = {"model": mcfg.to_dict(), "k": k, "seed": int(cfg.seed), "world_size": world,
               "train": {key: v for key, v in OmegaConf.to_container(t, resolve=True).items() if key not in _UNHASHED},
               "shards": [[str(f.relative_to(out)), f.stat().st_size] for f in train_ds.files + val_ds.files]}
-    if t.init is not None:  # only when set: runs without it keep their hash (and their checkpoints)
-        hashed["init"] = _file_digest(t.init)
+    init = None if t.init is None else Path(str(t.init)).expanduser()
+    if init is not None:  # only when set: runs without it keep their hash (and their checkpoints)
+        hashed["init"] = file_hash(init)   # the file's content, not its name
     stage = ModelStage(NAME, cfg, hashed, device=device)
     stage.model_dir = out / "models" / name
     final = stage.model_dir / "model.safetensors"
@@ -174,8 +175,8 @@ def run(cfg: DictConfig) -> None:
 
     torch.manual_seed(derive_seed(cfg.seed, NAME, name))  # the same initial weights on every rank
     model = build_model(mcfg)
-    if t.init is not None:  # fine-tuning: refuses another architecture or preprocessing
-        load_checkpoint(Path(str(t.init)).expanduser(), model, mcfg)
+    if init is not None:  # fine-tuning: refuses another architecture or preprocessing
+        load_checkpoint(init, model, mcfg)
     trainer = Trainer(model.to(device), tcfg, device)
     loader = ShardLoader(train_ds, pin_memory=device.startswith("cuda"))  # copied without a host wait
     val_loader = ShardLoader(val_ds)
@@ -263,14 +264,6 @@ def _train_loop(cfg, stage, trainer, loader, val_loader, history, checkpoint, ra
             log(NAME, f"{name}: epoch {epoch} step {trainer.step} val loss {val:.5g}")
         checkpoint(stage.model_dir / "checkpoint.safetensors")
     bar.close()
-
-
-def _file_digest(path) -> str:
-    """sha256 of ``train.init``'s file (the run's hash follows its content, not its name)."""
-    import hashlib
-
-    with open(Path(str(path)).expanduser(), "rb") as f:
-        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def _auto(flag, device: str) -> bool:
