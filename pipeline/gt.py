@@ -12,7 +12,9 @@ The per-point state is checkpointed to ``gt_state.npz`` (at most every
 pass p's photons depend only on (seed, scene, p), the final image equals an
 uninterrupted run's. A run stopped by the time budget writes its image, keeps
 the checkpoint and records the scene as incomplete, so the next run continues
-it.
+it. A damaged checkpoint, or one for another G-buffer (its shading points are
+gone), starts the scene over; one for another gt configuration is refused, never
+replaced without ``force=true`` (it may hold hours of passes).
 
 Convergence, in the scene's manifest record (``convergence``, read by the report):
 ``dpm_core.density.convergence``, rounded to 6 decimals, null where undefined,
@@ -45,6 +47,7 @@ from dpm_core.scene import load_scene
 from dpm_core.tonemap import preview_srgb8
 from .artifacts import atomic_path, file_hash, write_text_atomic
 from .config import path_settings
+from .errors import UserError
 from .images import write_png
 from .stage import Stage, derive_seed, entry_point, for_each_scene, log, stage_device
 
@@ -61,13 +64,23 @@ def _save_checkpoint(path: Path, gt: GroundTruth, rows: list, key: str) -> None:
 
 def _load_checkpoint(path: Path, key: str, **gt_kw) -> tuple[GroundTruth, list] | None:
     """The checkpointed ground truth if it belongs to this config and G-buffer and is intact
-    (``GroundTruth.from_dict`` checks every array), else None: the scene starts over."""
+    (``GroundTruth.from_dict`` checks every array), else None: the scene starts over. ``key`` is
+    ``<config hash>:<G-buffer hash>``; an intact checkpoint of this G-buffer under another config
+    hash raises UserError instead (module doc)."""
     try:
         with np.load(path, allow_pickle=False) as z:
-            if "key" not in z.files or str(z["key"]) != key:
+            got = str(z["key"]) if "key" in z.files else ""
+            if got != key:
+                (got_cfg, _, got_gb), (cfg, _, gb) = got.partition(":"), key.partition(":")
+                if got_gb == gb and got_cfg:
+                    raise UserError(f"{path}: key: a stopped ground truth of another gt configuration "
+                                    f"({got_cfg}, this run {cfg}); rerun with that configuration to finish it, "
+                                    f"or force=true starts over and replaces it")
                 return None
             gt = GroundTruth.from_dict(z, source=path.name, **gt_kw)
             rows = [list(r) for r in z["log"]]
+    except UserError:
+        raise
     except Exception:  # noqa: BLE001 -- truncated or bit-flipped zips raise BadZipFile, zlib.error, EOFError...
         return None
     return gt, rows
@@ -162,7 +175,7 @@ def run(cfg: DictConfig) -> None:
             log(NAME, f"{scene_id}: resuming at pass {gt.passes} ({gt.n_emitted:.3g} paths)")
         else:
             if ckpt.exists() and not stage.force:
-                log(NAME, f"{scene_id}: {ckpt.name} is damaged or from another config/G-buffer; starting over")
+                log(NAME, f"{scene_id}: {ckpt.name} is damaged or from another G-buffer; starting over")
             gt = GroundTruth(position, normal, initial_radius(scene.camera, position, float(g.initial_radius_px)),
                              alpha=float(g.alpha), total_paths=int(g.paths), paths_per_pass=int(g.paths_per_pass),
                              max_stored=trace_kw["max_stored"], **run_kw)

@@ -153,6 +153,25 @@ def test_damaged_checkpoint_starts_over_to_the_same_image(baseline, tmp_path, ho
     assert not ckpt.exists()
 
 
+def test_stopped_checkpoint_of_another_gt_config_is_refused_not_replaced(baseline, tmp_path):
+    """A stopped ground truth may hold hours of passes: a rerun under another gt configuration
+    names the file and the field and keeps it byte for byte; the original configuration then
+    finishes it to the undamaged image, and force=true would start over."""
+    from pipeline.errors import UserError
+
+    src, want = baseline
+    out = tmp_path / "run"
+    shutil.copytree(src, out)
+    ckpt = _artifact(out, "gt.exr").parent / "gt_state.npz"
+    run_stages(out, "force=true", "gt.time_budget_s=1e-9", stages=("gt",))
+    before = ckpt.read_bytes()
+    with pytest.raises(UserError, match=r"gt_state\.npz: key: .*another gt configuration.*force=true"):
+        run_stages(out, "gt.alpha=0.6", stages=("gt",))
+    assert ckpt.read_bytes() == before
+    run_stages(out, stages=("gt",))
+    assert digests(out) == want and not ckpt.exists()
+
+
 def test_killed_runs_temporaries_are_cleaned_live_ones_kept(baseline, tmp_path):
     src, _ = baseline
     out = tmp_path / "run"

@@ -181,7 +181,7 @@ def test_gt_ignores_a_corrupt_checkpoint_and_says_so(tmp_path):
     ckpt = tmp_path / "run" / "scenes" / "mirror_closed_form" / "gt_state.npz"
     ckpt.write_bytes(b"not a checkpoint")
     proc = run_cli("pipeline.gt", *common)
-    assert "gt_state.npz is damaged or from another config/G-buffer; starting over" in proc.stdout
+    assert "gt_state.npz is damaged or from another G-buffer; starting over" in proc.stdout
     _, header, _ = _gt(tmp_path / "run")
     assert header["n_emitted"] == "40000" and not ckpt.exists()
 
