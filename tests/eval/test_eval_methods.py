@@ -243,7 +243,7 @@ def test_warm_up_runs_on_a_prefix_that_keeps_the_count_class(mirror):
         assert (sub is full) == (n == q)
 
 
-@pytest.mark.parametrize("model", ["dpm_k50", "direct_k50"])
+@pytest.mark.parametrize("model", ["dpm_k50", "direct_k50_l2"])
 def test_committed_network_on_no_shading_points_gives_an_empty_result(model):
     """A learned method asked for zero points returns zero rows (it used to concatenate an empty
     list of chunks and raise from torch.cat)."""
@@ -262,7 +262,7 @@ def test_committed_network_on_no_shading_points_gives_an_empty_result(model):
         M.unregister_learned(name)
 
 
-@pytest.mark.parametrize("model", ["dpm_l_k500", "direct_k50"])
+@pytest.mark.parametrize("model", ["dpm_l_k500", "direct_k50_l2"])
 def test_committed_network_in_cpu_chunks_equals_one_pass(model, monkeypatch):
     """The evaluation runs an eager network on the CPU in cache-sized chunks of points
     (``chunk_entries``); the result is the network on all points at once."""

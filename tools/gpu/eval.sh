@@ -44,7 +44,7 @@ python3 -m pipeline.gt device=$DEVICE paths.out=$R gt.paths=$GT_PATHS gt.paths_p
 mark "gt" $T
 
 # The fused kernel (dpm_core.nn.fused, experimental) only where it matches the eager networks on
-# this card: FUSED=auto (default) checks dpm_k50, direct_k50, dpm_l_k500 and dpm_k500 on padded
+# this card: FUSED=auto (default) checks dpm_k50, direct_k50_l2, dpm_l_k500 and dpm_k500 on padded
 # neighbourhoods (tools/gpu/fused_check.py, within 1% of the peak) and turns it on if all pass;
 # FUSED=true / false force it.
 FUSED=${FUSED:-auto}

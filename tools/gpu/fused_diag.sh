@@ -21,7 +21,7 @@ one dpm_k50 1001 50 --precision ieee
 one dpm_k50 1024 50 --full
 one dpm_k50 1024 50
 one dpm_k50 1001 64
-one direct_k50 1001 50 --mask-dtype float32
+one direct_k50_l2 1001 50 --mask-dtype float32
 one dpm_k500 1001 500
 CS=$(command -v compute-sanitizer || ls /usr/local/cuda*/bin/compute-sanitizer 2>/dev/null | head -1)
 if [ "${SANITIZER:-1}" != 1 ]; then

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Pretrained weights, part A: data on the device (experiment=pretrain), then the K=50 networks.
 # As run on 2026-12-16 (45 s a network). data/models/dpm_k50_l2 has since been replaced by a
-# 9,818-step CPU run (data/models/README.md): copy a GPU dpm_k50_l2 over it only from a run at
-# least that long and better on the same val rows.
+# 9,818-step CPU run, and direct_k50 by the 10,094-step CPU direct_k50_l2 (data/models/README.md):
+# copy a GPU network over them only from a run at least that long and better on the same val rows.
 set -u
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 R=data/runs/pretrain
