@@ -14,7 +14,8 @@ uninterrupted run's. A run stopped by the time budget writes its image, keeps
 the checkpoint and records the scene as incomplete, so the next run continues
 it. A damaged checkpoint, or one for another G-buffer (its shading points are
 gone), starts the scene over; one for another gt configuration is refused, never
-replaced without ``force=true`` (it may hold hours of passes).
+replaced without ``force=true`` (it may hold hours of passes; the hash covers gt, trace,
+seed and device).
 
 Convergence, in the scene's manifest record (``convergence``, read by the report):
 ``dpm_core.density.convergence``, rounded to 6 decimals, null where undefined,
