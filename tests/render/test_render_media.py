@@ -205,7 +205,9 @@ def test_eval_scene_meshes_regenerate_byte_for_byte(tmp_path):
     """The committed meshes and scene files are what tools/make_eval_scenes.py writes: byte for
     byte where numpy's float64 sin/cos are those of the machine that wrote them; elsewhere
     (another SIMD sin/cos can differ in the last bit) the YAML text and faces must still be
-    identical and the float32 vertices within 2 ulp."""
+    identical and the float32 vertices within 2 ulp of the mesh's extent. Not 2 ulp of each
+    coordinate: one that cancels to ~1e-17 (a knot vertex, seen on this VM) differs by 1e9 of its
+    own ulp between machines while its error is float64 rounding of terms of the mesh's size."""
     spec = importlib.util.spec_from_file_location("make_eval_scenes", SCENES_DIR.parents[1] / "tools" / "make_eval_scenes.py")
     tool = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tool)
@@ -218,7 +220,8 @@ def test_eval_scene_meshes_regenerate_byte_for_byte(tmp_path):
             assert rel.suffix == ".ply", rel
             (v1, f1), (v0, f0) = load_mesh(tmp_path / rel), load_mesh(SCENES_DIR / rel)
             np.testing.assert_array_equal(f1, f0)
-            np.testing.assert_array_max_ulp(v1, v0, maxulp=2)
+            atol = 2 * np.spacing(np.abs(v0).max())
+            np.testing.assert_allclose(v1, v0, rtol=0, atol=atol, err_msg=str(rel))
     knot = load_mesh(SCENES_DIR / "meshes" / "knot.ply")
     assert len(knot[1]) >= 100_000 and is_closed(*knot)
 
