@@ -206,7 +206,7 @@ def test_eval_scene_meshes_regenerate_byte_for_byte(tmp_path):
     byte where numpy's float64 sin/cos are those of the machine that wrote them; elsewhere
     (another SIMD sin/cos can differ in the last bit) the YAML text and faces must still be
     identical and the float32 vertices within 2 ulp of the mesh's extent. Not 2 ulp of each
-    coordinate: one that cancels to ~1e-17 (a knot vertex, seen on this VM) differs by 1e9 of its
+    coordinate: one that cancels to ~1e-17 (a knot vertex, seen on an AMD EPYC VM) differs by 1e9 of its
     own ulp between machines while its error is float64 rounding of terms of the mesh's size."""
     spec = importlib.util.spec_from_file_location("make_eval_scenes", SCENES_DIR.parents[1] / "tools" / "make_eval_scenes.py")
     tool = importlib.util.module_from_spec(spec)
