@@ -12,8 +12,22 @@ one() {  # one variant: its arguments, then its result line or the last line of 
   local r; r=$(timeout 60 python3 $C "$@" 2>&1 | grep -v "^Warp\|^   " | tail -1)
   echo "$* => $r" | tee -a $log
 }
+with() {  # one variant under an environment setting (VAR=value, then the variant's arguments)
+  local e=$1 r; shift; r=$(env $e timeout 60 python3 $C "$@" 2>&1 | grep -v "^Warp\|^   " | tail -1)
+  echo "$e $* => $r" | tee -a $log
+}
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee -a $log
 TRITON_CACHE_DIR=/tmp/tc_fail one dpm_k50 1001 50
+# 2026-12-17 (H100, Triton 3.6.0): the rewrite without 3-D reshapes still faulted for fp16 at
+# K = 50, full neighbourhoods too, and passed with --precision ieee (no tensor cores). Its IR has
+# Hopper warp-group products (wgmma, A from registers) for the 128-row tiles and Ampere mma for the
+# 16-row point products: which one breaks?
+with DISABLE_MMA_V3=1 dpm_k50 1001 50
+one dpm_k50 1001 50 --precision tf32
+one dpm_k50 1001 50 --precision bf16
+one dpm_k50 1001 50 --tile 1 64 4
+one dpm_k50 1001 50 --tile 2 64 8
+with DISABLE_MMA_V3=1 dpm_k500 1001 500
 one dpm_k50 1001 50 --mask-dtype float32
 one dpm_k50 1001 50 --full
 one dpm_k50 1001 50 --multi-pass
