@@ -13,30 +13,25 @@ one() {  # one variant: its arguments, then its result line or the last line of 
   echo "$* => $r" | tee -a $log
 }
 with() {  # one variant under an environment setting (VAR=value, then the variant's arguments)
-  local e=$1 r; shift; r=$(env $e timeout 60 python3 $C "$@" 2>&1 | grep -v "^Warp\|^   " | tail -1)
+  local e=$1 r; shift; r=$(env $e TRITON_CACHE_DIR=$(mktemp -d) timeout 60 python3 $C "$@" 2>&1 | grep -v "^Warp\|^   " | tail -1)
   echo "$e $* => $r" | tee -a $log
 }
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee -a $log
 TRITON_CACHE_DIR=/tmp/tc_fail one dpm_k50 1001 50
-# 2026-12-17 (H100, Triton 3.6.0): the rewrite without 3-D reshapes still faulted for fp16 at
-# K = 50, full neighbourhoods too, and passed with --precision ieee (no tensor cores). Its IR has
-# Hopper warp-group products (wgmma, A from registers) for the 128-row tiles and Ampere mma for the
-# 16-row point products: which one breaks?
+# 2026-12-17 (H100, Triton 3.6.0, docs/benchmarks.md): the 2-D rewrite faulted for fp16 at K = 50
+# with padded and full neighbourhoods, B = 1024, K = 64, a float32 mask and multi-pass alike, gave
+# NaN for dpm_k500, and passed with --precision ieee (no tensor cores) and for dpm_l_k500 (8 warps).
+# Its IR has Hopper warp-group products (wgmma) for the 128-row tiles and Ampere mma for the
+# 16-row point products: which part breaks?
 with DISABLE_MMA_V3=1 dpm_k50 1001 50
+with DISABLE_MMA_V3=1 direct_k50_l2 1001 50
+one dpm_k50 1001 50 --tile 2 64 8
+one dpm_k500 1001 500 --tile 1 128 8
+one dpm_k50 1001 50 --tile 1 64 4
 one dpm_k50 1001 50 --precision tf32
 one dpm_k50 1001 50 --precision bf16
-one dpm_k50 1001 50 --tile 1 64 4
-one dpm_k50 1001 50 --tile 2 64 8
 with DISABLE_MMA_V3=1 dpm_k500 1001 500
-one dpm_k50 1001 50 --mask-dtype float32
-one dpm_k50 1001 50 --full
-one dpm_k50 1001 50 --multi-pass
-one dpm_k50 1001 50 --precision ieee
-one dpm_k50 1024 50 --full
-one dpm_k50 1024 50
-one dpm_k50 1001 64
-one direct_k50_l2 1001 50 --mask-dtype float32
-one dpm_k500 1001 500
+one dpm_k500 1001 500 --precision ieee
 CS=$(command -v compute-sanitizer || ls /usr/local/cuda*/bin/compute-sanitizer 2>/dev/null | head -1)
 if [ "${SANITIZER:-1}" != 1 ]; then
   echo "compute-sanitizer skipped (SANITIZER=${SANITIZER})" | tee -a $log
