@@ -48,7 +48,7 @@ from dpm_core.eval.metrics import METRICS, SSIM_MIN_PX, compute_metrics, exposur
 from dpm_core.io import read_exr, write_exr
 from dpm_core.render import build_device_scene
 from dpm_core.scene import load_scene
-from .artifacts import atomic_path, package_versions
+from .artifacts import atomic_path, code_version, package_versions
 from .config import path_settings
 from .errors import UserError
 from .images import write_png
@@ -289,13 +289,14 @@ def run(cfg: DictConfig) -> None:
     if not todo:
         raise UserError(f"{stage.out / 'scenes'}: no scene has gt.exr (run the gt stage first)")
     done = 0
+    hw = hardware(device)
     pool = make_pool(resolve_workers(int(e.workers), device))
     try:
-        done = _run_scenes(stage, todo, e, settings, methods, pool)
+        done = _run_scenes(stage, todo, e, settings, methods, pool, hw)
     finally:
         pool.shutdown(wait=True)
     _combine(stage)
-    stage.finish(hardware=hardware(device))
+    stage.finish(hardware=hw)
     log(NAME, f"{done} evaluated, {len(todo) - done} up to date -> {stage.out / 'eval'}")
 
 
@@ -312,8 +313,12 @@ def _combine(stage: Stage) -> None:
         _write_table(ev / f"{name}.parquet", rows, ev / f"{name}.csv")
 
 
-def _run_scenes(stage: Stage, todo: list[str], e, settings: M.Settings, methods: list[M.Method], pool) -> int:
+def _run_scenes(stage: Stage, todo: list[str], e, settings: M.Settings, methods: list[M.Method], pool,
+                hw: dict) -> int:
+    """Evaluate the scenes not up to date. Each scene's record carries the hardware and code
+    version, so a run stopped before its stage manifest still says where its rows came from."""
     done = 0
+    code = code_version()
     for sid in todo:
         d = stage.scene_dir(sid)
         inputs = {"scene": d / "scene.yaml", "gbuffer": d / "gbuffer.exr", "gt": d / "gt.exr"}
@@ -324,7 +329,7 @@ def _run_scenes(stage: Stage, todo: list[str], e, settings: M.Settings, methods:
         t0 = time.time()
         rows, files, cal = evaluate_scene(stage, sid, e, settings, methods, pool)
         rel = [f"../../eval/{sid}/{f}" for f in files]   # outputs live under <out>/eval/<sid>/
-        stage.record_scene(sid, inputs, rel, time.time() - t0, **cal)
+        stage.record_scene(sid, inputs, rel, time.time() - t0, **cal, hardware=hw, code_version=code)
         _combine(stage)
         done += 1
     return done

@@ -147,12 +147,12 @@ def build(out: Path, rc) -> list:
         ref, why = summary.pick_reference(rows, metric, rc.reference)
     except ValueError as e:
         raise UserError(f"report.reference: {e}") from None
-    man = read_json(out / "stages" / "evaluate" / "_manifest.json") or {}
+    man, stopped = _provenance(out, sorted({r["scene"] for r in rows}))
     hw = man.get("hardware", {})
     b: list = [("h1", f"Evaluation report: {out.name}"),
                ("p", f"Generated {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M UTC} from "
                      f"eval/metrics.parquet (code {man.get('code_version', '?')}, device "
-                     f"{hw.get('device', '?')}: {hw.get('device_name', '?')})."),
+                     f"{hw.get('device', '?')}: {hw.get('device_name', '?')})." + stopped),
                ("p", "Metrics over shading points only: relMSE = mean((x - y)^2 / (y^2 + 0.01)) over pixels and "
                      "RGB channels; PSNR and SSIM (scikit-image) on linear radiance with data_range = the ground "
                      "truth's maximum RGB value; FLIP = mean HDR-FLIP (flip-evaluator; FLIP's exposure-range formula "
@@ -183,6 +183,20 @@ def build(out: Path, rc) -> list:
                                                                            "python", "platform")]
            + [[k, v] for k, v in sorted(pk.items())])]
     return b
+
+
+def _provenance(out: Path, scenes: list[str]) -> tuple[dict, str]:
+    """(code version and hardware record, a note): from the evaluate stage's manifest, or, where
+    evaluate stopped before writing it, from the first scene record that has them."""
+    man = read_json(out / "stages" / "evaluate" / "_manifest.json") or {}
+    if man.get("hardware"):
+        return man, ""
+    for sid in scenes:
+        rec = (read_json(out / "scenes" / sid / "_manifest.json") or {}).get("evaluate") or {}
+        if rec.get("hardware"):
+            return rec, (" The evaluate run stopped before its end (no stage manifest): these are the scenes "
+                         "it finished, and code and hardware come from their records.")
+    return man, ""
 
 
 def to_markdown(blocks: list) -> str:

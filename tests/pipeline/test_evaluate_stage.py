@@ -122,6 +122,24 @@ def test_report_builds_and_links_resolve(tiny):
     assert "<b>unit</b>" in html
 
 
+def test_report_of_a_stopped_evaluation_still_names_code_and_device(tiny, tmp_path):
+    """An evaluate run stopped after some scenes has no stage manifest; the report then takes the
+    code version and hardware from the finished scenes' records and says the run stopped."""
+    import shutil
+
+    out, scene = tiny
+    md = (out / "eval" / "report.md").read_text()
+    assert "(code ?" not in md and "device cpu: " in md and "stopped before its end" not in md
+    run2 = tmp_path / "run"
+    shutil.copytree(out, run2)
+    (run2 / "stages" / "evaluate" / "_manifest.json").unlink()
+    run(make_cfg(run2, scene), "report")
+    md2 = (run2 / "eval" / "report.md").read_text()
+    head = md2.split("\n\n")[1]
+    assert "(code ?" not in head and "device cpu: " in head and "stopped before its end" in head, head
+    assert md2.split("## Summary")[1] == md.split("## Summary")[1]   # the same tables and text
+
+
 def test_rerun_skips_and_keeps_the_table(tiny, capsys):
     out, scene = tiny
     before = (out / "eval" / "metrics.csv").read_bytes()

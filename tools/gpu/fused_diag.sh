@@ -5,7 +5,7 @@
 # kernel's Triton IR/PTX is tarred to $OUT/fused_ir.tar. Output: $OUT/fused_diag.txt.
 #   run: bash tools/gpu/fused_diag.sh        (PYTHONPATH as in tools/gpu/eval.sh)
 set -u
-export PYTHONUNBUFFERED=1 CUDA_LAUNCH_BLOCKING=1
+export PYTHONUNBUFFERED=1 CUDA_LAUNCH_BLOCKING=1 PYTHONPATH=/tmp/site:$PWD   # the staged packages, as eval.sh
 C=tools/gpu/fused_check.py
 log=$OUT/fused_diag.txt
 one() {  # one variant: its arguments, then its result line or the last line of its error
