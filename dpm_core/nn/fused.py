@@ -29,7 +29,7 @@ Every tensor is 1-D or 2-D: a point's rows are picked out of the tile by ``row /
 [BQ, CH, C]. The first version reshaped; it ran right on the GPU with full neighbourhoods and
 faulted or differed with padded ones (below), in code whose addresses do not depend on the data,
 and Triton's 3-D layouts of tensor-core results are its least-tested path (reshape/reduce layout
-bugs: triton-lang/triton#4116, #5616). The rewrite is unverified on a GPU so far.
+bugs: triton-lang/triton#4116, #5616). The rewrite did not fix it (below).
 
 ``num_stages=1``: Triton's software pipelining of the chunk loops multi-buffers every load in
 them in shared memory, the weights too, though they are the same in every chunk. Compiled for
@@ -51,13 +51,15 @@ Runs on CUDA devices with Triton installed, and on the CPU under Triton's interp
 (``TRITON_INTERPRET=1``, how the tests run it; slow, for correctness only). ``supported(device)``
 says whether it can run; callers fall back to the eager model otherwise.
 
-**Status: experimental.** In the interpreter it matches the eager model in every case of
-``tests/nn/test_fused.py``. The reshaping version, on an H200 (Triton 3.6.0, 2026-12-16), matched
-on full neighbourhoods (K = 50, 262,144 points: 1e-4 of the peak, 3.65 ms on an H100) and at
-K = 500, but faulted (illegal address) or differed with padded neighbourhoods at K = 50
-(``tools/gpu/fused_check.py``; ``tools/gpu/fused_diag.sh`` runs the variants that localise it),
-and DPM-L's tiles needed more shared memory than the card has (before ``num_stages=1``). The
-evaluation uses it only when asked (``evaluate.fused=true``). ``single_pass=False`` recomputes the
+**Status: experimental, off by default.** In the interpreter it matches the eager model in every
+case of ``tests/nn/test_fused.py``. On an H100 (Triton 3.6.0, 2026-12-17) this 2-D version matched
+with exact float32 products (``precision="ieee"``, 1.8e-7) and for DPM-L at K = 500 (8 warps,
+1.1e-3), but with float16 products faulted (illegal address) for DPM and the direct baseline at
+K = 50, padded or full neighbourhoods alike, and gave NaN for DPM at K = 500: the defect follows
+the tensor-core path. Its SASS has no register hazard around the warp-group products
+(``tools/gpu/sass_hazards.py``); ``tools/gpu/fused_diag.sh`` runs the sanitizer and the variants
+that localise it (docs/benchmarks.md, "Fused inference kernel"). The evaluation uses it only
+when asked (``evaluate.fused=true``). ``single_pass=False`` recomputes the
 extractor in a second pass even when one chunk holds all K rows.
 """
 

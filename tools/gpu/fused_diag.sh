@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Localise the fused kernel's GPU defect (docs/benchmarks.md, "Fused inference kernel"): each
 # variant of tools/gpu/fused_check.py in its own process (an illegal address ends the CUDA
-# context), then compute-sanitizer on the first failing case if the image has it; the failing
+# context), compute-sanitizer on the failing case first if the image has it; the failing
 # kernel's Triton IR/PTX is tarred to $OUT/fused_ir.tar. Output: $OUT/fused_diag.txt.
 #   run: bash tools/gpu/fused_diag.sh        (PYTHONPATH as in tools/gpu/eval.sh)
 set -u
@@ -18,6 +18,16 @@ with() {  # one variant under an environment setting (VAR=value, then the varian
 }
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee -a $log
 TRITON_CACHE_DIR=/tmp/tc_fail one dpm_k50 1001 50
+# first the sanitizer on the failing case: it names the faulting SASS address (disassemble the
+# cubin in fused_ir.tar) and whether the access is to shared or global memory
+CS=$(command -v compute-sanitizer || ls /usr/local/cuda*/bin/compute-sanitizer 2>/dev/null | head -1)
+if [ "${SANITIZER:-1}" != 1 ]; then
+  echo "compute-sanitizer skipped (SANITIZER=${SANITIZER})" | tee -a $log
+elif [ -n "$CS" ]; then
+  timeout 90 $CS --tool memcheck --show-backtrace no env TRITON_CACHE_DIR=/tmp/tc_fail python3 $C dpm_k50 1001 50 2>&1 | grep -v "^Warp" | head -40 >> $log
+else
+  echo "no compute-sanitizer in the image" | tee -a $log
+fi
 # 2026-12-17 (H100, Triton 3.6.0, docs/benchmarks.md): the 2-D rewrite faulted for fp16 at K = 50
 # with padded and full neighbourhoods, B = 1024, K = 64, a float32 mask and multi-pass alike, gave
 # NaN for dpm_k500, and passed with --precision ieee (no tensor cores) and for dpm_l_k500 (8 warps).
@@ -32,12 +42,4 @@ one dpm_k50 1001 50 --precision tf32
 one dpm_k50 1001 50 --precision bf16
 with DISABLE_MMA_V3=1 dpm_k500 1001 500
 one dpm_k500 1001 500 --precision ieee
-CS=$(command -v compute-sanitizer || ls /usr/local/cuda*/bin/compute-sanitizer 2>/dev/null | head -1)
-if [ "${SANITIZER:-1}" != 1 ]; then
-  echo "compute-sanitizer skipped (SANITIZER=${SANITIZER})" | tee -a $log
-elif [ -n "$CS" ]; then
-  timeout 90 $CS --tool memcheck --show-backtrace no python3 $C dpm_k50 1001 50 2>&1 | grep -v "^Warp" | head -40 >> $log
-else
-  echo "no compute-sanitizer in the image" | tee -a $log
-fi
 tar -C /tmp -cf $OUT/fused_ir.tar tc_fail 2>/dev/null
