@@ -281,11 +281,14 @@ class FusedNetwork:
     ``DPM.forward``), ``(features, mask, n_photons, log_scale, k)`` -> tone-mapped radiance [B, 3]
     for the direct baseline (as ``Direct.forward``). ``kernel_sum`` also returns Eqn. 2's sum.
     The weights are copied at construction: a model trained further needs a new FusedNetwork.
-    ``tile`` = (points per program, rows per chunk, warps) overrides ``default_tile``.
+    ``tile`` = (points per program, rows per chunk, warps) overrides ``default_tile``;
+    ``point_rows`` the rows of the point-level tensors (QP: default max(16, points per program), a
+    power of two >= the points per program; 64 = one Hopper warp-group product tile with 4 warps,
+    a diagnostic variant for the GPU defect, docs/benchmarks.md).
     """
 
     def __init__(self, model: torch.nn.Module, precision: str = "fp16", tile: tuple | None = None,
-                 single_pass: bool = True):
+                 single_pass: bool = True, point_rows: int | None = None):
         if triton is None:
             raise RuntimeError("dpm_core.nn.fused needs Triton (it ships with CUDA builds of torch)")
         if precision not in PRECISIONS:
@@ -294,6 +297,7 @@ class FusedNetwork:
             raise TypeError(f"FusedNetwork: expected a DPM or Direct model, got {type(model).__name__}")
         self.model, self.cfg, self.precision, self.tile = model, model.cfg, precision, tile
         self.single_pass = bool(single_pass)
+        self.point_rows = point_rows
         self.mask_dtype = torch.int8   # of the mask the kernel reads (any dtype: it tests != 0)
         self.direct = isinstance(model, Direct)
         dt = {"fp16": torch.float16, "bf16": torch.bfloat16}.get(precision, torch.float32)
@@ -344,8 +348,11 @@ class FusedNetwork:
         launch passes, and what ``tools/gpu/fused_aot.py`` compiles offline."""
         bq, ch, warps = tuple(self.tile) if self.tile else default_tile(K, max(self.H1, self.H2, self.P1))
         nch = math.ceil(K / ch)
+        qp = _pow2(bq) if self.point_rows is None else int(self.point_rows)
+        if qp < bq or qp & (qp - 1):
+            raise ValueError(f"point_rows: expected a power of two >= {bq} (the points per program), got {qp}")
         dt = {"fp16": tl.float16, "bf16": tl.bfloat16}.get(self.precision, tl.float32)
-        const = dict(NCH=nch, BQ=bq, QP=_pow2(bq), CH=ch, H1=self.H1, H2=self.H2, C=self.C, P1=self.P1,
+        const = dict(NCH=nch, BQ=bq, QP=qp, CH=ch, H1=self.H1, H2=self.H2, C=self.C, P1=self.P1,
                      P2=self.P2, DT=dt, PREC=self.precision, SINGLE=self.single_pass and nch == 1,
                      PREDICT=predict, STORE_W=store_w, SUM=with_sum)
         return const, {"num_warps": warps, "num_stages": 1}
@@ -378,6 +385,8 @@ class FusedNetwork:
     def __call__(self, features, mask, n_photons, *rest):
         B, K = mask.shape
         if self.direct:
+            if not rest:
+                raise TypeError("the direct baseline is called as (features, mask, n_photons, log_scale[, k])")
             log_scale, k = (tuple(rest) + (None,))[:2]
             ctx = self.context(features, mask)
             n = torch.as_tensor(n_photons, device=ctx.device).reshape(-1).expand(B)

@@ -72,6 +72,23 @@ def test_ieee_matches_eager_float32(arch, K):
     assert torch.allclose(e, eager_sum(ref, mask, flux), rtol=1e-5, atol=1e-9)
 
 
+@pytest.mark.parametrize("arch,K", [("dpm", 50), ("dpm", 130), ("direct", 50)])
+def test_point_rows_variant_matches(arch, K):
+    """point_rows = 64 (the point-level tensors as one warp-group product tile, the GPU diagnostic
+    variant) computes the same network; a size below the points per program is refused."""
+    m = perturbed(preset(arch))
+    x, mask, flux, n = inputs(5, K, seed=K + 1)
+    base, tall = FusedNetwork(m, "ieee"), FusedNetwork(m, "ieee", point_rows=64)
+    if arch == "direct":
+        assert torch.allclose(tall.context(x, mask), base.context(x, mask), rtol=1e-6, atol=1e-7)
+    else:
+        w, e = base.kernel_sum(x, mask, flux, n)
+        w64, e64 = tall.kernel_sum(x, mask, flux, n)
+        assert torch.allclose(w64, w, rtol=1e-6, atol=1e-7) and torch.allclose(e64, e, rtol=1e-6, atol=1e-12)
+    with pytest.raises(ValueError, match="point_rows"):
+        FusedNetwork(m, "ieee", tile=(2, 64, 4), point_rows=1).context(x, mask)
+
+
 def test_any_k_gets_its_k_and_photon_count():
     m = perturbed(preset("dpm", any_k=True), seed=3)
     x, mask, _, n = inputs(6, 40, seed=1)

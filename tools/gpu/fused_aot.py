@@ -1,7 +1,7 @@
 """Compile the fused kernel (dpm_core.nn.fused) for a GPU architecture without a GPU, and report
 its shared memory, registers and spills: what decides whether a tile fits and how it occupies.
 
-    python3 tools/gpu/fused_aot.py dpm_k50 50 [--tile 2 64 4] [--arch 90] [--sum] [--stages 1] [--out DIR]
+    python3 tools/gpu/fused_aot.py dpm_k50 50 [--tile 2 64 4] [--point-rows 64] [--arch 90] [--sum] [--stages 1] [--out DIR]
 
 The model's widths come from data/models/<name>; K picks the tile as FusedNetwork does (or
 ``--tile``). ``--out`` keeps the TTIR/TTGIR/LLIR/PTX. Registers and spills come from running the
@@ -27,6 +27,7 @@ ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDe
 ap.add_argument("name")
 ap.add_argument("K", type=int)
 ap.add_argument("--tile", type=int, nargs=3)
+ap.add_argument("--point-rows", type=int, help="rows of the point-level tensors (FusedNetwork point_rows)")
 ap.add_argument("--arch", type=int, default=90)
 ap.add_argument("--sum", action="store_true", help="Eqn. 2's sum in the kernel (kernel_sum)")
 ap.add_argument("--stages", type=int, default=1, help="num_stages (the launch uses 1)")
@@ -34,7 +35,7 @@ ap.add_argument("--out")
 a = ap.parse_args()
 
 net = fused.FusedNetwork(load_model(f"data/models/{a.name}/model.safetensors", device="cpu")[0],
-                         tile=tuple(a.tile) if a.tile else None)
+                         tile=tuple(a.tile) if a.tile else None, point_rows=a.point_rows)
 const, options = net.launch_config(a.K, predict=not net.direct, with_sum=a.sum and not net.direct)
 options["num_stages"] = a.stages
 bq, ch, warps = const["BQ"], const["CH"], options["num_warps"]

@@ -1,6 +1,6 @@
 """The fused kernel (dpm_core.nn.fused) against the eager network on the GPU, one committed model:
 
-    CUDA_LAUNCH_BLOCKING=1 python3 tools/gpu/fused_check.py dpm_k50 1001 50 [--tile 2 64 4]
+    CUDA_LAUNCH_BLOCKING=1 python3 tools/gpu/fused_check.py dpm_k50 1001 50 [--tile 2 64 4] [--point-rows 64]
         [--precision fp16] [--multi-pass] [--full] [--mask-dtype int8|float32|uint8] [--tol 0.01]
 
 B points with K photons each, random valid counts 0..K (padded neighbourhoods; ``--full``: all K
@@ -25,6 +25,7 @@ ap.add_argument("name")
 ap.add_argument("B", type=int)
 ap.add_argument("K", type=int)
 ap.add_argument("--tile", type=int, nargs=3)
+ap.add_argument("--point-rows", type=int, help="rows of the point-level tensors (FusedNetwork point_rows)")
 ap.add_argument("--precision", default="fp16")
 ap.add_argument("--multi-pass", action="store_true")
 ap.add_argument("--full", action="store_true")
@@ -39,7 +40,8 @@ x = torch.rand(B, K, 9, device=dev, generator=g) * 2 - 1
 count = torch.full((B,), K, device=dev) if a.full else torch.randint(0, K + 1, (B,), device=dev, generator=g)
 mask = torch.arange(K, device=dev)[None] < count[:, None]
 n = torch.full((B,), 1e5, device=dev)
-net = FusedNetwork(m, precision=a.precision, tile=tuple(a.tile) if a.tile else None, single_pass=not a.multi_pass)
+net = FusedNetwork(m, precision=a.precision, tile=tuple(a.tile) if a.tile else None, single_pass=not a.multi_pass,
+                   point_rows=a.point_rows)
 net.mask_dtype = getattr(torch, a.mask_dtype)
 with torch.no_grad():
     if m.cfg.arch == "direct":

@@ -33,6 +33,12 @@ fi
 # NaN for dpm_k500, and passed with --precision ieee (no tensor cores) and for dpm_l_k500 (8 warps).
 # Its IR has Hopper warp-group products (wgmma) for the 128-row tiles and Ampere mma for the
 # 16-row point products: which part breaks?
+# point-level tensors of 64 rows (one warp-group product tile with 4 warps): no Ampere mma, no
+# mma v2 -> v3 conversion and no tensor smaller than its layout's tile left in the TTGIR (offline
+# sm_90 compile, 2026-12-17): DPM K=50 162 registers (148 at 16 rows), no spills
+one dpm_k50 1001 50 --point-rows 64
+one direct_k50_l2 1001 50 --point-rows 64
+one dpm_k500 1001 500 --point-rows 64
 with DISABLE_MMA_V3=1 dpm_k50 1001 50
 with DISABLE_MMA_V3=1 direct_k50_l2 1001 50
 one dpm_k50 1001 50 --tile 2 64 8
