@@ -3,6 +3,8 @@
 PY := .venv/bin/python
 STAMP := .venv/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 ARGS ?=
+# pytest processes (pytest-xdist); the tests are independent (own temporary folders, free ports)
+TEST_JOBS ?= 2
 
 .PHONY: setup demo test test-all bench scenes trace gt shard train evaluate report run clean
 
@@ -19,10 +21,10 @@ demo: setup
 	$(PY) -m pipeline.run experiment=smoke $(ARGS)
 
 test: setup
-	$(PY) -m pytest -q -m "not slow" $(ARGS)
+	$(PY) -m pytest -q -m "not slow" -n $(TEST_JOBS) $(ARGS)
 
 test-all: setup
-	$(PY) -m pytest -q $(ARGS)
+	$(PY) -m pytest -q -n $(TEST_JOBS) $(ARGS)
 
 scenes trace gt shard train evaluate report: setup
 	$(PY) -m pipeline.$@ $(ARGS)
