@@ -28,6 +28,9 @@ def test_each_violation_is_named_with_its_address():
     found = sass.check(text)
     assert [f.split(":")[0] for f in found] == ["0030", "0040", "0050"]
     assert "A register" in found[0] and "reads R30" in found[1] and "writes R54" in found[2]
+    chained = listing("HGMMA.64x32x16.F32 R24, R120, gdesc[UR12].tnspB, R24",  # acc R24..R39
+                      "HGMMA.64x32x16.F32 R56, R36, gdesc[UR16].tnspB, R56")   # A R36..R39: in flight
+    assert sass.check(chained) == ["0020: HGMMA reads as A the accumulator of the HGMMA at 0010"]
 
 
 def test_a_correct_chain_passes():

@@ -4,7 +4,7 @@
 
 An ``HGMMA`` runs asynchronously until a ``WARPGROUP.DEPBAR.LE gsb0, 0x0``: until then no other
 instruction may write its A operand registers (when A comes from registers) nor read or write its
-accumulator registers. ptxas is meant to guarantee this (it injects waits, "C7517"); known ptxas
+accumulator registers, and no later HGMMA may take that accumulator as its A operand. ptxas is meant to guarantee this (it injects waits, "C7517"); known ptxas
 defects broke it (triton-lang/triton#9433, fixed in ptxas 13.3). This scans the listing in
 program order (a window spanning a branch or label is flagged, since the scan cannot follow
 control flow) and prints every violation with its address. Exit status 1 if any.
@@ -83,6 +83,8 @@ def check(text: str) -> list[str]:
             for f_addr, f_a, f_acc in flight:   # a chained HGMMA may share the accumulator, not write an A
                 if acc & f_a:
                     problems.append(f"{addr}: HGMMA accumulates into A registers of the HGMMA at {f_addr}")
+                if a & f_acc:
+                    problems.append(f"{addr}: HGMMA reads as A the accumulator of the HGMMA at {f_addr}")
             flight.append((addr, a, acc))
             continue
         if not flight or base in ("LABEL",):
