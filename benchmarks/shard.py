@@ -25,7 +25,7 @@ positions would have (why distance stays float32).
     python benchmarks/shard.py --device cpu --no-write --profile --rows 16384 --workers 1 2 --train-steps 0
     python benchmarks/shard.py --device cuda --photons 4000000 --queries 262144 --rows 65536
     python benchmarks/shard.py --device cuda --photons 4000000 --queries 262144 --rows 262144 \
-        --workers 1 4 8 12 --writer-threads 8 --load-batches 400 --train-steps 200 --amp
+        --workers 1 4 8 12 --writer-threads 8 --load-batches 400 --train-steps 200 --amp --cuda-graphs --resident
 """
 
 from __future__ import annotations
@@ -178,6 +178,15 @@ def _sync(device) -> None:
         torch.cuda.synchronize()
 
 
+def _loader(directory, k, workers, batch, device):
+    """ShardLoader over the shards at K = k: ``workers`` DataLoader workers, or with workers =
+    'resident' the rows held on ``device`` (dpm_core.nn.resident)."""
+    if workers == "resident":
+        return ShardLoader(ShardDataset(directory, batch, k=k, seed=0, shuffle_rows=4 * batch), resident=device)
+    ds = ShardDataset(directory, batch, k=k, seed=0, shuffle_rows=4 * batch, num_workers=workers)
+    return ShardLoader(ds, num_workers=workers, prefetch_factor=2 if workers else None)
+
+
 def bench_load(directory, k, workers, batch, device, n_batches, unpack=True):
     """Steady-state points/s out of ShardLoader over ``n_batches`` batches (epochs repeated as
     needed), after the first batch (worker start-up and file opening, returned separately), and
@@ -185,8 +194,7 @@ def bench_load(directory, k, workers, batch, device, n_batches, unpack=True):
     pin thread with the slot copy, and ``to(device)``; not the workers').
     ``unpack``: each batch also goes through ``batch.to(device)`` (the one host-to-device copy and
     the K retake on the device: what a training step receives), synchronised."""
-    ds = ShardDataset(directory, batch, k=k, seed=0, shuffle_rows=4 * batch, num_workers=workers)
-    loader = ShardLoader(ds, num_workers=workers, prefetch_factor=2 if workers else None)
+    loader = _loader(directory, k, workers, batch, device)
     t0 = time.perf_counter()
     n, first, t1, c1 = 0, None, None, None
     while n < n_batches + 1:
@@ -247,7 +255,7 @@ def profile_load(directory, k, batch, device, n_batches) -> dict:
     return out
 
 
-def bench_train_rate(device, k, batch, steps, amp):
+def bench_train_rate(device, k, batch, steps, amp, graphs=False):
     """DPM training consumption: points/s of dpm_core.nn.train.Trainer.train_step on one synthetic
     batch already on the device (what the loader has to keep up with)."""
     from dpm_core.nn.models import build_model, preset
@@ -257,7 +265,7 @@ def bench_train_rate(device, k, batch, steps, amp):
     from train import Batch   # benchmarks/train.py's synthetic ShardBatch
 
     torch.manual_seed(0)
-    tr = Trainer(build_model(preset("dpm")).to(device), TrainConfig(amp=amp), device)
+    tr = Trainer(build_model(preset("dpm")).to(device), TrainConfig(amp=amp, cuda_graphs=graphs), device)
     b = Batch(batch, k, device)
     tr.train_step(b)
     _sync(device)
@@ -268,15 +276,14 @@ def bench_train_rate(device, k, batch, steps, amp):
     return steps * batch / (time.perf_counter() - t0)
 
 
-def bench_train_from_shards(directory, device, k, batch, workers, steps, amp):
+def bench_train_from_shards(directory, device, k, batch, workers, steps, amp, graphs=False):
     """The same training step fed by ShardLoader (PackedBatch.to(device) inside train_step)."""
     from dpm_core.nn.models import build_model, preset
     from dpm_core.nn.train import Trainer, TrainConfig
 
     torch.manual_seed(0)
-    tr = Trainer(build_model(preset("dpm")).to(device), TrainConfig(amp=amp), device)
-    ds = ShardDataset(directory, batch, k=k, seed=0, shuffle_rows=4 * batch, num_workers=workers)
-    loader = ShardLoader(ds, num_workers=workers, prefetch_factor=2 if workers else None)
+    tr = Trainer(build_model(preset("dpm")).to(device), TrainConfig(amp=amp, cuda_graphs=graphs), device)
+    loader = _loader(directory, k, workers, batch, device)
     n, t1 = 0, None
     while n < steps + 1:
         for b in loader:
@@ -306,11 +313,15 @@ def main() -> None:
     ap.add_argument("--load-batches", type=int, default=40, help="batches timed per loader row (after the first)")
     ap.add_argument("--train-steps", type=int, default=20, help="steps timed for the training rates (0: skip)")
     ap.add_argument("--amp", action="store_true", help="bfloat16 autocast in the training rates (CUDA)")
+    ap.add_argument("--cuda-graphs", action="store_true", help="the training rates with the step as a CUDA graph "
+                    "(train.cuda_graphs, the default on CUDA)")
     ap.add_argument("--dir", default=None, help="where the shards are written (default: the temp directory; "
                     "/dev/shm separates the storage's rate from the writer's)")
     ap.add_argument("--no-write", action="store_true", help="skip the writing rows (loader and training only)")
     ap.add_argument("--profile", action="store_true", help="also: ms per batch of read / pack / to(device), "
                     "in one process")
+    ap.add_argument("--resident", action="store_true", help="also: the loader and training rows with the rows "
+                    "held on the device (ShardLoader(resident=device); 'first batch s' includes reading them all)")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     photons = floor_photons(args.photons, rng)
@@ -356,7 +367,7 @@ def run(args, photons, tmp: Path, rng) -> None:
     print(f"{'K':>5} {'workers':>8} {'packed':>10} {'+ to(dev)':>10} {'batches/s':>10} {'first batch s':>14} "
           f"{'main ms/batch':>14}")
     for k in (50, 500):
-        for wk in args.workers:
+        for wk in args.workers + (["resident"] if args.resident else []):
             raw, _, _ = bench_load(load_dir, k, wk, args.batch, args.device, args.load_batches, unpack=False)
             rate, first, main_ms = bench_load(load_dir, k, wk, args.batch, args.device, args.load_batches)
             print(f"{k:>5} {wk:>8} {raw:>10.4g} {rate:>10.4g} {rate / args.batch:>10.3g} {first:>14.2f} "
@@ -369,13 +380,17 @@ def run(args, photons, tmp: Path, rng) -> None:
             pr = profile_load(load_dir, k, args.batch, args.device, args.load_batches)
             print(f"{k:>5} {pr['read']:>7.2f} {pr['pack']:>7.2f} {pr['other']:>7.2f} {pr['to']:>7.2f}")
     if args.train_steps:
-        print(f"\ntraining consumption (DPM, batch {args.batch}, {'bf16' if args.amp else 'fp32'}, {args.device}), "
-              f"points/s: synthetic batch on the device / fed by ShardLoader with {max(args.workers)} workers")
+        print(f"\ntraining consumption (DPM, batch {args.batch}, {'bf16' if args.amp else 'fp32'}"
+              f"{', CUDA graph' if args.cuda_graphs else ''}, {args.device}), "
+              f"points/s: synthetic batch on the device / fed by ShardLoader with {max(args.workers)} workers"
+              + (" / fed by resident shards" if args.resident else ""))
         for k in (50, 500):
-            syn = bench_train_rate(args.device, k, args.batch, args.train_steps, args.amp)
-            fed = bench_train_from_shards(load_dir, args.device, k, args.batch, max(args.workers), args.train_steps,
-                                          args.amp)
-            print(f"{k:>5} {syn:>12.4g} {fed:>12.4g}   ({syn / args.batch:.3g} / {fed / args.batch:.3g} steps/s)")
+            syn = bench_train_rate(args.device, k, args.batch, args.train_steps, args.amp, args.cuda_graphs)
+            fed = [bench_train_from_shards(load_dir, args.device, k, args.batch, wk, args.train_steps, args.amp,
+                                           args.cuda_graphs)
+                   for wk in [max(args.workers)] + (["resident"] if args.resident else [])]
+            print(f"{k:>5} {syn:>12.4g} " + " ".join(f"{r:>12.4g}" for r in fed)
+                  + f"   ({' / '.join(f'{r / args.batch:.3g}' for r in [syn, *fed])} steps/s)")
 
 
 if __name__ == "__main__":

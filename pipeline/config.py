@@ -189,6 +189,10 @@ TrainGroup = dataclasses.make_dataclass("TrainGroup", [
     ("checkpoint_every", int, field(default=1000, metadata=_range(1))),   # steps (and one every epoch end)
     ("log_every", int, field(default=50, metadata=_range(1))),   # steps per CSV row
     ("num_workers", int, field(default=0, metadata=_range(0, 256))),  # DataLoader workers per rank
+    # Hold the shards' rows on the training device and gather each batch there (the same batches as
+    # streaming with 0 workers; dpm_core.nn.resident): auto = on CUDA when train + val take at most
+    # half its free memory and num_workers is 0.
+    ("resident", str, field(default="auto")),
     ("progress", bool, field(default=True)),  # tqdm bar on a terminal
     # Fine-tuning: start from these weights (a model.safetensors or checkpoint of the same
     # architecture and preprocessing; checked) instead of random ones, with a fresh optimizer.
@@ -365,7 +369,7 @@ def _check_shard(cfg: DictConfig) -> None:
         raise UserError(f"shard.roles: empty (choose among the photon-set roles of trace.sets: {known})")
 
 
-AUTO_FLAGS = ("amp", "compile", "cuda_graphs")   # train: true | false | auto
+AUTO_FLAGS = ("amp", "compile", "cuda_graphs", "resident")   # train: true | false | auto
 
 
 def _check_networks(cfg: DictConfig) -> None:

@@ -53,7 +53,7 @@ LOG_COLUMNS = ("step", "epoch", "train_loss", "val_loss", "points_per_s", "wall_
 # cuda_graphs replays the same kernels.
 # init is hashed by its file's content instead of its name.
 _UNHASHED = ("checkpoint_every", "log_every", "progress", "name", "num_workers", "epochs", "max_steps",
-             "time_budget_s", "cuda_graphs", "init")
+             "time_budget_s", "cuda_graphs", "init", "resident")
 
 
 class ModelStage(Stage):
@@ -178,8 +178,9 @@ def run(cfg: DictConfig) -> None:
     if init is not None:  # fine-tuning: refuses another architecture or preprocessing
         load_checkpoint(init, model, mcfg)
     trainer = Trainer(model.to(device), tcfg, device)
-    loader = ShardLoader(train_ds, pin_memory=device.startswith("cuda"))  # copied without a host wait
-    val_loader = ShardLoader(val_ds)
+    resident = _resident(t, device, train_ds, val_ds)
+    loader = ShardLoader(train_ds, pin_memory=device.startswith("cuda"), resident=resident)  # no host wait
+    val_loader = ShardLoader(val_ds, resident=resident)
     history: list[list[float]] = []
     ckpt = stage.model_dir / "checkpoint.safetensors"
     if state_path(ckpt).is_file() and not stage.force:
@@ -264,6 +265,23 @@ def _train_loop(cfg, stage, trainer, loader, val_loader, history, checkpoint, ra
             log(NAME, f"{name}: epoch {epoch} step {trainer.step} val loss {val:.5g}")
         checkpoint(stage.model_dir / "checkpoint.safetensors")
     bar.close()
+
+
+def _resident(t, device: str, *datasets) -> str | None:
+    """train.resident: the device to hold the shards on (logged with their size), or None to
+    stream them."""
+    from dpm_core.nn.resident import ResidentShards
+
+    flag = str(t.resident).lower()
+    need = sum(ResidentShards.nbytes(ds) for ds in datasets)
+    if flag == "true" and int(t.num_workers):
+        raise UserError(f"train.resident: true gathers batches on the device with no workers; got "
+                        f"train.num_workers={t.num_workers} (set it to 0, or resident=false)")
+    on = flag == "true" or (flag == "auto" and device.startswith("cuda") and not int(t.num_workers)
+                            and need <= torch.cuda.mem_get_info(torch.device(device))[0] // 2)
+    if on:
+        log(NAME, f"shards resident on {device}: {need / 2**20:.1f} MiB")
+    return device if on else None
 
 
 def _auto(flag, device: str) -> bool:

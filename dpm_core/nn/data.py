@@ -198,22 +198,17 @@ class ShardDataset(IterableDataset):
         return read_row_group(f, info, g, ROW_COLUMNS + block_columns(info.k_max, self.k_range[1]),
                               use_threads=use_threads)
 
-    def _windows(self, epoch: int, stream: int, first_batch: int, n_batches: int, use_threads: bool = True,
-                 files: dict | None = None):
+    def _plan(self, epoch: int, stream: int, first_batch: int, n_batches: int):
         """Yield (batch index, pieces) for this stream's batches from ``first_batch`` on, where a
         batch's rows are ``pieces``: a list of (window, window positions), usually one, two where
-        the batch straddles a window boundary.
-
-        A window is never concatenated: the shuffle permutes row indices and each batch is one
-        gather of its rows from the window's parts (views of the row groups read): one copy per
-        row served, straight into the batch buffer (:meth:`_pack`). ``files`` caches the opened
-        shards {file index: open_shard(...)} (the caller's, to keep them across epochs)."""
+        the batch straddles a window boundary. A window is (its index, its parts, their starts):
+        parts are (file, row group, lo, hi) slices of row groups, laid end to end. The order alone,
+        no data: :meth:`_windows` reads the parts, a resident store (``dpm_core.nn.resident``)
+        indexes its rows, so both serve the same batches."""
         B, M = self.batch_size, (self.shuffle_rows if self.shuffle else self.batch_size)
         R = n_batches * B
         segs = self._segments(epoch, stream, R)
         seg_start = np.concatenate([[0], np.cumsum([hi - lo for _, _, lo, hi in segs])])
-        files = {} if files is None else files
-        cached: tuple | None = None                       # last row group read (windows share it)
         carry: list = []                                  # < B rows left over from the last window
         n_carry = 0
         first_row = first_batch * B
@@ -223,14 +218,8 @@ class ShardDataset(IterableDataset):
             parts = []
             for si in np.nonzero((seg_start[1:] > w0) & (seg_start[:-1] < w1))[0]:
                 fi, g, lo, hi = segs[si]
-                if cached is None or cached[0] != (fi, g):
-                    if fi not in files:
-                        files[fi] = open_shard(self.files[fi])
-                    cached = ((fi, g), self._read_piece(*files[fi], g, use_threads))
-                a = lo + max(w0 - seg_start[si], 0)
-                e = lo + min(w1, seg_start[si + 1]) - seg_start[si]
-                parts.append({c: v[a:e] for c, v in cached[1].items()})
-            win = (parts, np.cumsum([0] + [len(p["radius"]) for p in parts]))
+                parts.append((fi, g, lo + max(w0 - seg_start[si], 0), lo + min(w1, seg_start[si + 1]) - seg_start[si]))
+            win = (w, parts, np.cumsum([0] + [e - a for _, _, a, e in parts]))
             order = (_rng(self.seed, epoch, stream, w, 0x57).permutation(w1 - w0) if self.shuffle
                      else np.arange(w1 - w0))
             if w == first_row // M:                         # resuming mid-window: drop rows already served
@@ -252,6 +241,34 @@ class ShardDataset(IterableDataset):
                 p += B
             if p < len(order):
                 carry, n_carry = [(win, order[p:])], len(order) - p
+
+    def _windows(self, epoch: int, stream: int, first_batch: int, n_batches: int, use_threads: bool = True,
+                 files: dict | None = None):
+        """:meth:`_plan` with each window's parts read: (batch index, [((parts, starts), positions)])
+        with parts as dicts of column views of the row groups read.
+
+        A window is never concatenated: the shuffle permutes row indices and each batch is one
+        gather of its rows from the window's parts (views of the row groups read): one copy per
+        row served, straight into the batch buffer (:meth:`_pack`). ``files`` caches the opened
+        shards {file index: open_shard(...)} (the caller's, to keep them across epochs)."""
+        files = {} if files is None else files
+        cached: tuple | None = None                       # last row group read (windows share it)
+        read: dict[int, tuple] = {}                       # window index -> its parts read (live ones)
+        for b, pieces in self._plan(epoch, stream, first_batch, n_batches):
+            live = {win[0] for win, _ in pieces}
+            read = {w: v for w, v in read.items() if w in live}
+            for (w, parts, starts), _ in pieces:
+                if w in read:
+                    continue
+                views = []
+                for fi, g, a, e in parts:
+                    if cached is None or cached[0] != (fi, g):
+                        if fi not in files:
+                            files[fi] = open_shard(self.files[fi])
+                        cached = ((fi, g), self._read_piece(*files[fi], g, use_threads))
+                    views.append({c: v[a:e] for c, v in cached[1].items()})
+                read[w] = (views, starts)
+            yield b, [(read[win[0]], idx) for win, idx in pieces]
 
     @staticmethod
     def _gather(win: tuple, idx: np.ndarray, out: dict[str, np.ndarray], row0: int) -> int:
@@ -295,12 +312,13 @@ class ShardDataset(IterableDataset):
         :class:`PackedBatch` items."""
         return self._stream(None, endless=False)
 
-    def _stream(self, ring, endless: bool):
+    def _stream(self, ring, endless: bool, store=None):
         """The batches of this rank and worker from (``self.epoch``, ``self.position``) on: one
         epoch, or with ``endless`` every later epoch after it (each from step 0, the worker keeping
         its stream: module doc, point 4, holds across the epoch boundary because each worker yields
         the same number of batches per epoch). With ``ring`` (a :class:`ShardLoader` worker), items
-        are references to the slot of the loader's shared ring holding the batch."""
+        are references to the slot of the loader's shared ring holding the batch; with ``store``
+        (a ``dpm_core.nn.resident.ResidentShards``), batches gathered on its device."""
         info = get_worker_info()
         W, w = (1, 0) if info is None else (info.num_workers, info.id)
         if info is not None and info.num_workers != max(self.num_workers, 1):
@@ -317,19 +335,22 @@ class ShardDataset(IterableDataset):
         m = 0                                            # batches yielded (slot m % S)
         files: dict[int, tuple] = {}                     # opened once per worker, not per epoch
         while True:
-            # a worker's row-group decode runs on its own core; threads help only the single process
-            for i, pieces in self._windows(epoch, stream, first, n_b, info is None, files):
-                k = self.k_of_step(epoch, stream_local + W * i)
-                if ring is None:
-                    buf = torch.empty(packed_layout(self.batch_size, k, self.k_max)[1], dtype=torch.uint8)
-                    self._pack(pieces, k, buf.numpy())
-                    yield PackedBatch(buf, self.batch_size, k, self.k_max)
-                else:
-                    while m - int(done[w]) >= S:          # slot m % S still unread by the main process
-                        time.sleep(2e-4)
-                    nbytes = self._pack(pieces, k, slots[w, m % S])
-                    yield _SlotRef(ring_id, w, m % S, self.batch_size, k, self.k_max, nbytes)
-                m += 1
+            if store is not None:                        # resident: gathered on its device, nothing read
+                for i, pieces in self._plan(epoch, stream, first, n_b):
+                    yield store.batch(pieces, self.k_of_step(epoch, stream_local + W * i))
+            else:   # a worker's row-group decode runs on its own core; threads help only the single process
+                for i, pieces in self._windows(epoch, stream, first, n_b, info is None, files):
+                    k = self.k_of_step(epoch, stream_local + W * i)
+                    if ring is None:
+                        buf = torch.empty(packed_layout(self.batch_size, k, self.k_max)[1], dtype=torch.uint8)
+                        self._pack(pieces, k, buf.numpy())
+                        yield PackedBatch(buf, self.batch_size, k, self.k_max)
+                    else:
+                        while m - int(done[w]) >= S:      # slot m % S still unread by the main process
+                            time.sleep(2e-4)
+                        nbytes = self._pack(pieces, k, slots[w, m % S])
+                        yield _SlotRef(ring_id, w, m % S, self.batch_size, k, self.k_max, nbytes)
+                    m += 1
             if not endless or n_b == 0:
                 return
             epoch, first = epoch + 1, 0
@@ -358,12 +379,20 @@ class ShardLoader:
     ``device`` set, yields that ShardBatch directly. Workers fill a shared ring of
     ``prefetch_factor + 2`` slots each (allocated on the first epoch, reused after). The workers
     live from the first iteration until :meth:`close`, a moved position or the loader's end,
-    like ``persistent_workers``: a training and a validation loader hold theirs at once."""
+    like ``persistent_workers``: a training and a validation loader hold theirs at once.
+
+    ``resident=device``: hold every row on that device (:class:`dpm_core.nn.resident.ResidentShards`,
+    read on the first iteration) and gather each batch there, no workers: the same batches as
+    ``num_workers=0``, each a :class:`PackedBatch` on the device."""
 
     def __init__(self, dataset: ShardDataset, num_workers: int | None = None, pin_memory: bool | None = None,
-                 prefetch_factor: int | None = None, device: str | torch.device | None = None):
+                 prefetch_factor: int | None = None, device: str | torch.device | None = None,
+                 resident: str | torch.device | None = None):
         self.dataset = dataset
         self.num_workers = dataset.num_workers if num_workers is None else int(num_workers)
+        if resident is not None and self.num_workers:
+            raise ValueError(f"ShardLoader: resident shards take no workers, got num_workers={self.num_workers}")
+        self.resident, self._store = resident, None
         dataset.num_workers = self.num_workers
         self.pin_memory = torch.cuda.is_available() if pin_memory is None else bool(pin_memory)
         self.prefetch_factor = 2 if prefetch_factor is None else int(prefetch_factor)
@@ -400,8 +429,14 @@ class ShardLoader:
         return rid, slots, done, S
 
     def _start(self):
-        """A fresh DataLoader iterator over the batches from the dataset's (epoch, position) on."""
+        """A fresh DataLoader iterator over the batches from the dataset's (epoch, position) on
+        (resident: the dataset's own stream over the device store)."""
         ds = self.dataset
+        if self.resident is not None:
+            if self._store is None:
+                from .resident import ResidentShards
+                self._store = ResidentShards(ds, self.resident)
+            return ds._stream(None, endless=True, store=self._store)
         kw, ring = {}, None
         if self.num_workers > 0:
             kw = {"prefetch_factor": self.prefetch_factor, "pin_memory": self.pin_memory}
@@ -434,7 +469,7 @@ class ShardLoader:
                 raise
             if isinstance(batch, _SlotRef):           # no pin thread (pin_memory off, or no CUDA)
                 batch = batch.materialize(pin=False)
-            elif self.num_workers == 0 and self.pin_memory:
+            elif self.num_workers == 0 and self.pin_memory and self.resident is None:
                 batch = batch.pin_memory()
             ds.position += 1
             live[1] = (ds.epoch, ds.position)

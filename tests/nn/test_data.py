@@ -217,3 +217,71 @@ def test_the_next_epoch_continues_the_same_workers_with_the_same_batches(shard_d
     again = [b.to("cpu") for b in loader]
     assert [b.n_photons.tolist() for b in again] == [b.n_photons.tolist() for b in want[5:]]
     loader.close()
+
+
+def _packed(loader, n=None):
+    """(k, the stored bytes of each section) of the loader's next batches (alignment padding
+    between the sections is left as allocated, so it is not compared)."""
+    out = []
+    for b in loader:
+        out.append((b.k, torch.cat([b.section(name).reshape(-1).view(torch.uint8)
+                                    for name in packed_layout(b.batch_size, b.k, b.k_max)[0]])))
+        if n is not None and len(out) == n:
+            break
+    return out
+
+
+@pytest.fixture(scope="module")
+def wide_shard_dir(tmp_path_factory):
+    """K_max = 40 (neighbour blocks [0,16), [16,32), [32,40)): 2 files of 70 and 57 rows."""
+    d = tmp_path_factory.mktemp("wide")
+    for i, (n, rg) in enumerate(((70, 16), (57, 25))):
+        with ShardWriter(d / f"part-{i}.parquet", k_max=40, row_group_rows=rg) as w:
+            w.write(random_rows(n, 40, seed=10 + i, first_id=100 * i))
+    return d
+
+
+@pytest.mark.parametrize("wide,k", [(False, (2, K_MAX)), (True, (5, 35)), (True, 20)])
+def test_resident_batches_are_the_streamed_ones_byte_for_byte(shard_dir, wide_shard_dir, wide, k):
+    """ResidentShards serves the batches of the streaming loader without workers: the same
+    PackedBatch bytes, K and order on every rank, over two epochs (blocks cut at the largest K
+    and at each batch's K)."""
+    d = wide_shard_dir if wide else shard_dir
+    for rank in range(2):
+        kw = dict(k=k, seed=5, rank=rank, world_size=2, shuffle_rows=24)
+        streamed = ShardLoader(ShardDataset(d, 7, **kw), num_workers=0, pin_memory=False)
+        resident = ShardLoader(ShardDataset(d, 7, **kw), resident="cpu")
+        for _ in range(2):
+            a, b = _packed(streamed), _packed(resident)
+            assert len(a) == len(b) == len(streamed) > 0
+            assert all(ka == kb and torch.equal(da, db) for (ka, da), (kb, db) in zip(a, b))
+        one = next(iter(resident))
+        assert one.data.device.type == "cpu" and isinstance(one.to("cpu"), ShardBatch)
+
+
+def test_resident_resumes_and_refuses_workers(shard_dir):
+    kw = dict(k=(2, K_MAX), seed=3, rank=1, world_size=2, shuffle_rows=50)
+    full = _packed(ShardLoader(ShardDataset(shard_dir, 8, **kw), resident="cpu"))
+    loader = ShardLoader(ShardDataset(shard_dir, 8, **kw), resident="cpu")
+    head = _packed(loader, 5)
+    loader2 = ShardLoader(ShardDataset(shard_dir, 8, **kw), resident="cpu")
+    loader2.load_state_dict(loader.state_dict())
+    rest = _packed(loader2)
+    assert len(head) + len(rest) == len(full)
+    assert all(ka == kb and torch.equal(da, db) for (ka, da), (kb, db) in zip(head + rest, full))
+    with pytest.raises(ValueError, match="resident shards take no workers"):
+        ShardLoader(ShardDataset(shard_dir, 8, k=4, num_workers=2), resident="cpu")
+    from dpm_core.nn.resident import ResidentShards
+    ds = ShardDataset(shard_dir, 8, k=4)
+    store = ResidentShards(ds, "cpu")
+    assert ResidentShards.nbytes(ds) == sum(t.numel() * t.element_size() for t in store.store.values())
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_resident_on_cuda_gathers_the_same_batches(wide_shard_dir):
+    kw = dict(k=(5, 35), seed=2, shuffle_rows=24)
+    on_cpu = _packed(ShardLoader(ShardDataset(wide_shard_dir, 7, **kw), resident="cpu"))
+    on_gpu = ShardLoader(ShardDataset(wide_shard_dir, 7, **kw), resident="cuda")
+    got = _packed(on_gpu)
+    assert next(iter(on_gpu)).data.is_cuda
+    assert all(ka == kb and torch.equal(da.cpu(), db) for (ka, da), (kb, db) in zip(got, on_cpu))
