@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Issue 14 on one GPU (Warp staged): shard writing and loader throughput at GPU size, on the
 # machine's disk and on tmpfs (/dev/shm: is the writer's limit the disk?), with the training
-# consumption rows; then the same on the tree before the loader change (4d99dbc) as the same-lease
+# consumption rows (eager and CUDA-graphed steps, fed by workers and by resident shards); then the same on the tree before the loader change (4d99dbc) as the same-lease
 # baseline, which the call carries (the device's copy has no git history). Results under $OUT.
 #   here: rm -rf .bench_base && mkdir .bench_base && git archive 4d99dbc | tar -x -C .bench_base
 #   run:  bash tools/gpu/shard.sh      (carry [".bench_base"], Warp staged as for eval.sh)
@@ -11,7 +11,7 @@ T0=$(date +%s)
 quiet() { grep -v "^Warp\|^   \|^Module"; }
 B="--device cuda --photons 4000000 --queries 262144 --rows 262144 --writer-threads 8 --load-batches 400"
 PYTHONPATH=/tmp/site:$PWD timeout 200 python3 benchmarks/shard.py $B --workers 1 4 8 12 --train-steps 200 --amp --profile \
-  2>&1 | quiet > $OUT/shard_disk.txt
+  --resident --cuda-graphs 2>&1 | quiet > $OUT/shard_disk.txt
 tail -30 $OUT/shard_disk.txt; echo "disk: $(( $(date +%s) - T0 )) s"
 PYTHONPATH=/tmp/site:$PWD timeout 120 python3 benchmarks/shard.py $B --workers 4 8 --train-steps 0 --dir /dev/shm \
   2>&1 | quiet > $OUT/shard_shm.txt
