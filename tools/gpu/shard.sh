@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Issue 14 on one GPU (Warp staged): shard writing and loader throughput at GPU size, on the
 # machine's disk and on tmpfs (/dev/shm: is the writer's limit the disk?), with the training
-# consumption rows (eager and CUDA-graphed steps, fed by workers and by resident shards); then the same on the tree before the loader change (4d99dbc) as the same-lease
+# consumption rows (the CUDA-graphed step, fed by workers and by resident shards); then the same on the tree before the loader change (4d99dbc) as the same-lease
 # baseline, which the call carries (the device's copy has no git history). Results under $OUT.
 #   here: rm -rf .bench_base && mkdir .bench_base && git archive 4d99dbc | tar -x -C .bench_base
 #   run:  bash tools/gpu/shard.sh      (carry [".bench_base"], Warp staged as for eval.sh)
