@@ -23,6 +23,10 @@ echo "fused timing: $(( $(date +%s) - T0 )) s"
 timeout 60 python3 benchmarks/train.py --device cuda --points 262144 --k 50 --arch dpm dpm_l --infer-only --amp \
   --no-compile --repeat 3 2>&1 | quiet > $OUT/eager_infer.txt
 cat $OUT/eager_infer.txt; echo "eager rows: $(( $(date +%s) - T0 )) s"
+# torch.compile of the split network, DPM K=50 (the compiled row was last measured before the split)
+timeout 120 python3 benchmarks/train.py --device cuda --points 262144 --k 50 --arch dpm --infer-only --amp \
+  --repeat 3 2>&1 | quiet > $OUT/compiled_infer.txt
+cat $OUT/compiled_infer.txt; echo "compiled rows: $(( $(date +%s) - T0 )) s"
 # TRAIN=0 leaves the training-step modes (~2 min) for a later call when device time is short
 [ "${TRAIN:-1}" = 0 ] && { echo "all (no training modes): $(( $(date +%s) - T0 )) s"; exit 0; }
 timeout 110 python3 benchmarks/train.py --device cuda --batch 2000 --points 4096 --k 50 --arch dpm --amp \
