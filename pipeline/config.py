@@ -190,8 +190,8 @@ TrainGroup = dataclasses.make_dataclass("TrainGroup", [
     ("log_every", int, field(default=50, metadata=_range(1))),   # steps per CSV row
     ("num_workers", int, field(default=0, metadata=_range(0, 256))),  # DataLoader workers per rank
     # Hold the shards' rows on the training device and gather each batch there (the same batches as
-    # streaming with 0 workers; dpm_core.nn.resident): auto = on CUDA when train + val take at most
-    # half its free memory and num_workers is 0.
+    # streaming with num_workers workers, none started; dpm_core.nn.resident): auto = on CUDA when
+    # train + val take at most half its free memory.
     ("resident", str, field(default="auto")),
     ("progress", bool, field(default=True)),  # tqdm bar on a terminal
     # Fine-tuning: start from these weights (a model.safetensors or checkpoint of the same

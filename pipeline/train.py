@@ -274,13 +274,10 @@ def _resident(t, device: str, *datasets) -> str | None:
 
     flag = str(t.resident).lower()
     need = sum(ResidentShards.nbytes(ds) for ds in datasets)
-    if flag == "true" and int(t.num_workers):
-        raise UserError(f"train.resident: true gathers batches on the device with no workers; got "
-                        f"train.num_workers={t.num_workers} (set it to 0, or resident=false)")
-    on = flag == "true" or (flag == "auto" and device.startswith("cuda") and not int(t.num_workers)
+    on = flag == "true" or (flag == "auto" and device.startswith("cuda")
                             and need <= torch.cuda.mem_get_info(torch.device(device))[0] // 2)
     if on:
-        log(NAME, f"shards resident on {device}: {need / 2**20:.1f} MiB")
+        log(NAME, f"shards resident on {device}: {need / 2**20:.1f} MiB (no loader workers)")
     return device if on else None
 
 

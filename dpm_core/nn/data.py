@@ -312,13 +312,12 @@ class ShardDataset(IterableDataset):
         :class:`PackedBatch` items."""
         return self._stream(None, endless=False)
 
-    def _stream(self, ring, endless: bool, store=None):
+    def _stream(self, ring, endless: bool):
         """The batches of this rank and worker from (``self.epoch``, ``self.position``) on: one
         epoch, or with ``endless`` every later epoch after it (each from step 0, the worker keeping
         its stream: module doc, point 4, holds across the epoch boundary because each worker yields
         the same number of batches per epoch). With ``ring`` (a :class:`ShardLoader` worker), items
-        are references to the slot of the loader's shared ring holding the batch; with ``store``
-        (a ``dpm_core.nn.resident.ResidentShards``), batches gathered on its device."""
+        are references to the slot of the loader's shared ring holding the batch."""
         info = get_worker_info()
         W, w = (1, 0) if info is None else (info.num_workers, info.id)
         if info is not None and info.num_workers != max(self.num_workers, 1):
@@ -335,25 +334,41 @@ class ShardDataset(IterableDataset):
         m = 0                                            # batches yielded (slot m % S)
         files: dict[int, tuple] = {}                     # opened once per worker, not per epoch
         while True:
-            if store is not None:                        # resident: gathered on its device, nothing read
-                for i, pieces in self._plan(epoch, stream, first, n_b):
-                    yield store.batch(pieces, self.k_of_step(epoch, stream_local + W * i))
-            else:   # a worker's row-group decode runs on its own core; threads help only the single process
-                for i, pieces in self._windows(epoch, stream, first, n_b, info is None, files):
-                    k = self.k_of_step(epoch, stream_local + W * i)
-                    if ring is None:
-                        buf = torch.empty(packed_layout(self.batch_size, k, self.k_max)[1], dtype=torch.uint8)
-                        self._pack(pieces, k, buf.numpy())
-                        yield PackedBatch(buf, self.batch_size, k, self.k_max)
-                    else:
-                        while m - int(done[w]) >= S:      # slot m % S still unread by the main process
-                            time.sleep(2e-4)
-                        nbytes = self._pack(pieces, k, slots[w, m % S])
-                        yield _SlotRef(ring_id, w, m % S, self.batch_size, k, self.k_max, nbytes)
-                    m += 1
+            # a worker's row-group decode runs on its own core; threads help only the single process
+            for i, pieces in self._windows(epoch, stream, first, n_b, info is None, files):
+                k = self.k_of_step(epoch, stream_local + W * i)
+                if ring is None:
+                    buf = torch.empty(packed_layout(self.batch_size, k, self.k_max)[1], dtype=torch.uint8)
+                    self._pack(pieces, k, buf.numpy())
+                    yield PackedBatch(buf, self.batch_size, k, self.k_max)
+                else:
+                    while m - int(done[w]) >= S:      # slot m % S still unread by the main process
+                        time.sleep(2e-4)
+                    nbytes = self._pack(pieces, k, slots[w, m % S])
+                    yield _SlotRef(ring_id, w, m % S, self.batch_size, k, self.k_max, nbytes)
+                m += 1
             if not endless or n_b == 0:
                 return
             epoch, first = epoch + 1, 0
+
+    def resident_steps(self, store, endless: bool = False):
+        """The rank's batches from (``self.epoch``, ``self.position``) on (one epoch, or every
+        later one with ``endless``), gathered from a resident store
+        (``dpm_core.nn.resident.ResidentShards``) in this process: step j is batch j // W of local
+        stream j % W, as the DataLoader takes W = ``num_workers`` workers in turn (module doc,
+        point 4), so the batches are those of streaming with W workers, and a checkpoint of either
+        resumes in the other."""
+        W, n_b = max(self.num_workers, 1), self.batches_per_worker()
+        epoch, position = self.epoch, self.position
+        while True:
+            plans = [self._plan(epoch, self.rank * W + l, max(0, -(-(position - l) // W)), n_b) for l in range(W)]
+            for step in range(position, W * n_b):
+                i, pieces = next(plans[step % W])
+                assert i == step // W, (i, step, W)
+                yield store.batch(pieces, self.k_of_step(epoch, step))
+            if not endless or n_b == 0:
+                return
+            epoch, position = epoch + 1, 0
 
 
 class _Endless(IterableDataset):
@@ -382,16 +397,15 @@ class ShardLoader:
     like ``persistent_workers``: a training and a validation loader hold theirs at once.
 
     ``resident=device``: hold every row on that device (:class:`dpm_core.nn.resident.ResidentShards`,
-    read on the first iteration) and gather each batch there, no workers: the same batches as
-    ``num_workers=0``, each a :class:`PackedBatch` on the device."""
+    read on the first iteration) and gather each batch there, in this process: the same batches
+    as streaming with ``num_workers`` workers (no worker is started), each a :class:`PackedBatch`
+    on the device."""
 
     def __init__(self, dataset: ShardDataset, num_workers: int | None = None, pin_memory: bool | None = None,
                  prefetch_factor: int | None = None, device: str | torch.device | None = None,
                  resident: str | torch.device | None = None):
         self.dataset = dataset
         self.num_workers = dataset.num_workers if num_workers is None else int(num_workers)
-        if resident is not None and self.num_workers:
-            raise ValueError(f"ShardLoader: resident shards take no workers, got num_workers={self.num_workers}")
         self.resident, self._store = resident, None
         dataset.num_workers = self.num_workers
         self.pin_memory = torch.cuda.is_available() if pin_memory is None else bool(pin_memory)
@@ -436,7 +450,7 @@ class ShardLoader:
             if self._store is None:
                 from .resident import ResidentShards
                 self._store = ResidentShards(ds, self.resident)
-            return ds._stream(None, endless=True, store=self._store)
+            return ds.resident_steps(self._store, endless=True)
         kw, ring = {}, None
         if self.num_workers > 0:
             kw = {"prefetch_factor": self.prefetch_factor, "pin_memory": self.pin_memory}

@@ -7,10 +7,10 @@ rows fit in device memory (K = 50: ~1.5 KB a row, 16M rows in 24 GB), :class:`Re
 reads every row group once into device tensors (the per-row columns and the neighbour blocks up to
 the largest K drawn) and serves each batch as ``index_select`` gathers into one
 :class:`PackedBatch` buffer on the device: no workers, no host copy per batch. The batches are the
-streaming loader's with ``num_workers=0``, byte for byte and in the same order (the same
-:meth:`ShardDataset._plan`), so checkpoints, resumption and DDP's equal batch counts carry over;
-every rank holds all rows (each epoch permutes which ones a rank reads). Use it through
-``ShardLoader(dataset, resident=device)``.
+streaming loader's with the dataset's ``num_workers``, byte for byte and in the same order (the
+same :meth:`ShardDataset._plan`, the W worker streams taken in turn), so checkpoints, resumption
+and DDP's equal batch counts carry over; every rank holds all rows (each epoch permutes which ones
+a rank reads). Use it through ``ShardLoader(dataset, resident=device)``.
 """
 
 from __future__ import annotations
@@ -32,9 +32,6 @@ class ResidentShards:
     def __init__(self, dataset, device):
         self.dataset, self.device = dataset, torch.device(device)
         ds = dataset
-        if ds.num_workers:
-            raise ValueError(f"resident shards: num_workers must be 0 (the batch order is that of one stream a "
-                             f"rank), got {ds.num_workers}")
         layout, _ = packed_layout(1, ds.k_range[1], ds.k_max)     # the sections of one row, at the largest K
         self.store = {name: torch.empty((ds.rows, *shape[1:]), dtype=_TORCH_DTYPE[dt], device=self.device)
                       for name, (_, dt, shape) in layout.items()}

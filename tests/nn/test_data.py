@@ -241,15 +241,16 @@ def wide_shard_dir(tmp_path_factory):
     return d
 
 
-@pytest.mark.parametrize("wide,k", [(False, (2, K_MAX)), (True, (5, 35)), (True, 20)])
-def test_resident_batches_are_the_streamed_ones_byte_for_byte(shard_dir, wide_shard_dir, wide, k):
-    """ResidentShards serves the batches of the streaming loader without workers: the same
-    PackedBatch bytes, K and order on every rank, over two epochs (blocks cut at the largest K
-    and at each batch's K)."""
+@pytest.mark.parametrize("wide,k,workers", [(False, (2, K_MAX), 0), (True, (5, 35), 0), (True, 20, 0),
+                                            (False, (2, K_MAX), 2)])
+def test_resident_batches_are_the_streamed_ones_byte_for_byte(shard_dir, wide_shard_dir, wide, k, workers):
+    """ResidentShards serves the batches of the streaming loader with the same num_workers (none
+    started): the same PackedBatch bytes, K and order on every rank, over two epochs (blocks cut
+    at the largest K and at each batch's K)."""
     d = wide_shard_dir if wide else shard_dir
     for rank in range(2):
-        kw = dict(k=k, seed=5, rank=rank, world_size=2, shuffle_rows=24)
-        streamed = ShardLoader(ShardDataset(d, 7, **kw), num_workers=0, pin_memory=False)
+        kw = dict(k=k, seed=5, rank=rank, world_size=2, shuffle_rows=24, num_workers=workers)
+        streamed = ShardLoader(ShardDataset(d, 7, **kw), pin_memory=False)
         resident = ShardLoader(ShardDataset(d, 7, **kw), resident="cpu")
         for _ in range(2):
             a, b = _packed(streamed), _packed(resident)
@@ -259,20 +260,27 @@ def test_resident_batches_are_the_streamed_ones_byte_for_byte(shard_dir, wide_sh
         assert one.data.device.type == "cpu" and isinstance(one.to("cpu"), ShardBatch)
 
 
-def test_resident_resumes_and_refuses_workers(shard_dir):
-    kw = dict(k=(2, K_MAX), seed=3, rank=1, world_size=2, shuffle_rows=50)
+@pytest.mark.parametrize("workers", [0, 3])
+def test_resident_resumes_where_a_streamed_run_stopped(shard_dir, workers):
+    """A resident loader resumes the position of a streaming one (and the other way round) with
+    the batches an uninterrupted run would have given."""
+    kw = dict(k=(2, K_MAX), seed=3, rank=1, world_size=2, shuffle_rows=50, num_workers=workers)
     full = _packed(ShardLoader(ShardDataset(shard_dir, 8, **kw), resident="cpu"))
-    loader = ShardLoader(ShardDataset(shard_dir, 8, **kw), resident="cpu")
-    head = _packed(loader, 5)
-    loader2 = ShardLoader(ShardDataset(shard_dir, 8, **kw), resident="cpu")
-    loader2.load_state_dict(loader.state_dict())
-    rest = _packed(loader2)
-    assert len(head) + len(rest) == len(full)
-    assert all(ka == kb and torch.equal(da, db) for (ka, da), (kb, db) in zip(head + rest, full))
-    with pytest.raises(ValueError, match="resident shards take no workers"):
-        ShardLoader(ShardDataset(shard_dir, 8, k=4, num_workers=2), resident="cpu")
+    for first, then in (({"pin_memory": False}, {"resident": "cpu"}), ({"resident": "cpu"}, {"pin_memory": False})):
+        loader = ShardLoader(ShardDataset(shard_dir, 8, **kw), **first)
+        head = _packed(loader, 5)
+        loader.close()
+        loader2 = ShardLoader(ShardDataset(shard_dir, 8, **kw), **then)
+        loader2.load_state_dict(loader.state_dict())
+        rest = _packed(loader2)
+        assert len(head) + len(rest) == len(full)
+        assert all(ka == kb and torch.equal(da, db) for (ka, da), (kb, db) in zip(head + rest, full))
+
+
+def test_resident_store_size(wide_shard_dir):
     from dpm_core.nn.resident import ResidentShards
-    ds = ShardDataset(shard_dir, 8, k=4)
+
+    ds = ShardDataset(wide_shard_dir, 8, k=(5, 35))
     store = ResidentShards(ds, "cpu")
     assert ResidentShards.nbytes(ds) == sum(t.numel() * t.element_size() for t in store.store.values())
 

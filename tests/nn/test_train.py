@@ -397,14 +397,14 @@ def pa_array(values, type_):
 
 def test_stage_with_resident_shards_trains_the_same_model(tmp_path):
     """train.resident=true (rows held on the device, here the CPU) trains through the same batches
-    as streaming: the same loss curve and weights bit for bit; with workers it is refused."""
+    as streaming: the same loss curve and weights bit for bit, with loader workers too."""
     pytest.importorskip("dpm_core.nn.data")
     from pipeline import train as stage
-    from pipeline.errors import UserError
     from safetensors.torch import load_file
 
     _write_shards(tmp_path)
-    common = ["model=dpm_any_k", "model.k_range=[4,16]", "train.batch_size=32", "train.log_every=1", "train.epochs=2"]
+    common = ["model=dpm_any_k", "model.k_range=[4,16]", "train.batch_size=32", "train.log_every=1", "train.epochs=2",
+              "train.num_workers=1"]
     for name, flag in (("streamed", "false"), ("resident", "true")):   # the same model name: the same init
         (tmp_path / name).mkdir()
         (tmp_path / name / "shards").symlink_to(tmp_path / "shards")
@@ -414,5 +414,3 @@ def test_stage_with_resident_shards_trains_the_same_model(tmp_path):
     assert [r["val_loss"] for r in _log(a)] == [r["val_loss"] for r in _log(b)]
     wa, wb = load_file(a / "model.safetensors"), load_file(b / "model.safetensors")
     assert wa.keys() == wb.keys() and all(torch.equal(wa[n], wb[n]) for n in wa)
-    with pytest.raises(UserError, match=r"train\.resident: true .*train\.num_workers=2"):
-        stage.run(_stage_cfg(tmp_path, *common, "train.name=w", "train.resident=true", "train.num_workers=2"))
