@@ -260,7 +260,7 @@ def test_resident_batches_are_the_streamed_ones_byte_for_byte(shard_dir, wide_sh
         assert one.data.device.type == "cpu" and isinstance(one.to("cpu"), ShardBatch)
 
 
-@pytest.mark.parametrize("workers", [0, 3])
+@pytest.mark.parametrize("workers", [0, 2])
 def test_resident_resumes_where_a_streamed_run_stopped(shard_dir, workers):
     """A resident loader resumes the position of a streaming one (and the other way round) with
     the batches an uninterrupted run would have given."""
