@@ -98,6 +98,15 @@ def _rng(*parts: int) -> np.random.Generator:
     return np.random.default_rng([int(p) & 0xFFFFFFFF for p in parts])
 
 
+def by_part(starts: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Window positions ``idx`` grouped by the part of the window they fall in (stable: the
+    shuffled order kept within a part), and each one's part; ``starts`` are the parts' first
+    positions. The row order of a batch, for the streaming gather and the resident one alike."""
+    part = np.searchsorted(starts, idx, side="right") - 1
+    order = np.argsort(part, kind="stable")
+    return idx[order], part[order]
+
+
 def shard_files(paths) -> list[Path]:
     """Shard files from files and/or directories (their ``*.parquet``, sorted; hidden temporaries
     of a running writer are skipped)."""
@@ -281,9 +290,7 @@ class ShardDataset(IterableDataset):
         if len(parts) == 1:
             groups = [(parts[0], idx, 0, len(idx))]
         else:
-            part = np.searchsorted(starts, idx, side="right") - 1
-            order = np.argsort(part, kind="stable")
-            idx, part = idx[order], part[order]
+            idx, part = by_part(starts, idx)
             bounds = np.searchsorted(part, np.arange(len(parts) + 1))
             groups = [(p, idx[bounds[j]:bounds[j + 1]] - starts[j], bounds[j], bounds[j + 1])
                       for j, p in enumerate(parts) if bounds[j + 1] > bounds[j]]

@@ -22,6 +22,7 @@ import torch
 
 from ..io.shards import open_shard
 from .batch import _TORCH_DTYPE, PackedBatch, packed_layout
+from .data import by_part
 
 
 class ResidentShards:
@@ -48,7 +49,7 @@ class ResidentShards:
                     v = cols[name]
                     if v.ndim == 2 and v.shape[1] != t.shape[1]:
                         v = v[:, :t.shape[1]]            # the last block cut at the largest K
-                    t[row:row + n].copy_(torch.from_numpy(np.array(v, copy=True, order="C")))  # Arrow's buffers are read-only
+                    t[row:row + n].copy_(torch.from_numpy(np.array(v, order="C")))  # a copy: Arrow's are read-only
                 self.start[(fi, g)] = row
                 row += n
 
@@ -64,9 +65,7 @@ class ResidentShards:
         streaming loader's order: within a window, grouped by part (``ShardDataset._gather``)."""
         out = []
         for (_, parts, starts), idx in pieces:
-            part = np.searchsorted(starts, idx, side="right") - 1
-            order = np.argsort(part, kind="stable")
-            idx, part = idx[order], part[order]
+            idx, part = by_part(starts, idx)
             base = np.array([self.start[(fi, g)] + a for fi, g, a, _ in parts], np.int64)
             out.append(base[part] + (idx - starts[part]))
         return np.concatenate(out) if len(out) > 1 else out[0]
