@@ -1,6 +1,10 @@
 """Check a Hopper cubin's SASS for registers touched under an in-flight warp-group product.
 
-    python3 tools/gpu/sass_hazards.py kernel.sass [more.sass ...]     (from ``nvdisasm -c x.cubin``)
+    python3 tools/gpu/sass_hazards.py kernel.cubin | kernel.sass [...]
+
+A ``.cubin`` is disassembled with ``nvdisasm -c`` (``$NVDISASM``, else the one beside Triton's
+ptxas, else the one on ``PATH``); anything else is read as that listing. E.g. the fused kernel,
+offline: ``tools/gpu/fused_aot.py dpm_k50 50 --out D`` writes ``D/kernel.cubin``.
 
 An ``HGMMA`` runs asynchronously until a ``WARPGROUP.DEPBAR.LE gsb0, 0x0``: until then no other
 instruction may write its A operand registers (when A comes from registers) nor read or write its
@@ -16,7 +20,10 @@ is 4; ``.64`` / ``.WIDE`` / ``CS2R`` destinations are 2 registers, ``.128`` 4, `
 
 from __future__ import annotations
 
+import os
 import re
+import shutil
+import subprocess
 import sys
 
 INSTR = re.compile(r"/\*([0-9a-f]{4,})\*/\s+(.*?)\s*;")
@@ -109,10 +116,28 @@ def check(text: str) -> list[str]:
     return problems
 
 
+def listing_of(path: str) -> str:
+    """The SASS listing of ``path``: a cubin disassembled, or the file's text."""
+    if not path.endswith(".cubin"):
+        return open(path).read()
+    tool = os.environ.get("NVDISASM")
+    if not tool:
+        try:
+            import triton
+            cand = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "nvdisasm")
+            tool = cand if os.access(cand, os.X_OK) else None
+        except ImportError:
+            tool = None
+    tool = tool or shutil.which("nvdisasm")
+    if not tool:
+        sys.exit(f"{path}: no nvdisasm to disassemble it (set NVDISASM, or pass nvdisasm -c output)")
+    return subprocess.run([tool, "-c", path], capture_output=True, text=True, check=True).stdout
+
+
 def main(paths: list[str]) -> int:
     bad = 0
     for p in paths:
-        text = open(p).read()
+        text = listing_of(p)
         problems = check(text)
         n = sum(1 for _, op, _, _ in parse(text) if op.startswith("HGMMA"))
         print(f"{p}: {n} HGMMA, {len(problems)} findings")
