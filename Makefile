@@ -3,7 +3,8 @@
 PY := .venv/bin/python
 STAMP := .venv/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 ARGS ?=
-# pytest processes (pytest-xdist); the tests are independent (own temporary folders, free ports)
+# pytest processes (pytest-xdist; worksteal evens out the long end-to-end tests); the tests are
+# independent (own temporary folders, free ports)
 TEST_JOBS ?= 2
 
 .PHONY: setup demo test test-all bench scenes trace gt shard train evaluate report run clean
@@ -21,10 +22,10 @@ demo: setup
 	$(PY) -m pipeline.run experiment=smoke $(ARGS)
 
 test: setup
-	$(PY) -m pytest -q -m "not slow" -n $(TEST_JOBS) $(ARGS)
+	$(PY) -m pytest -q -m "not slow" -n $(TEST_JOBS) --dist worksteal $(ARGS)
 
 test-all: setup
-	$(PY) -m pytest -q -n $(TEST_JOBS) $(ARGS)
+	$(PY) -m pytest -q -n $(TEST_JOBS) --dist worksteal $(ARGS)
 
 scenes trace gt shard train evaluate report: setup
 	$(PY) -m pipeline.$@ $(ARGS)
