@@ -50,7 +50,7 @@ NAME = "train"
 LOG_COLUMNS = ("step", "epoch", "train_loss", "val_loss", "points_per_s", "wall_s")
 # Not in the hash: they do not change the loss curve (epochs/max_steps only say where it stops, so a
 # run with more epochs resumes the checkpoint of a shorter one).
-# cuda_graphs replays the same kernels.
+# cuda_graphs replays the same kernels; resident serves the same batches (dpm_core.nn.resident).
 # init is hashed by its file's content instead of its name.
 _UNHASHED = ("checkpoint_every", "log_every", "progress", "name", "num_workers", "epochs", "max_steps",
              "time_budget_s", "cuda_graphs", "init", "resident")
