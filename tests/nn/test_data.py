@@ -282,6 +282,10 @@ def test_resident_store_size(wide_shard_dir):
 
     ds = ShardDataset(wide_shard_dir, 8, k=(5, 35))
     store = ResidentShards(ds, "cpu")
+    # 127 rows x (52 bytes of per-row columns + 35 neighbour records of 28 bytes): the last block
+    # [32, 40) is held cut at the largest K drawn
+    assert store.store["nbr_32_40"].shape == (127, 3 * 28) and "nbr_0_16" in store.store
+    assert ResidentShards.nbytes(ds) == 127 * (52 + 35 * 28)
     assert ResidentShards.nbytes(ds) == sum(t.numel() * t.element_size() for t in store.store.values())
 
 
