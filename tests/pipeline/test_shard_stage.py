@@ -81,7 +81,6 @@ def test_shard_stage_schema_counts_and_estimates(smoke_run, tmp_path):
     assert f"0 sharded, {len(scenes)} up to date" in again.stdout
 
 
-@pytest.mark.slow   # two more stage runs (~16 s on the 2-core box)
 def test_kill_mid_stage_and_rerun_gives_identical_shards(smoke_run, tmp_path):
     clean = _copy(smoke_run, tmp_path / "clean")
     killed = _copy(smoke_run, tmp_path / "killed")
