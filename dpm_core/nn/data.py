@@ -37,6 +37,10 @@ queue costs a new shared-memory segment, a copy and page faults per batch (12-20
 the 2-core dev box, more than the whole batch's gather). The slot is copied out (into pinned
 memory when ``pin_memory``) by the DataLoader's pin thread or by the loader, then handed back
 to its worker through a shared counter.
+
+``ShardLoader(dataset, resident=device)`` serves the same batches from rows held on the training
+device (:mod:`dpm_core.nn.resident`): one read of every row group, then one gather per batch
+there, for training steps faster than host workers can pack batches.
 """
 
 from __future__ import annotations
