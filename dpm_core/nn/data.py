@@ -102,6 +102,11 @@ def _rng(*parts: int) -> np.random.Generator:
     return np.random.default_rng([int(p) & 0xFFFFFFFF for p in parts])
 
 
+def _first_batch(position: int, stream_local: int, W: int) -> int:
+    """The first batch i of local stream l whose rank-level step l + W i is >= ``position``."""
+    return max(0, -(-(position - stream_local) // W))
+
+
 def by_part(starts: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Window positions ``idx`` grouped by the part of the window they fall in (stable: the
     shuffled order kept within a part), and each one's part; ``starts`` are the parts' first
@@ -338,7 +343,7 @@ class ShardDataset(IterableDataset):
         n_b = self.batches_per_worker()
         epoch, p = self.epoch, self.position
         stream_local = (w + p) % W                       # so the DataLoader's first batch is step p
-        first = max(0, -(-(p - stream_local) // W))      # first batch i with step l + W i >= p
+        first = _first_batch(p, stream_local, W)
         stream = self.rank * W + stream_local
         if ring is not None:
             ring_id, slots, done, S = ring[0], ring[1].numpy(), ring[2].numpy(), ring[3]
@@ -372,7 +377,7 @@ class ShardDataset(IterableDataset):
         W, n_b = max(self.num_workers, 1), self.batches_per_worker()
         epoch, position = self.epoch, self.position
         while True:
-            plans = [self._plan(epoch, self.rank * W + l, max(0, -(-(position - l) // W)), n_b) for l in range(W)]
+            plans = [self._plan(epoch, self.rank * W + l, _first_batch(position, l, W), n_b) for l in range(W)]
             for step in range(position, W * n_b):
                 i, pieces = next(plans[step % W])
                 assert i == step // W, (i, step, W)
