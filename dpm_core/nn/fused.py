@@ -18,7 +18,7 @@ Per tile (``M = BQ * CH`` rows; every width padded with zero weights to a power 
     w  = softplus(relu(h P2 + c2) p3 + c3),   0 on invalid rows       [M]
     sum_i w_i Phi_i per point                                         [QP, 3]  (Eqn. 2's sum)
 
-Point-level tensors have QP = max(16, BQ) rows (the rows past BQ are zero and never stored), so
+Point-level tensors have QP >= max(16, BQ) rows (64 with 4 warps; the rows past BQ are zero and never stored), so
 the context's part of the predictor's first layer is one tensor-core product per point instead
 of two per photon row and chunk: 2 of its 3 products, ~27 % of DPM's multiply-adds at K = 50,
 and (offline sm_90 compile, ``tools/gpu/fused_aot.py``) DPM K = 50 went from 255 registers with
@@ -282,9 +282,11 @@ class FusedNetwork:
     for the direct baseline (as ``Direct.forward``). ``kernel_sum`` also returns Eqn. 2's sum.
     The weights are copied at construction: a model trained further needs a new FusedNetwork.
     ``tile`` = (points per program, rows per chunk, warps) overrides ``default_tile``;
-    ``point_rows`` the rows of the point-level tensors (QP: default max(16, points per program), a
-    power of two >= the points per program; 64 = one Hopper warp-group product tile with 4 warps,
-    a diagnostic variant for the GPU defect, docs/benchmarks.md).
+    ``point_rows`` the rows of the point-level tensors (QP, a power of two >= the points per
+    program): by default 64 for 4-warp tiles (one Hopper warp-group product tile, so sm_90 gets
+    only ``wgmma`` products: the 16-row Ampere ``mma`` of the first GPU runs went with the float16
+    fault, docs/benchmarks.md) and max(16, points per program) for 8-warp ones (DPM-L, which ran
+    right with 16).
     """
 
     def __init__(self, model: torch.nn.Module, precision: str = "fp16", tile: tuple | None = None,
@@ -348,7 +350,7 @@ class FusedNetwork:
         launch passes, and what ``tools/gpu/fused_aot.py`` compiles offline."""
         bq, ch, warps = tuple(self.tile) if self.tile else default_tile(K, max(self.H1, self.H2, self.P1))
         nch = math.ceil(K / ch)
-        qp = _pow2(bq) if self.point_rows is None else int(self.point_rows)
+        qp = (max(_pow2(bq), 64) if warps == 4 else _pow2(bq)) if self.point_rows is None else int(self.point_rows)
         if qp < bq or qp & (qp - 1):
             raise ValueError(f"point_rows: expected a power of two >= {bq} (the points per program), got {qp}")
         dt = {"fp16": tl.float16, "bf16": tl.bfloat16}.get(self.precision, tl.float32)

@@ -74,11 +74,13 @@ def test_ieee_matches_eager_float32(arch, K):
 
 @pytest.mark.parametrize("arch,K", [("dpm", 50), ("dpm", 130), ("direct", 50)])
 def test_point_rows_variant_matches(arch, K):
-    """point_rows = 64 (the point-level tensors as one warp-group product tile, the GPU diagnostic
-    variant) computes the same network; a size below the points per program is refused."""
+    """point_rows = 16 (the first GPU runs' point-level tensors) and the default (64 with 4 warps,
+    one warp-group product tile) compute the same network; a size below the points per program
+    is refused."""
     m = perturbed(preset(arch))
     x, mask, flux, n = inputs(5, K, seed=K + 1)
-    base, tall = FusedNetwork(m, "ieee"), FusedNetwork(m, "ieee", point_rows=64)
+    base, tall = FusedNetwork(m, "ieee", point_rows=16), FusedNetwork(m, "ieee")
+    assert tall.launch_config(K)[0]["QP"] == 64 and base.launch_config(K)[0]["QP"] == 16
     if arch == "direct":
         assert torch.allclose(tall.context(x, mask), base.context(x, mask), rtol=1e-6, atol=1e-7)
     else:
