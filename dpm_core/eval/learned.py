@@ -54,8 +54,8 @@ def register_model(path: str | Path, ks: tuple[int, ...] = (50,), device: str = 
     one-network-for-every-K model once per K of ``ks`` (``<name>@k<K>``). Returns the names.
 
     ``fused=True`` runs the network through the fused Triton kernel (``dpm_core.nn.fused``)
-    instead of layer by layer. Experimental and off by default: on the GPU it faults or
-    differs with padded neighbourhoods at K <= 64 (docs/benchmarks.md, ``tools/gpu/fused_check.py``)."""
+    instead of layer by layer. Off by default: checked on an H100 and an H200 with Triton 3.6.0
+    only (``dpm_core.nn.fused``'s status; ``tools/gpu/fused_check.py`` checks a card)."""
     import torch
 
     from dpm_core.nn import fused as fused_kernel

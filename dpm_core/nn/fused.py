@@ -51,20 +51,21 @@ Runs on CUDA devices with Triton installed, and on the CPU under Triton's interp
 (``TRITON_INTERPRET=1``, how the tests run it; slow, for correctness only). ``supported(device)``
 says whether it can run; callers fall back to the eager model otherwise.
 
-**Status: experimental, off by default.** In the interpreter it matches the eager model in every
-case of ``tests/nn/test_fused.py``. On an H100 (Triton 3.6.0, 2026-12-17) this 2-D version matched
-with exact float32 products (``precision="ieee"``, 1.8e-7) and for DPM-L at K = 500 (8 warps,
-1.1e-3), but with float16 products faulted (illegal address) for DPM and the direct baseline at
-K = 50, padded or full neighbourhoods alike, and gave NaN for DPM at K = 500: the defect follows
-the tensor-core path. Its SASS has no register hazard around the warp-group products
-(``tools/gpu/sass_hazards.py``); ``tools/gpu/fused_diag.sh`` runs the sanitizer and the variants
-that localise it (docs/benchmarks.md, "Fused inference kernel"). The evaluation uses it only
-when asked (``evaluate.fused=true``). ``single_pass=False`` recomputes the
+**Status: checked on the GPU, off by default.** In the interpreter it matches the eager model in
+every case of ``tests/nn/test_fused.py``. On an H100 and an H200 (Triton 3.6.0, 2026-12-17) the
+4-warp tiles (DPM, the direct baseline) faulted (illegal address) or gave NaN with float16
+products when Triton lowered them to Hopper warp-group products (``wgmma``), and matched with
+those off (Ampere ``mma``; ``compile_env``): DPM K = 50 2e-4 of the peak, K = 500 9e-4, the
+direct baseline 4e-4; DPM-L's 8-warp tiles match with ``wgmma`` (5e-4). DPM at K = 50 then takes
+5.4 ms for 512x512 points on the H200 against 13.8 ms eager (docs/benchmarks.md, "Fused inference
+kernel"). The evaluation uses it when asked (``evaluate.fused=true``; ``tools/gpu/eval.sh`` turns
+it on where ``tools/gpu/fused_ok.sh`` passes on the card). ``single_pass=False`` recomputes the
 extractor in a second pass even when one chunk holds all K rows.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 
@@ -94,6 +95,31 @@ def supported(device) -> bool:
 
 def _pow2(n: int) -> int:
     return max(16, 1 << (int(n) - 1).bit_length())
+
+
+def compile_env(num_warps: int) -> dict:
+    """The environment a tile of ``num_warps`` warps compiles under: Triton's Hopper warp-group
+    products (MMA v3, ``wgmma``) off for 4-warp tiles (DPM, the direct baseline), which then take
+    Ampere ``mma``. With ``wgmma`` those kernels faulted or gave NaN on an H100 and an H200
+    (Triton 3.6.0) and matched with it off; DPM-L's 8-warp tiles matched with it, and without it
+    need more shared memory than the card has (232 KB against 227; docs/benchmarks.md, "Fused
+    inference kernel"). Triton reads the variable while it compiles and keys its disk cache on it."""
+    return {"DISABLE_MMA_V3": "1"} if num_warps == 4 else {}
+
+
+@contextlib.contextmanager
+def _environ(env: dict):
+    """``os.environ`` updated by ``env`` inside the block, restored after it."""
+    old = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 if triton is not None:
@@ -283,10 +309,9 @@ class FusedNetwork:
     The weights are copied at construction: a model trained further needs a new FusedNetwork.
     ``tile`` = (points per program, rows per chunk, warps) overrides ``default_tile``;
     ``point_rows`` the rows of the point-level tensors (QP, a power of two >= the points per
-    program): by default 64 for 4-warp tiles (one Hopper warp-group product tile, so sm_90 gets
-    only ``wgmma`` products: the 16-row Ampere ``mma`` of the first GPU runs went with the float16
-    fault, docs/benchmarks.md) and max(16, points per program) for 8-warp ones (DPM-L, which ran
-    right with 16).
+    program): by default 64 for 4-warp tiles, the configuration checked and timed on the GPU
+    (16 matched there too, its time unmeasured; docs/benchmarks.md), and max(16, points per
+    program) for 8-warp ones (DPM-L).
     """
 
     def __init__(self, model: torch.nn.Module, precision: str = "fp16", tile: tuple | None = None,
@@ -339,10 +364,11 @@ class FusedNetwork:
             return w, e, ctx
         const, options = self.launch_config(K, predict, store_w, flux is not None)
         opt = lambda t: dummy if t is None else t  # noqa: E731
-        _dpm_kernel[(triton.cdiv(B, const["BQ"]),)](
-            features.float().contiguous(), mask.to(self.mask_dtype).contiguous(),
-            opt(flux if flux is None else flux.float().contiguous()), opt(s if s is None else s.float().contiguous()),
-            *self.ext, *self.pred, self.zero_b, opt(w), opt(e), opt(ctx), B, K, **const, **options)
+        with _environ(compile_env(options["num_warps"])):   # read only where this launch compiles
+            _dpm_kernel[(triton.cdiv(B, const["BQ"]),)](
+                features.float().contiguous(), mask.to(self.mask_dtype).contiguous(),
+                opt(flux if flux is None else flux.float().contiguous()), opt(s if s is None else s.float().contiguous()),
+                *self.ext, *self.pred, self.zero_b, opt(w), opt(e), opt(ctx), B, K, **const, **options)
         return w, e, ctx
 
     def launch_config(self, K: int, predict: bool = True, store_w: bool = True, with_sum: bool = False):

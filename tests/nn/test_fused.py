@@ -9,6 +9,7 @@ the eager float32 model to float32 rounding; the tensor-core precisions to their
 from __future__ import annotations
 
 import math
+import os
 
 import pytest
 import torch
@@ -74,8 +75,8 @@ def test_ieee_matches_eager_float32(arch, K):
 
 @pytest.mark.parametrize("arch,K", [("dpm", 50), ("dpm", 130), ("direct", 50)])
 def test_point_rows_variant_matches(arch, K):
-    """point_rows = 16 (the first GPU runs' point-level tensors) and the default (64 with 4 warps,
-    one warp-group product tile) compute the same network; a size below the points per program
+    """point_rows = 16 (the first GPU runs' point-level tensors) and the default (64 with 4 warps)
+    compute the same network; a size below the points per program
     is refused."""
     m = perturbed(preset(arch))
     x, mask, flux, n = inputs(5, K, seed=K + 1)
@@ -89,6 +90,31 @@ def test_point_rows_variant_matches(arch, K):
         assert torch.allclose(w64, w, rtol=1e-6, atol=1e-7) and torch.allclose(e64, e, rtol=1e-6, atol=1e-12)
     with pytest.raises(ValueError, match="point_rows"):
         FusedNetwork(m, "ieee", tile=(2, 64, 4), point_rows=1).context(x, mask)
+
+
+def test_compile_env_turns_wgmma_off_for_4_warp_tiles_only(monkeypatch):
+    """DPM and the direct baseline (4-warp tiles) compile without Hopper warp-group products, DPM-L
+    (8 warps) with them; the variable is set only around the launch and the caller's value comes
+    back after it."""
+    dpm, dpm_l = FusedNetwork(perturbed(preset("dpm"))), FusedNetwork(perturbed(preset("dpm_l")))
+    assert fused.compile_env(dpm.launch_config(50)[1]["num_warps"]) == {"DISABLE_MMA_V3": "1"}
+    assert fused.compile_env(dpm.launch_config(500)[1]["num_warps"]) == {"DISABLE_MMA_V3": "1"}
+    assert fused.compile_env(dpm_l.launch_config(500)[1]["num_warps"]) == {}
+    seen = []
+    launch = fused._dpm_kernel.__getitem__
+
+    def spy(grid):
+        seen.append(os.environ.get("DISABLE_MMA_V3"))
+        return launch(grid)
+    monkeypatch.setattr(type(fused._dpm_kernel), "__getitem__", lambda self, grid: spy(grid))
+    monkeypatch.setenv("DISABLE_MMA_V3", "0")
+    x, mask, _, n = inputs(3, 20, seed=2)
+    FusedNetwork(perturbed(preset("dpm")), "ieee")(x, mask, n)
+    assert seen == ["1"] and os.environ["DISABLE_MMA_V3"] == "0"
+    monkeypatch.delenv("DISABLE_MMA_V3")
+    with fused._environ({"DISABLE_MMA_V3": "1"}):
+        assert os.environ["DISABLE_MMA_V3"] == "1"
+    assert "DISABLE_MMA_V3" not in os.environ
 
 
 def test_any_k_gets_its_k_and_photon_count():

@@ -1,14 +1,16 @@
 """The fused kernel (dpm_core.nn.fused) against the eager network on the GPU, one committed model:
 
     CUDA_LAUNCH_BLOCKING=1 python3 tools/gpu/fused_check.py dpm_k50 1001 50 [--tile 2 64 4] [--point-rows 64]
-        [--precision fp16] [--multi-pass] [--full] [--mask-dtype int8|float32|uint8] [--tol 0.01]
+        [--precision fp16] [--multi-pass] [--full] [--mask-dtype int8|float32|uint8] [--wgmma] [--tol 0.01]
 
 B points with K photons each, random valid counts 0..K (padded neighbourhoods; ``--full``: all K
 valid), random features in [-1, 1]. Prints the largest difference from the float32 eager model
 and the eager output's peak, or the error. Run each model in its own process: an illegal address
-ends the CUDA context. ``tools/gpu/fused_diag.sh`` runs the variants that localise a failure.
-On 2026-12-16 (H200, Triton 3.6.0, commit 6c64a58) this faulted or differed (0.4-0.8 of the peak)
-for every K = 50 case and passed for dpm_k500 (K = 500, 1 x 128-row chunks).
+ends the CUDA context. ``--wgmma`` compiles every tile with Triton's Hopper warp-group products
+(``fused.compile_env`` turns them off for 4-warp tiles): how the defect of 2026-12-16/17
+reproduces (H100 and H200, Triton 3.6.0: illegal address for dpm_k50 and direct_k50_l2, NaN for
+dpm_k500; with them off all three match, docs/benchmarks.md "Fused inference kernel"). Run it
+with a fresh ``TRITON_CACHE_DIR``: Triton's disk cache is keyed on the variable, not on this flag.
 """
 
 import argparse
@@ -16,6 +18,7 @@ import sys
 
 import torch
 
+from dpm_core.nn import fused
 from dpm_core.nn.checkpoint import load_model
 from dpm_core.nn.fused import FusedNetwork
 from dpm_core.nn.models import direct_log_scale
@@ -31,8 +34,11 @@ ap.add_argument("--multi-pass", action="store_true")
 ap.add_argument("--full", action="store_true")
 ap.add_argument("--mask-dtype", default="int8")
 ap.add_argument("--device", default="cuda")
+ap.add_argument("--wgmma", action="store_true", help="Hopper warp-group products for every tile (reproduces the defect)")
 ap.add_argument("--tol", type=float, help="exit 1 unless max |fused - eager| <= tol x the eager peak")
 a = ap.parse_args()
+if a.wgmma:
+    fused.compile_env = lambda num_warps: {}
 dev, B, K = a.device, a.B, a.K
 m, _ = load_model(f"data/models/{a.name}/model.safetensors", device=dev)
 g = torch.Generator(device=dev).manual_seed(0)

@@ -3,7 +3,7 @@
 # staging call of a session): the fused kernel checked against the eager networks on padded
 # neighbourhoods (tools/gpu/fused_check.py, within 1% of the peak), its timing at 512x512 points,
 # the eager network's rows (one pass, and the evaluation's chunks), then the training-step modes at batch 2000, K = 50 (`legacy` is the same-run baseline). If a
-# check fails, tools/gpu/fused_diag.sh localises it. Results under $OUT; /tmp/fused_ok holds
+# check fails, tools/gpu/fused_check.py's options localise it. Results under $OUT; /tmp/fused_ok holds
 # true/false for a later `FUSED=$(cat /tmp/fused_ok) bash tools/gpu/eval.sh` on the same machine.
 #   run: [TRAIN=0] bash tools/gpu/nn.sh        (PYTHONPATH=/tmp/site holds hydra etc., as in eval.sh)
 set -u
@@ -12,13 +12,12 @@ T0=$(date +%s)
 quiet() { grep -v "^Warp\|^   "; }
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee $OUT/card.txt
 python3 -c "import triton, torch; print('triton', triton.__version__, 'torch', torch.__version__)" | tee -a $OUT/card.txt
-ok=$(bash tools/gpu/fused_ok.sh); cat $OUT/fused_check.txt
+bash tools/gpu/fused_ok.sh > /dev/null; cat $OUT/fused_check.txt
 echo "checks: $(( $(date +%s) - T0 )) s"
 timeout 60 python3 benchmarks/train.py --device cuda --points 262144 --k 50 500 --arch dpm dpm_l --fused-only \
   --precisions fp16 --repeat 3 2>&1 | quiet > $OUT/fused_bench.txt
 tail -14 $OUT/fused_bench.txt
 echo "fused timing: $(( $(date +%s) - T0 )) s"
-[ $ok = true ] || { SANITIZER=0 timeout 90 bash tools/gpu/fused_diag.sh > /dev/null 2>&1; cat $OUT/fused_diag.txt; }
 # the eager network after the split first predictor layer (78c952f), one pass and the evaluation's chunks
 timeout 60 python3 benchmarks/train.py --device cuda --points 262144 --k 50 --arch dpm dpm_l --infer-only --amp \
   --no-compile --repeat 3 2>&1 | quiet > $OUT/eager_infer.txt
