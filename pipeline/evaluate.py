@@ -293,8 +293,10 @@ def run(cfg: DictConfig) -> None:
     pool = make_pool(resolve_workers(int(e.workers), device))
     try:
         done = _run_scenes(stage, todo, e, settings, methods, pool, hw)
-    finally:
-        pool.shutdown(wait=True)
+    except BaseException:   # a stop (SIGINT, a time limit) drops the stopped scene's queued scoring
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
     _combine(stage)
     stage.finish(hardware=hw)
     log(NAME, f"{done} evaluated, {len(todo) - done} up to date -> {stage.out / 'eval'}")

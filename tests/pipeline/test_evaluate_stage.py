@@ -304,3 +304,36 @@ def test_worker_processes_give_the_same_rows_and_images(tiny, tmp_path):
         got[workers] = ([{k: v for k, v in r.items() if not k.startswith("t_")} for r in rows], files)
     assert got[0][0] == got[2][0] and len(got[0][0]) == 2
     assert got[0][1] == got[2][1] and len(got[0][1]) == 1 + 2 * 2
+
+
+def _sleep(s):
+    import time
+
+    time.sleep(s)
+
+
+def test_a_stop_does_not_wait_for_queued_scoring(tiny, tmp_path, monkeypatch):
+    """A stop (SIGINT from a time limit) mid-scene ends the stage at once: the stopped scene's
+    scoring still queued in the worker processes is dropped, not waited for (an H200 run waited
+    70-100 s and lost its report)."""
+    import shutil
+    import time
+
+    from pipeline import evaluate
+
+    out, scene = tiny
+    dst = tmp_path / "stop"
+    shutil.copytree(out / "scenes", dst / "scenes")
+    cfg = make_cfg(dst, scene, {**EVAL, "methods": ["pm_cone"], "time_budgets_s": [], "photon_budgets": [3000],
+                                "calibration_s": 0.0, "workers": 1})
+
+    def stopped(stage, todo, e, settings, methods, pool, hw):
+        for _ in range(4):
+            pool.submit(_sleep, 30)   # one running, three queued
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(evaluate, "_run_scenes", stopped)
+    t0 = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        evaluate.run(cfg)
+    assert time.monotonic() - t0 < 25    # not the 4 x 30 s the queue holds

@@ -58,7 +58,7 @@ METRICS=${METRICS:-$(python3 -c "import flip_evaluator" 2>/dev/null && echo "[re
 echo "metrics: $METRICS" | tee -a $OUT/timing.txt
 T=$(date +%s)
 LEFT=$(( LIMIT_S - ($(date +%s) - T0) - 75 ))   # 75 s kept for report + tar
-timeout --signal=INT $LEFT python3 -m pipeline.evaluate device=$DEVICE paths.out=$R "evaluate.models=$MODELS" \
+timeout --signal=INT --kill-after=20 $LEFT python3 -m pipeline.evaluate device=$DEVICE paths.out=$R "evaluate.models=$MODELS" \
   'evaluate.time_budgets_s=[0.1,1.0]' 'evaluate.photon_budgets=[15000,1500000]' "evaluate.metrics=$METRICS" $EVAL_ARGS 2>&1 | quiet | tee $OUT/evaluate.log
 mark "evaluate (limit $LEFT s)" $T
 
