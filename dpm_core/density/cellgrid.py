@@ -7,6 +7,10 @@ contiguous and a thread scanning it streams through consecutive addresses; ``ids
 slot back to the caller's index. The grid covers the box without wrapping (``grid_layout``), the
 cell ranges double as the photon-count grid of the kNN pilot radius, and a query can skip cells
 by their distance (``cell_min_dist2`` / ``cell_max_dist2``) because it knows the cell boxes.
+Blocks of ``SUPER``^3 cells ("super-cells") carry their photon count, so a ring walk skips an
+empty block, or one wholly outside its ring, with one test instead of 64 (``super_*``): a shading
+point far from every photon (a deck beside a pool whose caustic map lights only the pool floor)
+otherwise loops over every cell of its search box, ~(2R/w)^3 of them.
 Photons outside the box are clamped into the edge cells, whose boxes are open outward, so the
 skipping stays exact for any photons (the box only decides how well they spread over cells).
 
@@ -24,6 +28,7 @@ import warp as wp
 wp.set_module_options({"enable_backward": False})  # nothing is differentiated: half the generated code
 
 INF32 = float(np.float32(np.inf))
+SUPER = wp.constant(4)   # cells per super-cell edge (4: the fewest loop steps on water_pool, 8 is worse)
 
 
 @wp.struct
@@ -38,6 +43,8 @@ class CellGrid:
     position: wp.array(dtype=wp.vec4)  # [P] sorted positions (w unused)
     normal: wp.array(dtype=wp.vec3)  # [P] sorted normals
     ids: wp.array(dtype=int)  # [P] sorted slot -> caller's photon index
+    sdims: wp.vec3i  # super-cells per axis, ceil(dims / SUPER)
+    super_count: wp.array(dtype=int)  # [super-cells] photons in each block of SUPER^3 cells
 
 
 @wp.func
@@ -108,6 +115,36 @@ def cell_max_dist2(g: CellGrid, x: wp.vec3, a: int, b: int, c: int):
     return dx * dx + dy * dy + dz * dz
 
 
+@wp.func
+def super_index(g: CellGrid, A: int, B: int, C: int):
+    return (A * g.sdims[1] + B) * g.sdims[2] + C
+
+
+@wp.func
+def super_min_dist2(g: CellGrid, x: wp.vec3, A: int, B: int, C: int):
+    """Squared distance from x to super-cell (A, B, C): the box of its cells (each grown by
+    ``pad``, edge cells open outward), so no photon of any of its cells is closer."""
+    a1 = wp.min(A * SUPER + SUPER - 1, g.dims[0] - 1)
+    b1 = wp.min(B * SUPER + SUPER - 1, g.dims[1] - 1)
+    c1 = wp.min(C * SUPER + SUPER - 1, g.dims[2] - 1)
+    dx = axis_gap(x[0], cell_lo(g, 0, A * SUPER), cell_hi(g, 0, a1))
+    dy = axis_gap(x[1], cell_lo(g, 1, B * SUPER), cell_hi(g, 1, b1))
+    dz = axis_gap(x[2], cell_lo(g, 2, C * SUPER), cell_hi(g, 2, c1))
+    return dx * dx + dy * dy + dz * dz
+
+
+@wp.func
+def super_max_dist2(g: CellGrid, x: wp.vec3, A: int, B: int, C: int):
+    """Squared distance from x to the farthest point of super-cell (A, B, C) (as above)."""
+    a1 = wp.min(A * SUPER + SUPER - 1, g.dims[0] - 1)
+    b1 = wp.min(B * SUPER + SUPER - 1, g.dims[1] - 1)
+    c1 = wp.min(C * SUPER + SUPER - 1, g.dims[2] - 1)
+    dx = wp.max(wp.abs(x[0] - cell_lo(g, 0, A * SUPER)), wp.abs(cell_hi(g, 0, a1) - x[0]))
+    dy = wp.max(wp.abs(x[1] - cell_lo(g, 1, B * SUPER)), wp.abs(cell_hi(g, 1, b1) - x[1]))
+    dz = wp.max(wp.abs(x[2] - cell_lo(g, 2, C * SUPER)), wp.abs(cell_hi(g, 2, c1) - x[2]))
+    return dx * dx + dy * dy + dz * dz
+
+
 @wp.kernel
 def bbox_kernel(points: wp.array(dtype=wp.vec3), n: int, stride: int, lo: wp.array(dtype=float),
                 hi: wp.array(dtype=float)):
@@ -153,6 +190,18 @@ def _cell_ranges_kernel(keys: wp.array(dtype=int), n: int, cell_start: wp.array(
 
 
 @wp.kernel
+def _super_count_kernel(cell_start: wp.array(dtype=int), cell_end: wp.array(dtype=int), dims: wp.vec3i,
+                        sdims: wp.vec3i, super_count: wp.array(dtype=int)):
+    cell = wp.tid()
+    n = cell_end[cell] - cell_start[cell]
+    if n > 0:
+        c = cell % dims[2]
+        b = (cell // dims[2]) % dims[1]
+        a = cell // (dims[1] * dims[2])
+        wp.atomic_add(super_count, ((a // SUPER) * sdims[1] + b // SUPER) * sdims[2] + c // SUPER, n)
+
+
+@wp.kernel
 def _gather_sorted_kernel(vals: wp.array(dtype=int), points: wp.array(dtype=wp.vec3),
                           normals: wp.array(dtype=wp.vec3), position: wp.array(dtype=wp.vec4),
                           normal: wp.array(dtype=wp.vec3), ids: wp.array(dtype=int)):
@@ -187,7 +236,13 @@ def build_cell_grid(points: wp.array, normals: wp.array, lo, hi, cell_width: flo
     ids = wp.empty(P, dtype=wp.int32, device=device)
     wp.launch(_gather_sorted_kernel, dim=P, device=device, inputs=[vals, points, normals],
               outputs=[position, normal, ids])
+    sdims = tuple(-(-int(d) // int(SUPER)) for d in dims)
+    super_count = wp.zeros(int(np.prod(sdims)), dtype=wp.int32, device=device)
+    wp.launch(_super_count_kernel, dim=n_cells, device=device,
+              inputs=[cell_start, cell_end, wdims, wp.vec3i(*sdims)], outputs=[super_count])
     g = CellGrid()
+    g.sdims = wp.vec3i(*sdims)
+    g.super_count = super_count
     g.lo = wlo
     g.w = float(cell_width)
     g.inv_w = 1.0 / float(cell_width)
@@ -253,6 +308,6 @@ def cell_width_floor(lo, hi) -> float:
     return float(max(1e-7 * max(float(np.max(np.asarray(hi) - np.asarray(lo))), 1e-30), 1e-30))
 
 
-__all__ = ["CellGrid", "bbox_device", "build_cell_grid", "cell_coord", "cell_index", "cell_max_dist2",
+__all__ = ["SUPER", "CellGrid", "bbox_device", "build_cell_grid", "cell_coord", "cell_index", "cell_max_dist2",
            "cell_min_dist2", "cell_range_hi", "cell_range_lo", "cell_width_floor", "grid_layout",
-           "max_grid_cells", "photon_bbox"]
+           "max_grid_cells", "photon_bbox", "super_index", "super_max_dist2", "super_min_dist2"]

@@ -13,7 +13,9 @@ Two implementations give the same neighbours (up to float32 rounding of near-tie
 
 * ``method="hashgrid"`` (the default, ``"auto"``, on every device) -- Warp over a uniform grid of
   cells (``cellgrid``): the photons sorted by cell, a pilot radius read from the photon counts
-  around the point, then rings grown until K are found (``search``). Two variants of the walk:
+  around the point, then rings grown until K are found (``search``), each walked by blocks of
+  4^3 cells that skip empty space (a point far from every photon no longer loops over every cell
+  between). Two variants of the walk:
   ``thread`` (one thread per query, ``knn_thread``; the CPU path) and ``warp`` (one CUDA warp
   per query, ``knn_warp``; the CUDA default for K <= ``knn_warp.max_warp_k()``). Both are exact:
   every photon inside the final ring is examined and every dropped one is farther than K kept.

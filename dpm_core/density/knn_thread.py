@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import warp as wp
 
-from dpm_core.density.cellgrid import CellGrid, cell_index, cell_range_hi, cell_range_lo
-from dpm_core.density.search import next_ring, pilot_radius, ring_skips_cell, same_side, search_limit
+from dpm_core.density.cellgrid import SUPER, CellGrid, cell_index, cell_range_hi, cell_range_lo
+from dpm_core.density.search import (next_ring, pilot_radius, ring_skips_cell, ring_skips_super, same_side,
+                                     search_limit)
 
 wp.set_module_options({"enable_backward": False})  # nothing is differentiated: half the generated code
 
@@ -89,7 +90,8 @@ def collect_rings(g: CellGrid, x: wp.vec3, n_q: wp.vec3, k: int, max_radius: flo
     ring by ring, until k are found or the ring covers the search limit; returns how many the
     row holds (> k possible: the k nearest are among them). Each ring visits the cells of its
     box except those wholly beyond the ring (or the k-th distance) and those wholly inside the
-    previous ring (already examined)."""
+    previous ring (already examined), by super-cells: an empty one, or one wholly outside the
+    ring, is skipped with its SUPER^3 cells."""
     cap = buf_d.shape[1]
     m = int(0)
     r_stop = search_limit(x, box_lo, box_hi, max_radius)
@@ -100,25 +102,34 @@ def collect_rings(g: CellGrid, x: wp.vec3, n_q: wp.vec3, k: int, max_radius: flo
         hi2 = r * r
         c0 = cell_range_lo(g, x, r)
         c1 = cell_range_hi(g, x, r)
-        for a in range(c0[0], c1[0] + 1):
-            for b in range(c0[1], c1[1] + 1):
-                for c in range(c0[2], c1[2] + 1):
-                    if ring_skips_cell(g, x, a, b, c, lo2, wp.min(hi2, top)):
-                        continue
-                    cell = cell_index(g, a, b, c)
-                    for j in range(g.cell_start[cell], g.cell_end[cell]):
-                        p4 = g.position[j]
-                        x_i = wp.vec3(p4[0], p4[1], p4[2])
-                        d = wp.length_sq(x_i - x)
-                        if d >= lo2 and d < hi2 and d < top:
-                            if same_side(x, n_q, x_i, g.normal[j], plane_tolerance):
-                                if m == cap:
-                                    top = select_smallest(buf_d, buf_i, q, m, k)
-                                    m = k
-                                if d < top:
-                                    buf_d[q, m] = d
-                                    buf_i[q, m] = g.ids[j]
-                                    m += 1
+        s0 = wp.vec3i(c0[0] // SUPER, c0[1] // SUPER, c0[2] // SUPER)
+        nb = c1[1] // SUPER - s0[1] + 1
+        nc = c1[2] // SUPER - s0[2] + 1
+        for t in range((c1[0] // SUPER - s0[0] + 1) * nb * nc):   # the box's super-cells, flat
+            A = s0[0] + t // (nb * nc)
+            B = s0[1] + (t // nc) % nb
+            C = s0[2] + t % nc
+            if ring_skips_super(g, x, A, B, C, lo2, wp.min(hi2, top)):
+                continue
+            for a in range(wp.max(c0[0], A * SUPER), wp.min(c1[0], A * SUPER + SUPER - 1) + 1):
+                for b in range(wp.max(c0[1], B * SUPER), wp.min(c1[1], B * SUPER + SUPER - 1) + 1):
+                    for c in range(wp.max(c0[2], C * SUPER), wp.min(c1[2], C * SUPER + SUPER - 1) + 1):
+                        if ring_skips_cell(g, x, a, b, c, lo2, wp.min(hi2, top)):
+                            continue
+                        cell = cell_index(g, a, b, c)
+                        for j in range(g.cell_start[cell], g.cell_end[cell]):
+                            p4 = g.position[j]
+                            x_i = wp.vec3(p4[0], p4[1], p4[2])
+                            d = wp.length_sq(x_i - x)
+                            if d >= lo2 and d < hi2 and d < top:
+                                if same_side(x, n_q, x_i, g.normal[j], plane_tolerance):
+                                    if m == cap:
+                                        top = select_smallest(buf_d, buf_i, q, m, k)
+                                        m = k
+                                    if d < top:
+                                        buf_d[q, m] = d
+                                        buf_i[q, m] = g.ids[j]
+                                        m += 1
         if m >= k or r >= r_stop:
             break
         lo2 = hi2

@@ -30,8 +30,8 @@ per cap.
 # No `from __future__ import annotations`: wp.func_native reads the stubs' return annotations as types.
 import warp as wp
 
-from dpm_core.density.cellgrid import CellGrid, cell_index, cell_range_hi, cell_range_lo
-from dpm_core.density.search import next_ring, pilot_radius, ring_skips_cell, search_limit
+from dpm_core.density.cellgrid import SUPER, CellGrid, cell_index, cell_range_hi, cell_range_lo
+from dpm_core.density.search import next_ring, pilot_radius, ring_skips_cell, ring_skips_super, search_limit
 
 wp.set_module_options({"enable_backward": False})  # nothing is differentiated: half the generated code
 
@@ -280,23 +280,32 @@ def knn_warp_kernel(g: CellGrid, query_position: wp.array(dtype=wp.vec3),
             c1 = cell_range_hi(g, x, r)
             run_s = int(0)
             run_e = int(0)
-            for a in range(c0[0], c1[0] + 1):
-                for b in range(c0[1], c1[1] + 1):
-                    top = warp_top(buf, cap)
-                    for c in range(c0[2], c1[2] + 1):
-                        if ring_skips_cell(g, x, a, b, c, lo2, wp.min(hi2, top)):
-                            continue
-                        cell = cell_index(g, a, b, c)
-                        s = g.cell_start[cell]
-                        e = g.cell_end[cell]
-                        if e > s:
-                            # cells are stored in key order: extend the run while contiguous
-                            if s != run_e:
-                                if run_e > run_s:
-                                    warp_collect(buf, cap, k, run_s, run_e, g.position, g.normal, g.ids,
-                                                 x, n_q, lo2, hi2, plane_tolerance)
-                                run_s = s
-                            run_e = e
+            s0 = wp.vec3i(c0[0] // SUPER, c0[1] // SUPER, c0[2] // SUPER)
+            nb = c1[1] // SUPER - s0[1] + 1
+            nc = c1[2] // SUPER - s0[2] + 1
+            for t in range((c1[0] // SUPER - s0[0] + 1) * nb * nc):   # the box's super-cells, flat
+                A = s0[0] + t // (nb * nc)
+                B = s0[1] + (t // nc) % nb
+                C = s0[2] + t % nc
+                if ring_skips_super(g, x, A, B, C, lo2, wp.min(hi2, warp_top(buf, cap))):
+                    continue
+                for a in range(wp.max(c0[0], A * SUPER), wp.min(c1[0], A * SUPER + SUPER - 1) + 1):
+                    for b in range(wp.max(c0[1], B * SUPER), wp.min(c1[1], B * SUPER + SUPER - 1) + 1):
+                        top = warp_top(buf, cap)
+                        for c in range(wp.max(c0[2], C * SUPER), wp.min(c1[2], C * SUPER + SUPER - 1) + 1):
+                            if ring_skips_cell(g, x, a, b, c, lo2, wp.min(hi2, top)):
+                                continue
+                            cell = cell_index(g, a, b, c)
+                            s = g.cell_start[cell]
+                            e = g.cell_end[cell]
+                            if e > s:
+                                # cells are stored in key order: extend the run while contiguous
+                                if s != run_e:
+                                    if run_e > run_s:
+                                        warp_collect(buf, cap, k, run_s, run_e, g.position, g.normal, g.ids,
+                                                     x, n_q, lo2, hi2, plane_tolerance)
+                                    run_s = s
+                                run_e = e
             if run_e > run_s:
                 warp_collect(buf, cap, k, run_s, run_e, g.position, g.normal, g.ids, x, n_q, lo2, hi2,
                              plane_tolerance)

@@ -4,7 +4,8 @@ Both kNN kernels (``knn_thread`` one thread per shading point, ``knn_warp`` one 
 shading point) walk the same rings over a ``cellgrid.CellGrid``: start at a pilot radius read from
 the photon counts around the point, visit the cells of the ring's box that may hold photons of
 the annulus ``r_prev <= d < r``, grow the ring while fewer than K were found. The helpers of that
-walk live here so that neither variant imports the other; the side-of-surface rule is here too,
+walk live here so that neither variant imports the other (a ring's box is walked by super-cells,
+``ring_skips_super``, then by the cells of those it keeps, ``ring_skips_cell``); the side-of-surface rule is here too,
 because the progressive gathers (``progressive``) apply the same one.
 
 Host side: ``estimate_cell_width`` sizes the grid from a subsample of the photons.
@@ -18,7 +19,8 @@ import numpy as np
 import warp as wp
 
 from dpm_core.density.cellgrid import (CellGrid, bbox_device, cell_index, cell_max_dist2, cell_min_dist2,
-                                       cell_range_hi, cell_range_lo)
+                                       cell_range_hi, cell_range_lo, super_index, super_max_dist2,
+                                       super_min_dist2)
 
 wp.set_module_options({"enable_backward": False})  # nothing is differentiated: half the generated code
 
@@ -49,6 +51,16 @@ def ring_skips_cell(g: CellGrid, x: wp.vec3, a: int, b: int, c: int, lo2: float,
     the K-th distance, passed as hi2 once known) or wholly inside the previous ring. The factors
     keep a cell whose bound ties the radius within float rounding."""
     return cell_min_dist2(g, x, a, b, c) > hi2 * 1.00001 or cell_max_dist2(g, x, a, b, c) < lo2 * 0.99999
+
+
+@wp.func
+def ring_skips_super(g: CellGrid, x: wp.vec3, A: int, B: int, C: int, lo2: float, hi2: float):
+    """Super-cell (A, B, C) holds no photon with lo2 <= d^2 < hi2 from x: empty, or its box is
+    wholly beyond the ring or wholly inside the previous ring. Its box is the union of its cells'
+    boxes, so it is skipped only where ``ring_skips_cell`` would skip every one of its cells."""
+    if g.super_count[super_index(g, A, B, C)] == 0:
+        return True
+    return super_min_dist2(g, x, A, B, C) > hi2 * 1.00001 or super_max_dist2(g, x, A, B, C) < lo2 * 0.99999
 
 
 @wp.func
@@ -131,5 +143,5 @@ def estimate_cell_width(points: wp.array, k: int, n_sample: int = 1024, n_probe:
     return float(np.clip(r, extent / 4096.0, extent)), lo, hi
 
 
-__all__ = ["KNN_SAMPLE_NEIGHBOURS", "estimate_cell_width", "next_ring", "pilot_radius", "ring_skips_cell",
-           "same_side", "search_limit", "subsample_knn_kernel"]
+__all__ = ["KNN_SAMPLE_NEIGHBOURS", "estimate_cell_width", "next_ring", "pilot_radius",
+           "ring_skips_cell", "ring_skips_super", "same_side", "search_limit", "subsample_knn_kernel"]

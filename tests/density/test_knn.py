@@ -9,8 +9,8 @@ import pytest
 import warp as wp
 
 from dpm_core.density import KnnResult, KnnTuning, knn, knn_hashgrid, knn_kdtree
-from dpm_core.density.cellgrid import (CellGrid, build_cell_grid, cell_coord, cell_index, cell_max_dist2,
-                                       cell_min_dist2, grid_layout)
+from dpm_core.density.cellgrid import (SUPER, CellGrid, build_cell_grid, cell_coord, cell_index, cell_max_dist2,
+                                       cell_min_dist2, grid_layout, super_max_dist2, super_min_dist2)
 from dpm_core.density.knn_thread import buffer_capacity
 from density_helpers import plane_photons, up
 
@@ -333,6 +333,64 @@ def test_cell_grid_bounds_hold_for_photons_outside_the_box(rng):
     wp.launch(_cell_bounds_probe, dim=(40, 3000), inputs=[cells, wp.array(x, dtype=wp.vec3)], outputs=[ok])
     assert ok.numpy().all()
     assert sorted(cells.ids.numpy()) == list(range(3000))
+
+
+@wp.kernel
+def _super_bounds_probe(g: CellGrid, x: wp.array(dtype=wp.vec3), ok: wp.array(dtype=int)):
+    i, j = wp.tid()  # query i against sorted photon j: inside its super-cell's distance bounds
+    p4 = g.position[j]
+    p = wp.vec3(p4[0], p4[1], p4[2])
+    A = cell_coord(p[0], g.lo[0], g.inv_w, g.dims[0]) // SUPER
+    B = cell_coord(p[1], g.lo[1], g.inv_w, g.dims[1]) // SUPER
+    C = cell_coord(p[2], g.lo[2], g.inv_w, g.dims[2]) // SUPER
+    d = wp.length_sq(p - x[i])
+    ok[i * g.position.shape[0] + j] = int(super_min_dist2(g, x[i], A, B, C) <= d
+                                          and d <= super_max_dist2(g, x[i], A, B, C))
+
+
+def test_super_cells_count_every_photon_and_bound_its_distance(rng):
+    """The super-cell level the ring walk skips by: each block of SUPER^3 cells counts exactly the
+    photons of its cells (dims not a multiple of SUPER: partial blocks at the far faces), and its
+    distance bounds hold for every photon in it, photons clamped in from outside the box too."""
+    pp = rng.uniform(-1.0, 1.0, (6000, 3)).astype(np.float32)
+    pp = pp[(pp[:, 0] < -0.2) | (pp[:, 0] > 0.4)][:3000]           # a slab wider than a block is empty
+    pn = np.tile(np.float32([0, 0, 1]), (3000, 1))
+    lo, hi = np.array([-0.5, -0.5, -0.2]), np.array([0.5, 0.4, 0.3])
+    dims, w = grid_layout(lo, hi, 0.07)
+    assert any(d % SUPER for d in dims)
+    cells = build_cell_grid(wp.array(pp, dtype=wp.vec3), wp.array(pn, dtype=wp.vec3), lo, hi, w, dims)
+    n = (cells.cell_end.numpy() - cells.cell_start.numpy()).reshape(dims)
+    sd = tuple(-(-d // SUPER) for d in dims)
+    assert tuple(cells.sdims) == sd
+    padded = np.zeros(tuple(s * SUPER for s in sd), np.int64)
+    padded[: dims[0], : dims[1], : dims[2]] = n
+    expect = padded.reshape(sd[0], SUPER, sd[1], SUPER, sd[2], SUPER).sum((1, 3, 5))
+    np.testing.assert_array_equal(cells.super_count.numpy().reshape(sd), expect)
+    assert expect.sum() == 3000 and (expect == 0).any()
+    x = rng.uniform(-1.5, 1.5, (40, 3)).astype(np.float32)
+    ok = wp.zeros(40 * 3000, dtype=int)
+    wp.launch(_super_bounds_probe, dim=(40, 3000), inputs=[cells, wp.array(x, dtype=wp.vec3)], outputs=[ok])
+    assert ok.numpy().all()
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize("k", [1, 8, 50])
+def test_queries_far_from_every_photon_in_a_deep_grid(rng, k, variant):
+    """The case the super-cells are for (a deck beside a lit pool floor): photons on a patch of a
+    floor and on a far wall, so the grid is deep in every axis and mostly empty; half the queries
+    on the floor beyond the patch, many cells from every same-side photon. Exact against cKDTree."""
+    floor, _ = plane_photons(rng, 6000, half=0.3)                   # z = 0, facing +z
+    wall = np.column_stack([rng.uniform(-2, 2, 1500), np.full(1500, 2.0), rng.uniform(0, 3, 1500)])
+    pp = np.concatenate([floor, wall]).astype(np.float32)
+    pn = np.concatenate([up(6000), np.tile(np.float32([0, -1, 0]), (1500, 1))]).astype(np.float32)
+    near, _ = plane_photons(rng, 100, half=0.3)
+    far = np.column_stack([rng.uniform(-2, 2, 100), rng.uniform(-2, 1.5, 100), np.zeros(100)])
+    far = far[np.abs(far).max(1) > 0.8]
+    qp = np.concatenate([near, far]).astype(np.float32)
+    g, t = both(qp, up(len(qp)), pp, pn, k, variant)
+    assert_same_neighbours(g, t, qp, pp)
+    assert (g.count == k).all()
+    assert (pn[g.index][..., 2] > 0).all()                          # only the floor's photons
 
 
 def test_gather_neighbours_numpy_torch_warp(rng):
