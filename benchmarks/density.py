@@ -14,7 +14,8 @@ default variant: ``warp`` on CUDA, one warp per query with its buffer in shared 
 ``thread`` on CPU, each thread with its row of a candidate buffer); on CUDA the ``thread``
 variant and any tuning rows asked for (``dpm_core.density.KnnTuning``) are timed on the same
 data, with the fraction of indices identical to the default's (differences are float32 distance
-ties). ``--variants`` rows are also timed on the sparse room. Baselines of earlier code: run this
+ties). ``--variants`` rows are also timed on the sparse room. The pool deck (``make_pool_deck``)
+times the default kNN where half the queries are far from every same-side photon. Baselines of earlier code: run this
 script from a checkout of that commit in the same session (docs/benchmarks.md does).
 """
 
@@ -68,6 +69,30 @@ def make_sparse_room(seed: int = 0, n_photons: int = 5000, side: int = 64):
     g = np.linspace(0.05, 4.95, side)
     qx, qz = np.meshgrid(g, g)
     qp = np.c_[qx.ravel(), np.zeros(qx.size), qz.ravel()]
+    qn = np.tile([0.0, 1.0, 0.0], (len(qp), 1))
+    return [a.astype(np.float32) for a in (qp, qn, pp, pn)]
+
+
+def make_pool_deck(n_queries: int, n_photons: int, seed: int = 0):
+    """Half the queries far from every same-side photon, in a grid deep in every axis (the
+    evaluation's water_pool): a lit pool floor (2 x 2 m at y = 0, normal +y, 90% of the photons,
+    60% of those in a caustic) and its walls (x = +-1, 0 <= y <= 0.6, facing in); queries on a
+    regular grid over 3.2 x 3.2 m, on the floor inside the pool and on the deck (y = 0.6, facing
+    up) outside it, whose nearest same-side photons lie on the floor >= 0.6 m away."""
+    rng = np.random.default_rng(seed)
+    nf = int(0.9 * n_photons)
+    nc = int(0.6 * nf)
+    floor = np.concatenate([np.clip(rng.normal(0.0, 0.2, (nc, 2)), -1, 1), rng.uniform(-1, 1, (nf - nc, 2))])
+    nw = n_photons - nf
+    side_x = np.where(rng.random(nw) < 0.5, -1.0, 1.0)
+    pp = np.concatenate([np.c_[floor[:, 0], np.zeros(nf), floor[:, 1]],
+                         np.c_[side_x, rng.uniform(0, 0.6, nw), rng.uniform(-1, 1, nw)]])
+    pn = np.concatenate([np.tile([0.0, 1.0, 0.0], (nf, 1)), np.c_[-side_x, np.zeros(nw), np.zeros(nw)]])
+    side = int(round(math.sqrt(n_queries)))
+    g = np.linspace(-1.6, 1.6, side)
+    qx, qz = np.meshgrid(g, g)
+    deck = (np.abs(qx) > 1) | (np.abs(qz) > 1)
+    qp = np.c_[qx.ravel(), np.where(deck, 0.6, 0.0).ravel(), qz.ravel()]
     qn = np.tile([0.0, 1.0, 0.0], (len(qp), 1))
     return [a.astype(np.float32) for a in (qp, qn, pp, pn)]
 
@@ -192,6 +217,12 @@ def main(argv=None):
         for c in args.variants:
             t, _ = timed(lambda: knn_hashgrid(*sq, k, tuning=KnnTuning(variant=c)), device, args.repeat)
             rows.append((f"kNN hashgrid K={k}, sparse room variant={c}", t, ""))
+
+    dk = [d(a) for a in make_pool_deck(Q, P)]
+    for k in args.k:
+        t, _ = timed(lambda: knn(*dk, k, method="hashgrid"), device, args.repeat)
+        rows.append((f"kNN hashgrid K={k}, pool deck ({Q} queries, 61% on the dark deck)", t, f"{Q / t / 1e6:.3g} Mquery/s"))
+    del dk
 
     # PPM: radius ~ the K-th neighbour radius of the first K, one fresh photon map per pass
     rows.append(ppm_row(wqp, wqn, wpp, wflux, wpn, r_ppm, args.ppm_passes, device))
