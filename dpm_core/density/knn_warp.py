@@ -30,8 +30,9 @@ per cap.
 # No `from __future__ import annotations`: wp.func_native reads the stubs' return annotations as types.
 import warp as wp
 
-from dpm_core.density.cellgrid import SUPER, CellGrid, cell_index, cell_range_hi, cell_range_lo
-from dpm_core.density.search import next_ring, pilot_radius, ring_skips_cell, ring_skips_super, search_limit
+from dpm_core.density.cellgrid import CellGrid, cell_index, cell_range_hi, cell_range_lo
+from dpm_core.density.search import (box_supers, next_ring, pilot_radius, ring_skips_cell, ring_skips_super,
+                                     search_limit, super_at, super_cells_hi, super_cells_lo)
 
 wp.set_module_options({"enable_backward": False})  # nothing is differentiated: half the generated code
 
@@ -280,19 +281,17 @@ def knn_warp_kernel(g: CellGrid, query_position: wp.array(dtype=wp.vec3),
             c1 = cell_range_hi(g, x, r)
             run_s = int(0)
             run_e = int(0)
-            s0 = wp.vec3i(c0[0] // SUPER, c0[1] // SUPER, c0[2] // SUPER)
-            nb = c1[1] // SUPER - s0[1] + 1
-            nc = c1[2] // SUPER - s0[2] + 1
-            for t in range((c1[0] // SUPER - s0[0] + 1) * nb * nc):   # the box's super-cells, flat
-                A = s0[0] + t // (nb * nc)
-                B = s0[1] + (t // nc) % nb
-                C = s0[2] + t % nc
-                if ring_skips_super(g, x, A, B, C, lo2, wp.min(hi2, warp_top(buf, cap))):
+            n = box_supers(c0, c1)
+            for t in range(n[0] * n[1] * n[2]):   # the box's super-cells, flat
+                sc = super_at(c0, n, t)
+                if ring_skips_super(g, x, sc[0], sc[1], sc[2], lo2, wp.min(hi2, warp_top(buf, cap))):
                     continue
-                for a in range(wp.max(c0[0], A * SUPER), wp.min(c1[0], A * SUPER + SUPER - 1) + 1):
-                    for b in range(wp.max(c0[1], B * SUPER), wp.min(c1[1], B * SUPER + SUPER - 1) + 1):
+                a0 = super_cells_lo(c0, sc)
+                a1 = super_cells_hi(c1, sc)
+                for a in range(a0[0], a1[0] + 1):
+                    for b in range(a0[1], a1[1] + 1):
                         top = warp_top(buf, cap)
-                        for c in range(wp.max(c0[2], C * SUPER), wp.min(c1[2], C * SUPER + SUPER - 1) + 1):
+                        for c in range(a0[2], a1[2] + 1):
                             if ring_skips_cell(g, x, a, b, c, lo2, wp.min(hi2, top)):
                                 continue
                             cell = cell_index(g, a, b, c)

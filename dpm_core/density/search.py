@@ -18,7 +18,7 @@ import math
 import numpy as np
 import warp as wp
 
-from dpm_core.density.cellgrid import (CellGrid, bbox_device, cell_index, cell_max_dist2, cell_min_dist2,
+from dpm_core.density.cellgrid import (SUPER, CellGrid, bbox_device, cell_index, cell_max_dist2, cell_min_dist2,
                                        cell_range_hi, cell_range_lo, super_index, super_max_dist2,
                                        super_min_dist2)
 
@@ -61,6 +61,33 @@ def ring_skips_super(g: CellGrid, x: wp.vec3, A: int, B: int, C: int, lo2: float
     if g.super_count[super_index(g, A, B, C)] == 0:
         return True
     return super_min_dist2(g, x, A, B, C) > hi2 * 1.00001 or super_max_dist2(g, x, A, B, C) < lo2 * 0.99999
+
+
+@wp.func
+def box_supers(c0: wp.vec3i, c1: wp.vec3i):
+    """Super-cells per axis over the cell box [c0, c1] (inclusive); walked flat, t < n0 n1 n2."""
+    return wp.vec3i(c1[0] // SUPER - c0[0] // SUPER + 1, c1[1] // SUPER - c0[1] // SUPER + 1,
+                    c1[2] // SUPER - c0[2] // SUPER + 1)
+
+
+@wp.func
+def super_at(c0: wp.vec3i, n: wp.vec3i, t: int):
+    """Super-cell (A, B, C) number t of the box's ``box_supers`` = n, C fastest."""
+    return wp.vec3i(c0[0] // SUPER + t // (n[1] * n[2]), c0[1] // SUPER + (t // n[2]) % n[1],
+                    c0[2] // SUPER + t % n[2])
+
+
+@wp.func
+def super_cells_lo(c0: wp.vec3i, s: wp.vec3i):
+    """First cell (per axis) of super-cell s inside the box from c0."""
+    return wp.vec3i(wp.max(c0[0], s[0] * SUPER), wp.max(c0[1], s[1] * SUPER), wp.max(c0[2], s[2] * SUPER))
+
+
+@wp.func
+def super_cells_hi(c1: wp.vec3i, s: wp.vec3i):
+    """Last cell (per axis, inclusive) of super-cell s inside the box up to c1."""
+    return wp.vec3i(wp.min(c1[0], s[0] * SUPER + SUPER - 1), wp.min(c1[1], s[1] * SUPER + SUPER - 1),
+                    wp.min(c1[2], s[2] * SUPER + SUPER - 1))
 
 
 @wp.func
@@ -143,5 +170,6 @@ def estimate_cell_width(points: wp.array, k: int, n_sample: int = 1024, n_probe:
     return float(np.clip(r, extent / 4096.0, extent)), lo, hi
 
 
-__all__ = ["KNN_SAMPLE_NEIGHBOURS", "estimate_cell_width", "next_ring", "pilot_radius",
-           "ring_skips_cell", "ring_skips_super", "same_side", "search_limit", "subsample_knn_kernel"]
+__all__ = ["KNN_SAMPLE_NEIGHBOURS", "box_supers", "estimate_cell_width", "next_ring", "pilot_radius",
+           "ring_skips_cell", "ring_skips_super", "same_side", "search_limit", "subsample_knn_kernel", "super_at", "super_cells_hi",
+           "super_cells_lo"]
