@@ -134,7 +134,7 @@ class _Inline:
     def submit(self, fn, *args):
         return self._Done(fn(*args))
 
-    def shutdown(self, wait=True):
+    def shutdown(self, wait=True, cancel_futures=False):
         pass
 
 
