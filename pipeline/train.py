@@ -272,17 +272,17 @@ def _resident(t, device: str, *datasets) -> str | None:
     stream them."""
     from dpm_core.nn.resident import ResidentShards
 
-    flag = str(t.resident).lower()
     need = sum(ResidentShards.nbytes(ds) for ds in datasets)
-    on = flag == "true" or (flag == "auto" and device.startswith("cuda")
-                            and need <= torch.cuda.mem_get_info(torch.device(device))[0] // 2)
+    on = _auto(t.resident, device) and (str(t.resident).lower() == "true"   # auto: only if it fits
+                                        or need <= torch.cuda.mem_get_info(torch.device(device))[0] // 2)
     if on:
         log(NAME, f"shards resident on {device}: {need / 2**20:.1f} MiB (no loader workers)")
     return device if on else None
 
 
 def _auto(flag, device: str) -> bool:
-    """train.amp / compile / cuda_graphs: true, false, or auto (on for CUDA, off on the CPU)."""
+    """train.amp / compile / cuda_graphs / resident: true, false, or auto (on for CUDA, off on the
+    CPU; resident's auto also needs the rows to fit, ``_resident``)."""
     flag = str(flag).lower()   # one of the three: config.validate checked it
     return device.startswith("cuda") if flag == "auto" else flag == "true"
 
