@@ -107,6 +107,12 @@ def compile_env(num_warps: int) -> dict:
     return {"DISABLE_MMA_V3": "1"} if num_warps == 4 else {}
 
 
+def compiling(num_warps: int):
+    """The block a tile of ``num_warps`` warps launches (or compiles, ``tools/gpu/fused_aot.py``)
+    in: ``compile_env`` set, the caller's environment back after it."""
+    return _environ(compile_env(num_warps))
+
+
 @contextlib.contextmanager
 def _environ(env: dict):
     """``os.environ`` updated by ``env`` inside the block, restored after it."""
@@ -364,7 +370,7 @@ class FusedNetwork:
             return w, e, ctx
         const, options = self.launch_config(K, predict, store_w, flux is not None)
         opt = lambda t: dummy if t is None else t  # noqa: E731
-        with _environ(compile_env(options["num_warps"])):   # read only where this launch compiles
+        with compiling(options["num_warps"]):   # read only where this launch compiles
             _dpm_kernel[(triton.cdiv(B, const["BQ"]),)](
                 features.float().contiguous(), mask.to(self.mask_dtype).contiguous(),
                 opt(flux if flux is None else flux.float().contiguous()), opt(s if s is None else s.float().contiguous()),

@@ -48,7 +48,7 @@ sig.update({k: "constexpr" for k in const})
 names = list(sig)
 src = ASTSource(fn=fused._dpm_kernel, signature=sig, constexprs={(names.index(k),): v for k, v in const.items()},
                 attrs={(i,): [["tt.divisibility", 16]] for i in range(len(ptrs))})
-with fused._environ(fused.compile_env(warps)):   # as the launch compiles it
+with fused.compiling(warps):   # as the launch compiles it
     k = triton.compile(src, target=GPUTarget("cuda", a.arch, 32), options=options)
 out = Path(a.out or tempfile.mkdtemp(prefix="fused_aot_"))
 out.mkdir(parents=True, exist_ok=True)
