@@ -5,7 +5,7 @@
 # the eager network's rows (one pass, and the evaluation's chunks), then the training-step modes at batch 2000, K = 50 (`legacy` is the same-run baseline). If a
 # check fails, tools/gpu/fused_check.py's options localise it. Results under $OUT; /tmp/fused_ok holds
 # true/false for a later `FUSED=$(cat /tmp/fused_ok) bash tools/gpu/eval.sh` on the same machine.
-#   run: [TRAIN=0] bash tools/gpu/nn.sh        (PYTHONPATH=/tmp/site holds hydra etc., as in eval.sh)
+#   run: [TRAIN=0] [ROWS=0] bash tools/gpu/nn.sh        (PYTHONPATH=/tmp/site holds hydra etc., as in eval.sh)
 set -u
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 T0=$(date +%s)
@@ -18,6 +18,9 @@ timeout 60 python3 benchmarks/train.py --device cuda --points 262144 --k 50 500 
   --precisions fp16 --repeat 3 2>&1 | quiet > $OUT/fused_bench.txt
 tail -14 $OUT/fused_bench.txt
 echo "fused timing: $(( $(date +%s) - T0 )) s"
+# ROWS=0 stops here: the eager and compiled rows below were measured on 2026-12-17 (H200) and only
+# need rerunning after a change to the eager network
+[ "${ROWS:-1}" = 0 ] && { echo "all (checks and fused timing only): $(( $(date +%s) - T0 )) s"; exit 0; }
 # the eager network after the split first predictor layer (78c952f), one pass and the evaluation's chunks
 timeout 60 python3 benchmarks/train.py --device cuda --points 262144 --k 50 --arch dpm dpm_l --infer-only --amp \
   --no-compile --repeat 3 2>&1 | quiet > $OUT/eager_infer.txt
