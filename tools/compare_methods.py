@@ -1,11 +1,19 @@
 """Pairwise comparisons of an evaluation's methods, as quoted in the README and docs/results:
 
     python3 tools/compare_methods.py docs/results/h200_512/metrics.csv [--pairs A:B ...]
+    python3 tools/compare_methods.py NEW.csv --against docs/results/h200_512/metrics.csv
+
 
 For each pair (A against B) over the (scene, budget) cases both have: the median and range of
 relMSE(A) / relMSE(B), of PSNR(A) - PSNR(B), and the cases where A has the lower relMSE. Then,
 per case, which method has the lowest relMSE (and FLIP, SSIM), and the best learned method's
 relMSE over the best classical one's. Reads the stage's metrics.csv (``pipeline.evaluate``).
+
+``--against`` instead checks that a rerun reproduces an earlier run: the photon-budget rows (the
+same seeds give the same photons on every card, and the kNN is exact, so every metric should
+agree to rounding; time budgets store as many photons as the card traces in the time) of the
+(scene, method) pairs both files have, listing every row whose metrics differ by more than
+``--rtol``. Exits 1 if one does.
 """
 
 from __future__ import annotations
@@ -50,12 +58,36 @@ def best(cases: dict, metric: str = "relmse", higher: bool = False) -> dict:
     return {c: pick(m, key=lambda n: m[n][metric]) for c, m in cases.items()}
 
 
+def disagreements(new: dict, old: dict, kind: str = "photons", rtol: float = 1e-6) -> tuple[int, list]:
+    """(rows compared, [(scene, budget, method, metric, new, old)] where |new - old| > rtol |old|)
+    over the ``kind`` budgets and methods both runs have; NaN equals NaN (a metric not scored)."""
+    n, bad = 0, []
+    for case in sorted(set(new) & set(old)):
+        if not case[1].startswith(kind + " "):
+            continue
+        for m in sorted(set(new[case]) & set(old[case])):
+            n += 1
+            for k in ("relmse", "psnr", "ssim", "flip"):
+                x, y = new[case][m][k], old[case][m][k]
+                if not (x == y or (x != x and y != y) or abs(x - y) <= rtol * abs(y)):
+                    bad.append((*case, m, k, x, y))
+    return n, bad
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("metrics")
     ap.add_argument("--pairs", nargs="+", default=PAIRS, help="A:B, A compared against B")
+    ap.add_argument("--against", metavar="OLD.csv", help="check the photon-budget rows against an earlier run")
+    ap.add_argument("--rtol", type=float, default=1e-6)
     a = ap.parse_args()
     cases = load(a.metrics)
+    if a.against:
+        n, bad = disagreements(cases, load(a.against), rtol=a.rtol)
+        for row in bad:
+            print("differs: {} | {} | {} | {}: {:.9g} against {:.9g}".format(*row))
+        print(f"{n} photon-budget rows compared, {len({r[:3] for r in bad})} differ (rtol {a.rtol:g})")
+        raise SystemExit(1 if bad or not n else 0)
     print(f"{len(cases)} (scene, budget) cases, scenes: {', '.join(sorted({s for s, _ in cases}))}\n")
     print("| comparison | relMSE ratio, median (range) | PSNR difference, median (range) | cases with lower relMSE |")
     print("|---|---|---|---|")

@@ -47,3 +47,24 @@ def test_pair_statistics_and_best_methods(tmp_path):
     assert "| A vs B | 0.50 (0.50-2.00) |" in out and "| 3/4 |" in out
     assert "best by relmse: a learned method in 3 of 4 cases" in out
     assert "median 0.50 (0.50-2.00)" in out
+
+
+def test_against_flags_only_the_photon_rows_that_changed(tmp_path):
+    old = table(tmp_path)
+    rows = list(csv.DictReader(old.open()))
+    for r in rows:
+        if r["scene"] == "s2" and r["method"] == "B":
+            r["relmse"] = str(float(r["relmse"]) * 1.01)   # s2's two budgets: one photon row, one time row
+    new = tmp_path / "new.csv"
+    with new.open("w", newline="") as f:
+        w = csv.DictWriter(f, COLS)
+        w.writeheader()
+        w.writerows(rows)
+    n, bad = cm.disagreements(cm.load(str(new)), cm.load(str(old)))
+    assert n == 4                                                    # 2 scenes x 2 methods at 15000 photons
+    assert [(b[0], b[2], b[3]) for b in bad] == [("s2", "B", "relmse")]   # the time row is not compared
+    assert cm.disagreements(cm.load(str(old)), cm.load(str(old))) == (4, [])
+    run = lambda *a: subprocess.run([sys.executable, str(TOOL), *map(str, a)], capture_output=True, text=True)  # noqa: E731
+    r = run(new, "--against", old)
+    assert r.returncode == 1 and "1 differ" in r.stdout and "differs: s2 | photons 15000 | B | relmse" in r.stdout
+    assert run(old, "--against", old).returncode == 0
