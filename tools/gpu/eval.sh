@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Issue 16 on one GPU, one device command: the six evaluation scenes (512x512) -> G-buffers ->
 # ground truth -> evaluate (every classical method and the committed networks, data/models/) ->
-# report; wall time per stage printed and written to $OUT/timing.txt; results tarred under $OUT
+# report -> the photon-budget rows checked against the committed run's (REF); wall time per stage
+# printed and written to $OUT/timing.txt; results tarred under $OUT
 # (at most 8 files come back: 3 logs + up to 5 tar parts of 15 MB).
 #
 #   run: bash tools/gpu/eval.sh        (device: PYTHONPATH=/tmp/site holds the staged packages)
@@ -65,6 +66,12 @@ mark "evaluate (limit $LEFT s)" $T
 T=$(date +%s)
 python3 -m pipeline.report paths.out=$R 2>&1 | quiet | tail -3 | tee -a $OUT/evaluate.log
 mark "report" $T
+
+# a rerun's photon-budget rows must equal the committed run's (same seeds, exact kNN): any row that
+# differs is listed (REF= another metrics.csv, or REF= to skip)
+REF=${REF-docs/results/h200_512/metrics.csv}
+[ -n "$REF" ] && [ -f "$R/eval/metrics.csv" ] && python3 tools/compare_methods.py $R/eval/metrics.csv --against $REF \
+  | awk 'NR <= 10 || /rows compared/' | tee -a $OUT/timing.txt
 
 T=$(date +%s)
 (cd $R && tar -cf - eval/report.md eval/report.html eval/*.csv eval/*.parquet eval/*/curves.png eval/*/grid.png \
