@@ -58,14 +58,18 @@ def best(cases: dict, metric: str = "relmse", higher: bool = False) -> dict:
     return {c: pick(m, key=lambda n: m[n][metric]) for c, m in cases.items()}
 
 
-def disagreements(new: dict, old: dict, kind: str = "photons", rtol: float = 1e-6) -> tuple[int, list]:
+def disagreements(new: dict, old: dict, kind: str = "photons", rtol: float = 1e-6,
+                  families: set | None = None) -> tuple[int, list]:
     """(rows compared, [(scene, budget, method, metric, new, old)] where |new - old| > rtol |old|)
-    over the ``kind`` budgets and methods both runs have; NaN equals NaN (a metric not scored)."""
+    over the ``kind`` budgets and methods both runs have (of ``families``, if given); NaN equals
+    NaN (a metric not scored)."""
     n, bad = 0, []
     for case in sorted(set(new) & set(old)):
         if not case[1].startswith(kind + " "):
             continue
         for m in sorted(set(new[case]) & set(old[case])):
+            if families and new[case][m]["family"] not in families:
+                continue
             n += 1
             for k in ("relmse", "psnr", "ssim", "flip"):
                 x, y = new[case][m][k], old[case][m][k]
@@ -80,10 +84,11 @@ def main() -> None:
     ap.add_argument("--pairs", nargs="+", default=PAIRS, help="A:B, A compared against B")
     ap.add_argument("--against", metavar="OLD.csv", help="check the photon-budget rows against an earlier run")
     ap.add_argument("--rtol", type=float, default=1e-6)
+    ap.add_argument("--families", nargs="+", help="with --against: only these (pm, progressive, learned)")
     a = ap.parse_args()
     cases = load(a.metrics)
     if a.against:
-        n, bad = disagreements(cases, load(a.against), rtol=a.rtol)
+        n, bad = disagreements(cases, load(a.against), rtol=a.rtol, families=set(a.families or ()))
         for row in bad:
             print("differs: {} | {} | {} | {}: {:.9g} against {:.9g}".format(*row))
         print(f"{n} photon-budget rows compared, {len({r[:3] for r in bad})} differ (rtol {a.rtol:g})")

@@ -64,6 +64,7 @@ def test_against_flags_only_the_photon_rows_that_changed(tmp_path):
     assert n == 4                                                    # 2 scenes x 2 methods at 15000 photons
     assert [(b[0], b[2], b[3]) for b in bad] == [("s2", "B", "relmse")]   # the time row is not compared
     assert cm.disagreements(cm.load(str(old)), cm.load(str(old))) == (4, [])
+    assert cm.disagreements(cm.load(str(new)), cm.load(str(old)), families={"learned"}) == (2, [])  # A only
     run = lambda *a: subprocess.run([sys.executable, str(TOOL), *map(str, a)], capture_output=True, text=True)  # noqa: E731
     r = run(new, "--against", old)
     assert r.returncode == 1 and "1 differ" in r.stdout and "differs: s2 | photons 15000 | B | relmse" in r.stdout

@@ -68,9 +68,11 @@ python3 -m pipeline.report paths.out=$R 2>&1 | quiet | tail -3 | tee -a $OUT/eva
 mark "report" $T
 
 # a rerun's photon-budget rows must equal the committed run's (same seeds, exact kNN): any row that
-# differs is listed (REF= another metrics.csv, or REF= to skip)
+# differs is listed (REF= another metrics.csv, or REF= to skip); the committed run is eager, so
+# with the fused kernel only the classical rows are expected to agree
 REF=${REF-docs/results/h200_512/metrics.csv}
-[ -n "$REF" ] && [ -f "$R/eval/metrics.csv" ] && python3 tools/compare_methods.py $R/eval/metrics.csv --against $REF \
+FAM=$([ "$FUSED" = true ] && echo "--families pm progressive")
+[ -n "$REF" ] && [ -f "$R/eval/metrics.csv" ] && python3 tools/compare_methods.py $R/eval/metrics.csv --against $REF $FAM \
   | awk 'NR <= 10 || /rows compared/' | tee -a $OUT/timing.txt
 
 T=$(date +%s)
