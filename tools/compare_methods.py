@@ -3,7 +3,6 @@
     python3 tools/compare_methods.py docs/results/h200_512/metrics.csv [--pairs A:B ...]
     python3 tools/compare_methods.py NEW.csv --against docs/results/h200_512/metrics.csv
 
-
 For each pair (A against B) over the (scene, budget) cases both have: the median and range of
 relMSE(A) / relMSE(B), of PSNR(A) - PSNR(B), and the cases where A has the lower relMSE. Then,
 per case, which method has the lowest relMSE (and FLIP, SSIM), and the best learned method's
