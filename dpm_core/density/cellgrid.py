@@ -96,53 +96,66 @@ def cell_hi(g: CellGrid, axis: int, a: int):
 
 
 @wp.func
-def cell_min_dist2(g: CellGrid, x: wp.vec3, a: int, b: int, c: int):
-    """Squared distance from x to cell (a, b, c) (its box grown by ``pad``, edge cells open to
-    infinity outward): no photon of the cell is closer, wherever the photons lie."""
-    dx = axis_gap(x[0], cell_lo(g, 0, a), cell_hi(g, 0, a))
-    dy = axis_gap(x[1], cell_lo(g, 1, b), cell_hi(g, 1, b))
-    dz = axis_gap(x[2], cell_lo(g, 2, c), cell_hi(g, 2, c))
+def span_min_dist2(g: CellGrid, x: wp.vec3, c0: wp.vec3i, c1: wp.vec3i):
+    """Squared distance from x to the box of cells c0..c1 (inclusive; each grown by ``pad``, edge
+    cells open to infinity outward): no photon of those cells is closer, wherever they lie."""
+    dx = axis_gap(x[0], cell_lo(g, 0, c0[0]), cell_hi(g, 0, c1[0]))
+    dy = axis_gap(x[1], cell_lo(g, 1, c0[1]), cell_hi(g, 1, c1[1]))
+    dz = axis_gap(x[2], cell_lo(g, 2, c0[2]), cell_hi(g, 2, c1[2]))
     return dx * dx + dy * dy + dz * dz
+
+
+@wp.func
+def span_max_dist2(g: CellGrid, x: wp.vec3, c0: wp.vec3i, c1: wp.vec3i):
+    """Squared distance from x to the farthest point of the box of cells c0..c1 (as above; inf
+    where it holds an edge cell): no photon of those cells is farther."""
+    dx = wp.max(wp.abs(x[0] - cell_lo(g, 0, c0[0])), wp.abs(cell_hi(g, 0, c1[0]) - x[0]))
+    dy = wp.max(wp.abs(x[1] - cell_lo(g, 1, c0[1])), wp.abs(cell_hi(g, 1, c1[1]) - x[1]))
+    dz = wp.max(wp.abs(x[2] - cell_lo(g, 2, c0[2])), wp.abs(cell_hi(g, 2, c1[2]) - x[2]))
+    return dx * dx + dy * dy + dz * dz
+
+
+@wp.func
+def cell_min_dist2(g: CellGrid, x: wp.vec3, a: int, b: int, c: int):
+    """Squared distance from x to cell (a, b, c) (``span_min_dist2`` of the one cell)."""
+    return span_min_dist2(g, x, wp.vec3i(a, b, c), wp.vec3i(a, b, c))
 
 
 @wp.func
 def cell_max_dist2(g: CellGrid, x: wp.vec3, a: int, b: int, c: int):
-    """Squared distance from x to the farthest point of cell (a, b, c) (as above; inf for an
-    edge cell): no photon of the cell is farther."""
-    dx = wp.max(wp.abs(x[0] - cell_lo(g, 0, a)), wp.abs(cell_hi(g, 0, a) - x[0]))
-    dy = wp.max(wp.abs(x[1] - cell_lo(g, 1, b)), wp.abs(cell_hi(g, 1, b) - x[1]))
-    dz = wp.max(wp.abs(x[2] - cell_lo(g, 2, c)), wp.abs(cell_hi(g, 2, c) - x[2]))
-    return dx * dx + dy * dy + dz * dz
+    """Squared distance from x to the farthest point of cell (a, b, c) (``span_max_dist2``)."""
+    return span_max_dist2(g, x, wp.vec3i(a, b, c), wp.vec3i(a, b, c))
+
+
+@wp.func
+def super_key(sdims: wp.vec3i, A: int, B: int, C: int):
+    """Index of super-cell (A, B, C) in ``super_count``."""
+    return (A * sdims[1] + B) * sdims[2] + C
 
 
 @wp.func
 def super_index(g: CellGrid, A: int, B: int, C: int):
-    return (A * g.sdims[1] + B) * g.sdims[2] + C
+    return super_key(g.sdims, A, B, C)
+
+
+@wp.func
+def super_last_cell(g: CellGrid, A: int, B: int, C: int):
+    """The last cell (inclusive, per axis) of super-cell (A, B, C); its first is SUPER (A, B, C)."""
+    return wp.vec3i(wp.min(A * SUPER + SUPER - 1, g.dims[0] - 1), wp.min(B * SUPER + SUPER - 1, g.dims[1] - 1),
+                    wp.min(C * SUPER + SUPER - 1, g.dims[2] - 1))
 
 
 @wp.func
 def super_min_dist2(g: CellGrid, x: wp.vec3, A: int, B: int, C: int):
-    """Squared distance from x to super-cell (A, B, C): the box of its cells (each grown by
-    ``pad``, edge cells open outward), so no photon of any of its cells is closer."""
-    a1 = wp.min(A * SUPER + SUPER - 1, g.dims[0] - 1)
-    b1 = wp.min(B * SUPER + SUPER - 1, g.dims[1] - 1)
-    c1 = wp.min(C * SUPER + SUPER - 1, g.dims[2] - 1)
-    dx = axis_gap(x[0], cell_lo(g, 0, A * SUPER), cell_hi(g, 0, a1))
-    dy = axis_gap(x[1], cell_lo(g, 1, B * SUPER), cell_hi(g, 1, b1))
-    dz = axis_gap(x[2], cell_lo(g, 2, C * SUPER), cell_hi(g, 2, c1))
-    return dx * dx + dy * dy + dz * dz
+    """Squared distance from x to super-cell (A, B, C), the box of its cells: no photon of any of
+    its cells is closer."""
+    return span_min_dist2(g, x, wp.vec3i(A * SUPER, B * SUPER, C * SUPER), super_last_cell(g, A, B, C))
 
 
 @wp.func
 def super_max_dist2(g: CellGrid, x: wp.vec3, A: int, B: int, C: int):
     """Squared distance from x to the farthest point of super-cell (A, B, C) (as above)."""
-    a1 = wp.min(A * SUPER + SUPER - 1, g.dims[0] - 1)
-    b1 = wp.min(B * SUPER + SUPER - 1, g.dims[1] - 1)
-    c1 = wp.min(C * SUPER + SUPER - 1, g.dims[2] - 1)
-    dx = wp.max(wp.abs(x[0] - cell_lo(g, 0, A * SUPER)), wp.abs(cell_hi(g, 0, a1) - x[0]))
-    dy = wp.max(wp.abs(x[1] - cell_lo(g, 1, B * SUPER)), wp.abs(cell_hi(g, 1, b1) - x[1]))
-    dz = wp.max(wp.abs(x[2] - cell_lo(g, 2, C * SUPER)), wp.abs(cell_hi(g, 2, c1) - x[2]))
-    return dx * dx + dy * dy + dz * dz
+    return span_max_dist2(g, x, wp.vec3i(A * SUPER, B * SUPER, C * SUPER), super_last_cell(g, A, B, C))
 
 
 @wp.kernel
@@ -198,7 +211,7 @@ def _super_count_kernel(cell_start: wp.array(dtype=int), cell_end: wp.array(dtyp
         c = cell % dims[2]
         b = (cell // dims[2]) % dims[1]
         a = cell // (dims[1] * dims[2])
-        wp.atomic_add(super_count, ((a // SUPER) * sdims[1] + b // SUPER) * sdims[2] + c // SUPER, n)
+        wp.atomic_add(super_count, super_key(sdims, a // SUPER, b // SUPER, c // SUPER), n)
 
 
 @wp.kernel
@@ -310,4 +323,5 @@ def cell_width_floor(lo, hi) -> float:
 
 __all__ = ["SUPER", "CellGrid", "bbox_device", "build_cell_grid", "cell_coord", "cell_index", "cell_max_dist2",
            "cell_min_dist2", "cell_range_hi", "cell_range_lo", "cell_width_floor", "grid_layout",
-           "max_grid_cells", "photon_bbox", "super_index", "super_max_dist2", "super_min_dist2"]
+           "max_grid_cells", "photon_bbox", "span_max_dist2", "span_min_dist2", "super_index", "super_key",
+           "super_last_cell", "super_max_dist2", "super_min_dist2"]
