@@ -229,10 +229,11 @@ def bench_fused(arch, K, args):
         step = max(1, (1 << 22) // K)
         ref = torch.cat([predict(model, b.rows(slice(i, i + step)))[0] for i in range(0, args.points, step)])
     rows = []
-    tiles = [None] + [tuple(int(v) for v in t.split(",")) for t in args.tiles]   # points,rows,warps
+    tiles = [None] + [tuple(int(v) for v in t.split(",")) for t in args.tiles]   # points,rows,warps[,QP]
     for precision in args.precisions:
         for tile in tiles:
-            net = fused.FusedNetwork(model, precision, tile)
+            net = fused.FusedNetwork(model, precision, tile and tile[:3], point_rows=tile[3] if tile and len(tile) > 3 else None)
+            qp = net.launch_config(K)[0]["QP"]
 
             def summed():
                 _, s = net.kernel_sum(b.features, b.mask, b.flux, b.n_photons, K, store_w=False)
@@ -246,7 +247,8 @@ def bench_fused(arch, K, args):
                 rel = (err / ref.abs().clamp_min(1e-3 * peak)).flatten()
                 rows.append({"what": "infer", "arch": arch, "k": K, "mode": mode, "precision": precision,
                              "weights": source,
-                             "tile": list(tile or fused.default_tile(K, max(net.H1, net.H2, net.P1))),
+                             "tile": list(tile or fused.default_tile(K, max(net.H1, net.H2, net.P1)))[:3],
+                             "point_rows": qp,
                              "points": args.points, "ms": 1e3 * timed(fn, args.device, args.repeat),
                              "max_diff_over_peak": float(err.max()) / peak,
                              "p99_rel_diff": float(rel.quantile(0.99)) if rel.numel() <= 1 << 24 else None})
@@ -282,7 +284,7 @@ def main(argv=None):
     p.add_argument("--no-compile", dest="compile", action="store_false")
     p.add_argument("--precisions", nargs="+", default=["fp16"], help="fused kernel: fp16 bf16 tf32 ieee")
     p.add_argument("--tiles", nargs="*", default=[], help="fused kernel tiles besides the default, "
-                   "as points,rows,warps (e.g. 4,64,4 1,64,8)")
+                   "as points,rows,warps[,point rows QP] (e.g. 4,64,4 1,64,8 2,64,4,16)")
     p.add_argument("--fused", action="store_true", help="also the fused kernel's rows (experimental: "
                    "it faults on the GPU with padded neighbourhoods, docs/benchmarks.md)")
     p.add_argument("--fused-only", action="store_true", help="only the PM and fused-kernel rows")
