@@ -5,14 +5,18 @@ its shared memory, registers and spills: what decides whether a tile fits and ho
 
 The model's widths come from data/models/<name>; K picks the tile as FusedNetwork does (or
 ``--tile``). ``--out`` keeps the TTIR/TTGIR/LLIR/PTX. Registers and spills come from running the
-Triton wheel's own ptxas on the PTX. Use the Triton of the target machine (the GPU image had
+Triton wheel's own ptxas on the PTX; the SASS instruction count (the wheel's nvdisasm), per
+program and per shading point (x warps / points per program), and its commonest opcodes: for a
+kernel bound by instruction issue, a proxy for its time where the body has no loop (K <= rows). Use the Triton of the target machine (the GPU image had
 3.6.0: ``pip download triton==3.6.0`` and put it first on PYTHONPATH; the wheel's ptxas may need
 ``chmod +x``). Figures in docs/benchmarks.md ("Fused inference kernel").
 """
 
 import argparse
+import collections
 import re
 import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -20,8 +24,11 @@ import triton
 from triton.backends.compiler import GPUTarget
 from triton.compiler import ASTSource
 
-from dpm_core.nn import fused
-from dpm_core.nn.checkpoint import load_model
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from sass_hazards import listing_of, parse  # noqa: E402
+
+from dpm_core.nn import fused  # noqa: E402
+from dpm_core.nn.checkpoint import load_model  # noqa: E402
 
 ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
 ap.add_argument("name")
@@ -67,3 +74,10 @@ print(f"{a.name} K={a.K} tile {bq}x{ch} warps {warps} stages {a.stages} (Triton 
       f"spill stores {spill.group(1) if spill else '?'} B; IR in {out}")
 if not regs:
     print("ptxas gave no register count:", log.strip().splitlines()[-1] if log.strip() else "(no output)")
+else:
+    ops = collections.Counter(op.split(".")[0] for _, op, _, _ in parse(listing_of(str(out / "kernel.cubin")))
+                              if op != "LABEL")
+    n = sum(ops.values())
+    print(f"SASS: {n} instructions a program, {n * warps / bq:.0f} warp-instructions a point "
+          f"({'one pass' if const['NCH'] == 1 else 'chunk loops: counted once'}); "
+          + ", ".join(f"{o} {c}" for o, c in ops.most_common(8)))

@@ -17,10 +17,11 @@ echo "checks: $(( $(date +%s) - T0 )) s"
 timeout 60 python3 benchmarks/train.py --device cuda --points 262144 --k 50 500 --arch dpm dpm_l --fused-only \
   --precisions fp16 --repeat 3 2>&1 | quiet > $OUT/fused_bench.txt
 tail -14 $OUT/fused_bench.txt
-# DPM K=50 with 16-row point-level tensors (QP) beside the default 64: matched on the GPU, never timed
+# DPM K=50, tiles never timed: 16-row point-level tensors (QP) beside the default 64 (matched on the
+# GPU), and one point per 2-warp program (the fewest instructions per point offline, docs/benchmarks.md)
 timeout 40 python3 benchmarks/train.py --device cuda --points 262144 --k 50 --arch dpm --fused-only \
-  --precisions fp16 --tiles 2,64,4,16 1,64,4,16 --repeat 3 2>&1 | quiet > $OUT/fused_qp16.txt
-grep fused $OUT/fused_qp16.txt
+  --precisions fp16 --tiles 2,64,4,16 1,64,2 --repeat 3 2>&1 | quiet > $OUT/fused_tiles.txt
+grep fused $OUT/fused_tiles.txt
 echo "fused timing: $(( $(date +%s) - T0 )) s"
 # ROWS=0 stops here: the eager and compiled rows below were measured on 2026-12-17 (H200) and only
 # need rerunning after a change to the eager network
