@@ -27,6 +27,7 @@ SCENES=${SCENES:-glass_egg red_wine rings water_pool water_pool_deep complex_gla
 GT_PATHS=${GT_PATHS:-4000000000}
 MODELS=${MODELS:-[data/models/*/model.safetensors]}
 EVAL_ARGS=${EVAL_ARGS:-}
+REPORT_ARGS=${REPORT_ARGS:-}   # e.g. report.reference=dpm_k50_l2, to match another run's report
 LIMIT_S=${LIMIT_S:-540}
 T0=$(date +%s)
 mark() { echo "$1: $(( $(date +%s) - $2 )) s (total $(( $(date +%s) - T0 )) s)" | tee -a $OUT/timing.txt; }
@@ -64,7 +65,7 @@ timeout --signal=INT --kill-after=20 $LEFT python3 -m pipeline.evaluate device=$
 mark "evaluate (limit $LEFT s)" $T
 
 T=$(date +%s)
-python3 -m pipeline.report paths.out=$R 2>&1 | quiet | tail -3 | tee -a $OUT/evaluate.log
+python3 -m pipeline.report paths.out=$R $REPORT_ARGS 2>&1 | quiet | tail -3 | tee -a $OUT/evaluate.log
 mark "report" $T
 
 # a rerun's photon-budget rows must equal the committed run's (same seeds, exact kNN): any row that
