@@ -232,8 +232,9 @@ def bench_fused(arch, K, args):
     tiles = [None] + [tuple(int(v) for v in t.split(",")) for t in args.tiles]   # points,rows,warps[,QP]
     for precision in args.precisions:
         for tile in tiles:
-            net = fused.FusedNetwork(model, precision, tile and tile[:3], point_rows=tile[3] if tile and len(tile) > 3 else None)
-            qp = net.launch_config(K)[0]["QP"]
+            tile3, qp = (tile[:3], tile[3] if len(tile) > 3 else None) if tile else (None, None)
+            net = fused.FusedNetwork(model, precision, tile3, point_rows=qp)
+            qp = net.launch_config(K)[0]["QP"]   # as launched (the default where not given)
 
             def summed():
                 _, s = net.kernel_sum(b.features, b.mask, b.flux, b.n_photons, K, store_w=False)
@@ -247,7 +248,7 @@ def bench_fused(arch, K, args):
                 rel = (err / ref.abs().clamp_min(1e-3 * peak)).flatten()
                 rows.append({"what": "infer", "arch": arch, "k": K, "mode": mode, "precision": precision,
                              "weights": source,
-                             "tile": list(tile or fused.default_tile(K, max(net.H1, net.H2, net.P1)))[:3],
+                             "tile": list(tile3 or fused.default_tile(K, max(net.H1, net.H2, net.P1))),
                              "point_rows": qp,
                              "points": args.points, "ms": 1e3 * timed(fn, args.device, args.repeat),
                              "max_diff_over_peak": float(err.max()) / peak,

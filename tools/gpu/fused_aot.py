@@ -7,7 +7,8 @@ The model's widths come from data/models/<name>; K picks the tile as FusedNetwor
 ``--tile``). ``--out`` keeps the TTIR/TTGIR/LLIR/PTX. Registers and spills come from running the
 Triton wheel's own ptxas on the PTX; the SASS instruction count (the wheel's nvdisasm), per
 program and per shading point (x warps / points per program), and its commonest opcodes: for a
-kernel bound by instruction issue, a proxy for its time where the body has no loop (K <= rows). Use the Triton of the target machine (the GPU image had
+kernel bound by instruction issue, a proxy for its time where the body has no loop (K <= rows).
+Use the Triton of the target machine (the GPU image had
 3.6.0: ``pip download triton==3.6.0`` and put it first on PYTHONPATH; the wheel's ptxas may need
 ``chmod +x``). Figures in docs/benchmarks.md ("Fused inference kernel").
 """
