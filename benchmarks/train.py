@@ -16,7 +16,9 @@ difference of the radiance (the tolerance a compiled inference must meet: float3
     python benchmarks/train.py --device cuda --fused-only --precisions fp16 bf16 tf32 --tiles 4,64,4 1,64,8
 
 Fused rows (``dpm_core.nn.fused``, Triton; ``--fused`` / ``--fused-only``) run where Triton can:
-CUDA, or the CPU interpreter (``TRITON_INTERPRET=1``, correctness only).
+CUDA, or the CPU interpreter (``TRITON_INTERPRET=1``, correctness only). ``--mma`` adds the
+tensor-core kernel's rows (``dpm_core.nn.fused_mma``; CUDA sm_80+ only), features kept (keep 2)
+and recomputed (keep 1).
 """
 
 from __future__ import annotations
@@ -230,29 +232,42 @@ def bench_fused(arch, K, args):
         ref = torch.cat([predict(model, b.rows(slice(i, i + step)))[0] for i in range(0, args.points, step)])
     rows = []
     tiles = [None] + [tuple(int(v) for v in t.split(",")) for t in args.tiles]   # points,rows,warps[,QP]
+    nets = []   # (kernel, precision, its row fields, network)
     for precision in args.precisions:
         for tile in tiles:
             tile3, qp = (tile[:3], tile[3] if len(tile) > 3 else None) if tile else (None, None)
             net = fused.FusedNetwork(model, precision, tile3, point_rows=qp)
-            qp = net.launch_config(K)[0]["QP"]   # as launched (the default where not given)
+            nets.append(("triton", precision, {
+                "tile": list(tile3 or fused.default_tile(K, max(net.H1, net.H2, net.P1))),
+                "point_rows": net.launch_config(K)[0]["QP"]}, net))   # QP as launched
+    if args.mma:
+        from dpm_core.nn import fused_mma
 
-            def summed():
-                _, s = net.kernel_sum(b.features, b.mask, b.flux, b.n_photons, K, store_w=False)
-                E = (s.double() * pm_scale(b.radius, b.n_emitted)[:, None]).float()
-                return b.albedo / math.pi * E
+        if not fused_mma.supported(args.device):
+            rows.append({"what": "infer", "arch": arch, "k": K, "mode": "mma", "skipped": "needs CUDA sm_80+"})
+        elif max(*model.cfg.extractor, *model.cfg.predictor) > fused_mma.MAX_WIDTH:
+            rows.append({"what": "infer", "arch": arch, "k": K, "mode": "mma", "skipped": "layers wider than 64"})
+        else:
+            for keep in (2, 1):   # features kept in shared memory (one pass where K <= 64) / recomputed
+                nets.append(("mma", "fp16", {"keep": keep}, fused_mma.MmaNetwork(model, keep=keep)))
+    for kernel, precision, fields, net in nets:
 
-            for mode, fn in (("fused", lambda: predict(net, b)[0]), ("fused-sum", summed)):
-                out = fn()
-                err = (out - ref).abs()
-                peak = float(ref.abs().max())
-                rel = (err / ref.abs().clamp_min(1e-3 * peak)).flatten()
-                rows.append({"what": "infer", "arch": arch, "k": K, "mode": mode, "precision": precision,
-                             "weights": source,
-                             "tile": list(tile3 or fused.default_tile(K, max(net.H1, net.H2, net.P1))),
-                             "point_rows": qp,
-                             "points": args.points, "ms": 1e3 * timed(fn, args.device, args.repeat),
-                             "max_diff_over_peak": float(err.max()) / peak,
-                             "p99_rel_diff": float(rel.quantile(0.99)) if rel.numel() <= 1 << 24 else None})
+        def summed():
+            _, s = net.kernel_sum(b.features, b.mask, b.flux, b.n_photons, K, store_w=False)
+            E = (s.double() * pm_scale(b.radius, b.n_emitted)[:, None]).float()
+            return b.albedo / math.pi * E
+
+        prefix = "fused" if kernel == "triton" else "mma"
+        for mode, fn in ((prefix, lambda: predict(net, b)[0]), (prefix + "-sum", summed)):
+            out = fn()
+            err = (out - ref).abs()
+            peak = float(ref.abs().max())
+            rel = (err / ref.abs().clamp_min(1e-3 * peak)).flatten()
+            rows.append({"what": "infer", "arch": arch, "k": K, "mode": mode, "precision": precision,
+                         "weights": source, **fields,
+                         "points": args.points, "ms": 1e3 * timed(fn, args.device, args.repeat),
+                         "max_diff_over_peak": float(err.max()) / peak,
+                         "p99_rel_diff": float(rel.quantile(0.99)) if rel.numel() <= 1 << 24 else None})
     return rows
 
 
@@ -288,6 +303,8 @@ def main(argv=None):
                    "as points,rows,warps[,point rows QP] (e.g. 4,64,4 1,64,8 2,64,4,16)")
     p.add_argument("--fused", action="store_true", help="also the fused kernel's rows (experimental: "
                    "it faults on the GPU with padded neighbourhoods, docs/benchmarks.md)")
+    p.add_argument("--mma", action="store_true", help="with --fused/--fused-only: also the tensor-core "
+                   "kernel (dpm_core.nn.fused_mma; CUDA sm_80+, DPM-sized layers)")
     p.add_argument("--fused-only", action="store_true", help="only the PM and fused-kernel rows")
     p.add_argument("--infer-only", action="store_true", help="no training rows (PM, eager/compiled inference "
                    "and, with --fused, the fused kernel)")

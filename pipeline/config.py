@@ -234,9 +234,12 @@ class EvaluateConfig:
     # trained networks (paths or globs, e.g. data/models/*/model.safetensors), each evaluated as a
     # learned method at the K it was trained for (a one-network-for-every-K model: every k above)
     models: list[str] = field(default_factory=list)
-    # run the networks through the fused Triton kernel (dpm_core.nn.fused): experimental, it faults
-    # on the GPU with padded neighbourhoods at K <= 64 (docs/benchmarks.md); false = layer by layer
+    # run the networks through a fused kernel instead of layer by layer (CUDA): experimental,
+    # checked per card by tools/gpu/fused_ok.sh (triton) and tools/gpu/mma.sh (mma)
     fused: bool = False
+    # which: triton (dpm_core.nn.fused, every network) | mma (dpm_core.nn.fused_mma: tensor cores,
+    # one warp a point, for layers of <= 64 channels; wider networks, DPM-L, take triton)
+    fused_kernel: str = "triton"
 
 
 @dataclass
@@ -334,6 +337,9 @@ def _check_photon_slots(cfg: DictConfig) -> None:
         raise UserError(f"gt.{e} (x photons.max_stored={stored})") from None
 
 
+FUSED_KERNELS = ("triton", "mma")
+
+
 def _check_evaluate(cfg: DictConfig) -> None:
     """``evaluate``'s lists (config ranges cover scalars only) and the metric names of ``evaluate``
     and ``report``. The methods and models are checked by the stage, which knows the registry."""
@@ -351,6 +357,8 @@ def _check_evaluate(cfg: DictConfig) -> None:
         raise UserError(f"evaluate.metrics: unknown {bad} (known: {list(METRICS)})")
     if str(cfg.report.metric) not in METRICS:
         raise UserError(f"report.metric: expected one of {list(METRICS)}, got {cfg.report.metric!r}")
+    if str(e.fused_kernel) not in FUSED_KERNELS:
+        raise UserError(f"evaluate.fused_kernel: expected one of {list(FUSED_KERNELS)}, got {e.fused_kernel!r}")
 
 
 def _check_shard(cfg: DictConfig) -> None:

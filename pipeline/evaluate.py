@@ -271,7 +271,8 @@ def run(cfg: DictConfig) -> None:
         if not files:
             raise UserError(f"evaluate.models: {pattern}: no such model file")
         for f in files:
-            learned += register_model(f, ks=tuple(int(k) for k in e.k), device=device, fused=fused)
+            learned += register_model(f, ks=tuple(int(k) for k in e.k), device=device, fused=fused,
+                                      kernel=str(e.fused_kernel))
     try:
         methods = M.select(list(e.methods) + learned, settings)
     except ValueError as err:

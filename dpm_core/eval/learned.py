@@ -48,14 +48,15 @@ def _sha(path: Path) -> str:
 
 
 def register_model(path: str | Path, ks: tuple[int, ...] = (50,), device: str = "cpu",
-                   name: str | None = None, fused: bool = False) -> list[str]:
+                   name: str | None = None, fused: bool = False, kernel: str = "triton") -> list[str]:
     """Register the network in ``path`` under ``name`` (default: its folder's name, e.g.
     ``dpm_k50``). A network trained for one K is registered at that K (from its header); a
     one-network-for-every-K model once per K of ``ks`` (``<name>@k<K>``). Returns the names.
 
-    ``fused=True`` runs the network through the fused Triton kernel (``dpm_core.nn.fused``)
-    instead of layer by layer. Off by default: checked on an H100 and an H200 with Triton 3.6.0
-    only (``dpm_core.nn.fused``'s status; ``tools/gpu/fused_check.py`` checks a card)."""
+    ``fused=True`` runs the network through a fused kernel instead of layer by layer: ``kernel``
+    "triton" (``dpm_core.nn.fused``) or "mma" (``dpm_core.nn.fused_mma``, tensor cores, for
+    networks of <= 64 channels a layer; wider ones take the Triton kernel). Off by default:
+    each is checked per card (``tools/gpu/fused_check.py [--backend mma]``)."""
     import torch
 
     from dpm_core.nn import fused as fused_kernel
@@ -65,8 +66,17 @@ def register_model(path: str | Path, ks: tuple[int, ...] = (50,), device: str = 
 
     path = Path(path)
     eager, header = load_model(path, device=device)
-    net = {"model": fused_kernel.FusedNetwork(eager) if fused else eager}
-    cfg, tag = eager.cfg, _sha(path) + ("-fused" if fused else "")
+    if kernel not in ("triton", "mma"):
+        raise ValueError(f"kernel: expected triton or mma, got {kernel!r}")
+    kind = None
+    if fused:
+        from dpm_core.nn import fused_mma
+
+        fits = max(*eager.cfg.extractor, *eager.cfg.predictor) <= fused_mma.MAX_WIDTH
+        kind = "mma" if kernel == "mma" and fits and fused_mma.supported(device) else "triton"
+    net = {"model": (fused_mma.MmaNetwork(eager) if kind == "mma" else fused_kernel.FusedNetwork(eager))
+           if fused else eager}
+    cfg, tag = eager.cfg, _sha(path) + ({"triton": "-fused", "mma": "-fused-mma"}[kind] if fused else "")
     name = name or path.parent.name
     trained_k = header.get("k")
     rows = chunk_entries(cfg, device)

@@ -306,90 +306,30 @@ def default_tile(k: int, width: int) -> tuple[int, int, int]:
     return max(1, rows // ch), ch, 4 if width <= 64 else 8
 
 
-class FusedNetwork:
-    """A trained ``DPM`` or ``Direct`` packed for the fused kernel; called like the model.
+class KernelNetwork:
+    """What the fused kernels share: a trained ``DPM`` or ``Direct`` called like the model.
 
-    ``FusedNetwork(model)(features, mask, n_photons, k)`` -> w [B, K] for a DPM (as
-    ``DPM.forward``), ``(features, mask, n_photons, log_scale, k)`` -> tone-mapped radiance [B, 3]
-    for the direct baseline (as ``Direct.forward``). ``kernel_sum`` also returns Eqn. 2's sum.
-    The weights are copied at construction: a model trained further needs a new FusedNetwork.
-    ``tile`` = (points per program, rows per chunk, warps) overrides ``default_tile``;
-    ``point_rows`` the rows of the point-level tensors (QP, a power of two >= the points per
-    program): by default 64 for 4-warp tiles, the configuration checked and timed on the GPU
-    (16 matched there too, its time unmeasured; docs/benchmarks.md), and max(16, points per
-    program) for 8-warp ones (DPM-L).
+    ``net(features, mask, n_photons, k)`` -> w [B, K] for a DPM (as ``DPM.forward``),
+    ``(features, mask, n_photons, log_scale, k)`` -> tone-mapped radiance [B, 3] for the direct
+    baseline (as ``Direct.forward``); ``kernel_sum`` also returns Eqn. 2's sum, ``context`` the
+    pooled context. A subclass packs the weights (copied at construction: a model trained further
+    needs a new one), sets ``C`` (the padded feature width) and implements ``_launch``.
     """
 
-    def __init__(self, model: torch.nn.Module, precision: str = "fp16", tile: tuple | None = None,
-                 single_pass: bool = True, point_rows: int | None = None):
-        if triton is None:
-            raise RuntimeError("dpm_core.nn.fused needs Triton (it ships with CUDA builds of torch)")
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision: expected one of {list(PRECISIONS)}, got {precision!r}")
-        if not isinstance(model, (DPM, Direct)):
-            raise TypeError(f"FusedNetwork: expected a DPM or Direct model, got {type(model).__name__}")
-        self.model, self.cfg, self.precision, self.tile = model, model.cfg, precision, tile
-        self.single_pass = bool(single_pass)
-        self.point_rows = point_rows
-        self.mask_dtype = torch.int8   # of the mask the kernel reads (any dtype: it tests != 0)
+    C: int
+
+    def __init__(self, model: torch.nn.Module):
+        self.model, self.cfg = model, model.cfg
         self.direct = isinstance(model, Direct)
-        dt = {"fp16": torch.float16, "bf16": torch.bfloat16}.get(precision, torch.float32)
-        ext = [m for m in model.context.extractor if isinstance(m, torch.nn.Linear)]
-        self.H1, self.H2, self.C = dims = [_pow2(lin.out_features) for lin in ext]
-        self.ext = []
-        for lin, i, o in zip(ext, [16, self.H1, self.H2], dims):
-            self.ext += [_pad(lin.weight.detach().T, i, o, dt), _padv(lin.bias.detach(), o)]
-        c, dev = ext[-1].out_features, ext[0].weight.device
-        if self.direct:   # the kernel pools only; the head runs in torch on the context
-            self.P1 = self.P2 = 16
-            self.pred = [torch.zeros(16 * 16, dtype=torch.float32, device=dev)] * 9
-        else:
-            p1, p2, p3 = [m for m in model.predictor if isinstance(m, torch.nn.Linear)]
-            self.P1, self.P2 = _pow2(p1.out_features), _pow2(p2.out_features)
-            W = p1.weight.detach().T   # [c + 2c + n_scalars, p1]: rows f | max | mean | s
-            ws = torch.zeros(2, self.P1, device=dev)
-            ws[: self.cfg.n_scalars, : p1.out_features] = W[3 * c:].float()
-            self.pred = [_pad(W[:c], self.C, self.P1, dt), _pad(W[c:2 * c], self.C, self.P1, dt),
-                         _pad(W[2 * c:3 * c], self.C, self.P1, dt), ws.contiguous(),
-                         _padv(p1.bias.detach(), self.P1), _pad(p2.weight.detach().T, self.P1, self.P2, dt),
-                         _padv(p2.bias.detach(), self.P2), _padv(p3.weight.detach()[0], self.P2),
-                         p3.bias.detach().float().reshape(1).contiguous()]
-        self.zero_b = torch.zeros(max(self.P1, self.P2, *dims), dtype=torch.float32, device=dev)
 
     def _launch(self, features, mask, flux, s, predict: bool, store_w: bool):
         """One kernel launch: (w [B, K] | None, sum [B, 3] | None, context [B, 2C] | None)."""
-        B, K = mask.shape
+        raise NotImplementedError
+
+    @staticmethod
+    def check_features(features, B: int, K: int) -> None:
         if tuple(features.shape) != (B, K, N_FEATURES):
             raise ValueError(f"features: expected shape {(B, K, N_FEATURES)}, got {tuple(features.shape)}")
-        dev = features.device
-        dummy = torch.zeros(1, dtype=torch.float32, device=dev)
-        w = torch.zeros(B, K, dtype=torch.float32, device=dev) if store_w else None
-        e = torch.zeros(B, 3, dtype=torch.float32, device=dev) if flux is not None else None
-        ctx = None if predict else torch.zeros(B, 2 * self.C, dtype=torch.float32, device=dev)
-        if B == 0 or K == 0:
-            return w, e, ctx
-        const, options = self.launch_config(K, predict, store_w, flux is not None)
-        opt = lambda t: dummy if t is None else t  # noqa: E731
-        with compiling(options["num_warps"]):   # read only where this launch compiles
-            _dpm_kernel[(triton.cdiv(B, const["BQ"]),)](
-                features.float().contiguous(), mask.to(self.mask_dtype).contiguous(),
-                opt(flux if flux is None else flux.float().contiguous()), opt(s if s is None else s.float().contiguous()),
-                *self.ext, *self.pred, self.zero_b, opt(w), opt(e), opt(ctx), B, K, **const, **options)
-        return w, e, ctx
-
-    def launch_config(self, K: int, predict: bool = True, store_w: bool = True, with_sum: bool = False):
-        """(the kernel's constexpr arguments, its launch options) for K photons a point: what a
-        launch passes, and what ``tools/gpu/fused_aot.py`` compiles offline."""
-        bq, ch, warps = tuple(self.tile) if self.tile else default_tile(K, max(self.H1, self.H2, self.P1))
-        nch = math.ceil(K / ch)
-        qp = (max(_pow2(bq), 64) if warps == 4 else _pow2(bq)) if self.point_rows is None else int(self.point_rows)
-        if qp < bq or qp & (qp - 1):
-            raise ValueError(f"point_rows: expected a power of two >= {bq} (the points per program), got {qp}")
-        dt = {"fp16": tl.float16, "bf16": tl.bfloat16}.get(self.precision, tl.float32)
-        const = dict(NCH=nch, BQ=bq, QP=qp, CH=ch, H1=self.H1, H2=self.H2, C=self.C, P1=self.P1,
-                     P2=self.P2, DT=dt, PREC=self.precision, SINGLE=self.single_pass and nch == 1,
-                     PREDICT=predict, STORE_W=store_w, SUM=with_sum)
-        return const, {"num_warps": warps, "num_stages": 1}
 
     def _scalars(self, n_photons, B: int, k: int, device) -> torch.Tensor:
         """[B, 2] the network's scalar inputs (the second 0 unless any_k)."""
@@ -428,3 +368,82 @@ class FusedNetwork:
         k = rest[0] if rest else None
         s = self._scalars(n_photons, B, K if k is None else k, features.device)
         return self._launch(features, mask, None, s, True, True)[0]
+
+
+class FusedNetwork(KernelNetwork):
+    """A trained ``DPM`` or ``Direct`` packed for the fused Triton kernel; called like the model
+    (``KernelNetwork``). ``tile`` = (points per program, rows per chunk, warps) overrides ``default_tile``;
+    ``point_rows`` the rows of the point-level tensors (QP, a power of two >= the points per
+    program): by default 64 for 4-warp tiles, the configuration checked and timed on the GPU
+    (16 matched there too, its time unmeasured; docs/benchmarks.md), and max(16, points per
+    program) for 8-warp ones (DPM-L).
+    """
+
+    def __init__(self, model: torch.nn.Module, precision: str = "fp16", tile: tuple | None = None,
+                 single_pass: bool = True, point_rows: int | None = None):
+        if triton is None:
+            raise RuntimeError("dpm_core.nn.fused needs Triton (it ships with CUDA builds of torch)")
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision: expected one of {list(PRECISIONS)}, got {precision!r}")
+        if not isinstance(model, (DPM, Direct)):
+            raise TypeError(f"FusedNetwork: expected a DPM or Direct model, got {type(model).__name__}")
+        super().__init__(model)
+        self.precision, self.tile = precision, tile
+        self.single_pass = bool(single_pass)
+        self.point_rows = point_rows
+        self.mask_dtype = torch.int8   # of the mask the kernel reads (any dtype: it tests != 0)
+        dt = {"fp16": torch.float16, "bf16": torch.bfloat16}.get(precision, torch.float32)
+        ext = [m for m in model.context.extractor if isinstance(m, torch.nn.Linear)]
+        self.H1, self.H2, self.C = dims = [_pow2(lin.out_features) for lin in ext]
+        self.ext = []
+        for lin, i, o in zip(ext, [16, self.H1, self.H2], dims):
+            self.ext += [_pad(lin.weight.detach().T, i, o, dt), _padv(lin.bias.detach(), o)]
+        c, dev = ext[-1].out_features, ext[0].weight.device
+        if self.direct:   # the kernel pools only; the head runs in torch on the context
+            self.P1 = self.P2 = 16
+            self.pred = [torch.zeros(16 * 16, dtype=torch.float32, device=dev)] * 9
+        else:
+            p1, p2, p3 = [m for m in model.predictor if isinstance(m, torch.nn.Linear)]
+            self.P1, self.P2 = _pow2(p1.out_features), _pow2(p2.out_features)
+            W = p1.weight.detach().T   # [c + 2c + n_scalars, p1]: rows f | max | mean | s
+            ws = torch.zeros(2, self.P1, device=dev)
+            ws[: self.cfg.n_scalars, : p1.out_features] = W[3 * c:].float()
+            self.pred = [_pad(W[:c], self.C, self.P1, dt), _pad(W[c:2 * c], self.C, self.P1, dt),
+                         _pad(W[2 * c:3 * c], self.C, self.P1, dt), ws.contiguous(),
+                         _padv(p1.bias.detach(), self.P1), _pad(p2.weight.detach().T, self.P1, self.P2, dt),
+                         _padv(p2.bias.detach(), self.P2), _padv(p3.weight.detach()[0], self.P2),
+                         p3.bias.detach().float().reshape(1).contiguous()]
+        self.zero_b = torch.zeros(max(self.P1, self.P2, *dims), dtype=torch.float32, device=dev)
+
+    def _launch(self, features, mask, flux, s, predict: bool, store_w: bool):
+        B, K = mask.shape
+        self.check_features(features, B, K)
+        dev = features.device
+        dummy = torch.zeros(1, dtype=torch.float32, device=dev)
+        w = torch.zeros(B, K, dtype=torch.float32, device=dev) if store_w else None
+        e = torch.zeros(B, 3, dtype=torch.float32, device=dev) if flux is not None else None
+        ctx = None if predict else torch.zeros(B, 2 * self.C, dtype=torch.float32, device=dev)
+        if B == 0 or K == 0:
+            return w, e, ctx
+        const, options = self.launch_config(K, predict, store_w, flux is not None)
+        opt = lambda t: dummy if t is None else t  # noqa: E731
+        with compiling(options["num_warps"]):   # read only where this launch compiles
+            _dpm_kernel[(triton.cdiv(B, const["BQ"]),)](
+                features.float().contiguous(), mask.to(self.mask_dtype).contiguous(),
+                opt(flux if flux is None else flux.float().contiguous()), opt(s if s is None else s.float().contiguous()),
+                *self.ext, *self.pred, self.zero_b, opt(w), opt(e), opt(ctx), B, K, **const, **options)
+        return w, e, ctx
+
+    def launch_config(self, K: int, predict: bool = True, store_w: bool = True, with_sum: bool = False):
+        """(the kernel's constexpr arguments, its launch options) for K photons a point: what a
+        launch passes, and what ``tools/gpu/fused_aot.py`` compiles offline."""
+        bq, ch, warps = tuple(self.tile) if self.tile else default_tile(K, max(self.H1, self.H2, self.P1))
+        nch = math.ceil(K / ch)
+        qp = (max(_pow2(bq), 64) if warps == 4 else _pow2(bq)) if self.point_rows is None else int(self.point_rows)
+        if qp < bq or qp & (qp - 1):
+            raise ValueError(f"point_rows: expected a power of two >= {bq} (the points per program), got {qp}")
+        dt = {"fp16": tl.float16, "bf16": tl.bfloat16}.get(self.precision, tl.float32)
+        const = dict(NCH=nch, BQ=bq, QP=qp, CH=ch, H1=self.H1, H2=self.H2, C=self.C, P1=self.P1,
+                     P2=self.P2, DT=dt, PREC=self.precision, SINGLE=self.single_pass and nch == 1,
+                     PREDICT=predict, STORE_W=store_w, SUM=with_sum)
+        return const, {"num_warps": warps, "num_stages": 1}

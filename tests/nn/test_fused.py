@@ -241,6 +241,31 @@ def test_evaluation_registers_the_fused_network(eager_and_fused):
     assert torch.allclose(fast(x, mask, **kw), eager(x, mask, **kw), rtol=2e-3, atol=1e-4)
 
 
+def test_mma_kernel_off_its_cards_takes_the_triton_kernel():
+    """``kernel="mma"`` where the tensor-core kernel cannot run (no CUDA sm_80+: here) or the
+    network is too wide for it (DPM-L) registers the Triton kernel, under its tag."""
+    from dpm_core.eval import methods
+    from dpm_core.eval.learned import register_model
+    from dpm_core.nn import fused_mma
+
+    names = []
+    try:
+        for name in ("dpm_k50", "dpm_l_k500"):
+            path = ROOT / f"data/models/{name}/model.safetensors"
+            names += register_model(path, device=DEV, name=f"t_{name}", fused=True, kernel="mma")
+        for n in names:
+            tag = methods._LEARNED[n][3]
+            wide = "dpm_l" in n
+            want = "-fused-mma" if fused_mma.supported(DEV) and not wide else "-fused"
+            assert tag.endswith(want), (n, tag)
+        with pytest.raises(ValueError, match="kernel: expected triton or mma"):
+            register_model(ROOT / "data/models/dpm_k50/model.safetensors", device=DEV, name="t_bad", fused=True,
+                           kernel="cuda")
+    finally:
+        for name in names:
+            methods.unregister_learned(name)
+
+
 def test_evaluation_falls_back_to_eager_where_triton_fails(monkeypatch, caplog, eager_and_fused):
     """A card with too little shared memory for a tile: Triton's error is said once and the eager
     network answers (the same weights as a plain eager registration)."""

@@ -259,7 +259,8 @@ def test_cli_bad_values_exit_2_with_one_line(tiny):
     out, scene = tiny
     for override, msg in (("evaluate.k=[0]", "error: evaluate.k: every entry must be a finite number > 0, got 0"),
                           ("+evaluate.bogus=1", "error: evaluate.bogus: unknown key"),
-                          ("report.metric=mse", "error: report.metric: expected one of")):
+                          ("report.metric=mse", "error: report.metric: expected one of"),
+                          ("evaluate.fused_kernel=cuda", "error: evaluate.fused_kernel: expected one of")):
         stage = "report" if override.startswith("report") else "evaluate"
         p = subprocess.run([sys.executable, "-m", f"pipeline.{stage}", "device=cpu", f"paths.out={out}",
                             f"scenes.file={scene}", override], cwd=ROOT, capture_output=True, text=True, timeout=300)
