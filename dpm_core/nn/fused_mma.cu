@@ -6,7 +6,7 @@
 // Constants (compile time):  H1 H2 C P1 P2  the widths (multiples of 16; C of the extractor's
 //   last layer), MT  m-tiles (16 photon rows each) per chunk, CHR = 16 MT rows a chunk (32 or 64),
 //   NCH  chunks a point when KEEP (the features of all of them are kept, in shared memory),
-//   KEEP, PREDICT (0: pool only and write the context, the direct baseline), STORE_W, SUM,
+//   WPB warps a block, KEEP, PREDICT (0: pool only and write the context, the direct baseline), STORE_W, SUM,
 //   O1 O2 O3 OPF OPC OP2 OP3  offsets of each layer's packed B fragments in `wts` (uint2 units),
 //   B1 B2 B3 BP1 BP2 BP3 WS  offsets in `bs` (floats): the biases, and WS the weights of the 2
 //   scalar inputs (2 vectors of P1), each vector of n stored as 2n floats in accumulator order
@@ -160,7 +160,8 @@
     // The chunk loops are not unrolled: one chunk's code, and one chunk's registers, at a time.
     const int nch = (K + CHR - 1) / CHR;
     constexpr int FQ = MT * (C / 16);   // uint4 a lane a chunk
-    __shared__ uint4 fsm[KEEP ? 4 * NCH * FQ * 32 : 1];   // 4 warps a block (block_dim 128)
+    __shared__ uint4 fsm[KEEP ? WPB * NCH * FQ * 32 : 1];   // WPB warps a block
+    if (KEEP && blockDim.x != 32 * WPB) __trap();          // launched as compiled (fused_mma.py)
     uint4* fmine = fsm + (KEEP ? (threadIdx.x >> 5) * NCH * FQ * 32 + lane : 0);
     auto park = [&](int c, const unsigned (&f)[MT][C / 16][4]) {
         _Pragma("unroll") for (int m = 0; m < MT; ++m) _Pragma("unroll") for (int p = 0; p < C / 16; ++p) {

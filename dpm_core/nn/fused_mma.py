@@ -34,6 +34,7 @@ on a GPU** (written and compiled offline, 2026-12-17, with no device machine len
 from __future__ import annotations
 
 import functools
+import hashlib
 import math
 from pathlib import Path
 
@@ -45,6 +46,7 @@ from dpm_core.nn.models import DPM, Direct
 
 SOURCE = Path(__file__).with_name("fused_mma.cu")
 MAX_WIDTH = 64
+WARPS_PER_BLOCK = 4   # points a block of 128 threads
 
 
 def _pad16(n: int) -> int:
@@ -170,8 +172,8 @@ class MmaNetwork(KernelNetwork):
     def constants(self, K: int, predict: bool, store_w: bool, with_sum: bool) -> dict:
         """The kernel's compile-time constants for K photons a point."""
         nch = math.ceil(max(int(K), 1) / self.rows)
-        keep = nch <= self.keep
-        return dict(H1=self.H1, H2=self.H2, C=self.C, P1=self.P1, P2=self.P2, MT=self.rows // 16,
+        keep = predict and nch <= self.keep   # the direct baseline has no second pass
+        return dict(H1=self.H1, H2=self.H2, C=self.C, P1=self.P1, P2=self.P2, MT=self.rows // 16, WPB=WARPS_PER_BLOCK,
                     CHR=self.rows, NCH=nch if keep else 1, KEEP=int(keep), PREDICT=int(predict),
                     STORE_W=int(store_w), SUM=int(with_sum), **self.offsets)
 
@@ -192,7 +194,7 @@ class MmaNetwork(KernelNetwork):
         args = [f32(features), wp.from_torch(mask.to(torch.int8).contiguous().reshape(-1)), f32(flux), f32(s),
                 wp.from_torch(self.wts), wp.from_torch(self.bs), f32(w), f32(e), f32(ctx), B, K]
         wp.launch(kernel, dim=B * 32, inputs=args, device=wp.device_from_torch(dev),
-                  stream=wp.stream_from_torch(dev), block_dim=128)
+                  stream=wp.stream_from_torch(dev), block_dim=32 * WARPS_PER_BLOCK)
         return w, e, ctx
 
 
@@ -215,5 +217,7 @@ def build_kernel(constants: tuple):
                 ctx_out: wp.array(dtype=wp.float32), B: int, K: int):
         dpm_point(feat, mask, flux, s, wts, bs, w_out, e_out, ctx_out, B, K, wp.tid())
 
-    dpm_mma.__name__ = dpm_mma.__qualname__ = f"dpm_mma_{abs(hash(tag)) % 10**12}"
-    return wp.kernel(dpm_mma, enable_backward=False, module="unique")
+    dpm_mma.__name__ = dpm_mma.__qualname__ = "dpm_mma_" + hashlib.sha1(tag.encode()).hexdigest()[:12]
+    kernel = wp.kernel(dpm_mma, enable_backward=False, module="unique")
+    kernel.module.options["block_dim"] = 32 * WARPS_PER_BLOCK   # also what an offline compile builds
+    return kernel
