@@ -18,7 +18,8 @@
 // Fragment layouts (PTX ISA, "Matrix Fragments for mma.m16n8k16"), g = lane / 4, t = lane % 4:
 //   A 16x16 (4 x f16x2):  {row g, cols 2t..2t+1}, {row g+8, cols 2t..}, {row g, cols 2t+8..},
 //                         {row g+8, cols 2t+8..}
-//   B 16x8  (2 x f16x2):  {k 2t..2t+1, col g}, {k 2t+8..2t+9, col g}   (packed on the host)
+//   B 16x8  (2 x f16x2):  {k 2t..2t+1, col g}, {k 2t+8..2t+9, col g}   (packed on the host, the
+//                         fragments of n-tiles 2p and 2p+1 side by side: one 16-byte load a lane)
 //   C/D 16x8 (4 x f32):   {row g, col 2t}, {row g, col 2t+1}, {row g+8, col 2t}, {row g+8, col 2t+1}
 // so the D tiles of output columns 16p..16p+15 (n-tiles 2p, 2p+1), packed to f16x2, are the A
 // fragment of the next layer's k-step p: no data moves between layers.
@@ -62,20 +63,23 @@
     // reloads them (from L1) chunk by chunk instead of hoisting all 23 KB of them into registers
     const uint2* Wl = W + lane;
     auto launder = [&]() { asm volatile("mov.b64 %0, %0;" : "+l"(Wl)); };
-    auto ldw = [&](int i) { return __ldg(Wl + i); };
+    auto ldw = [&](int i) { return __ldg(Wl + i); };   // one fragment: uint2 offset i (+ lane)
+    // the fragments of n-tiles 2p, 2p+1 of a layer at uint2 offset off: pair i (+ lane)
+    auto ldw2 = [&](int off, int i) { return __ldg(reinterpret_cast<const uint4*>(W + off) + i * 32 + lane); };
     // n-tile j's bias in accumulator order (cols 2t, 2t+1, 2t, 2t+1; packed so by the host): one
     // 16-byte load straight into the C operand's 4 registers
     auto bias4 = [&](int off, int j) { return __ldg(reinterpret_cast<const float4*>(bias + off) + 4 * j + t); };
 
 // out = relu(in W + bias) for CHR rows: in [MT][KI/16][4] A fragments, out [MT][NO/16][4]. The
 // output columns go 16 at a time (two n-tiles), so only 8 MT accumulators are live; BIAS(j) is
-// the float2 of n-tile j's columns 2t, 2t+1. POOL(m, h, acc) sees each accumulator first.
-#define DPM_DENSE(in, out, KI, NO, WOFF, BIAS, POOL)                                               \
+// n-tile j's bias fragment (float4).
+#define DPM_DENSE(in, out, KI, NO, WOFF, BIAS)                                                     \
     _Pragma("unroll") for (int jp = 0; jp < (NO) / 16; ++jp) {                                     \
         float acc[MT][2][4];                                                                       \
         _Pragma("unroll") for (int kk = 0; kk < (KI) / 16; ++kk) {                                 \
+            const uint4 wq = ldw2(WOFF, kk * ((NO) / 16) + jp);                                    \
             _Pragma("unroll") for (int h = 0; h < 2; ++h) {                                        \
-                const uint2 w = ldw((WOFF) + (kk * ((NO) / 8) + 2 * jp + h) * 32);                 \
+                const uint2 w = h ? make_uint2(wq.z, wq.w) : make_uint2(wq.x, wq.y);               \
                 const float4 bb = BIAS(2 * jp + h);                                                \
                 _Pragma("unroll") for (int m = 0; m < MT; ++m) {                                   \
                     if (kk == 0) mma_bias(acc[m][h], in[m][kk], w, bb);                            \
@@ -84,8 +88,6 @@
             }                                                                                      \
         }                                                                                          \
         _Pragma("unroll") for (int m = 0; m < MT; ++m) {                                           \
-            POOL(m, 2 * jp, acc[m][0]);                                                            \
-            POOL(m, 2 * jp + 1, acc[m][1]);                                                        \
             out[m][jp][0] = relu2(acc[m][0][0], acc[m][0][1]);                                     \
             out[m][jp][1] = relu2(acc[m][0][2], acc[m][0][3]);                                     \
             out[m][jp][2] = relu2(acc[m][1][0], acc[m][1][1]);                                     \
@@ -97,18 +99,12 @@
 #define DPM_B3(j) bias4(B3, j)
 #define DPM_BP2(j) bias4(BP2, j)
 #define DPM_PB(j) pb[j]
-#define DPM_NOPOOL(m, j, a)
-// the running masked max and sum of the extractor's last layer (ReLU first: f >= 0, so 0 is
-// the neutral element of both and what an invalid row contributes)
-#define DPM_POOL(m, j, a)                                                                          \
-    {                                                                                              \
-        const float v0 = ((vbits >> (16 * (m) + g)) & 1u) ? 1.f : 0.f;                             \
-        const float v1 = ((vbits >> (16 * (m) + g + 8)) & 1u) ? 1.f : 0.f;                         \
-        const float r0 = fmaxf(a[0], 0.f) * v0, r1 = fmaxf(a[1], 0.f) * v0;                        \
-        const float r2 = fmaxf(a[2], 0.f) * v1, r3 = fmaxf(a[3], 0.f) * v1;                        \
-        mx[j][0] = fmaxf(mx[j][0], fmaxf(r0, r2)); mx[j][1] = fmaxf(mx[j][1], fmaxf(r1, r3));     \
-        sm[j][0] += r0 + r2; sm[j][1] += r1 + r3;                                                  \
-    }
+    // f16x2 arithmetic on packed pairs, and a pair back to two floats
+    auto hmax2 = [](unsigned a, unsigned b) { unsigned r; asm("max.f16x2 %0, %1, %2;" : "=r"(r) : "r"(a), "r"(b)); return r; };
+    auto hadd2 = [](unsigned a, unsigned b) { unsigned r; asm("add.rn.f16x2 %0, %1, %2;" : "=r"(r) : "r"(a), "r"(b)); return r; };
+    auto unpack2 = [](unsigned v, float& lo, float& hi) {
+        asm("{ .reg .f16 l, h; mov.b32 {l, h}, %2; cvt.f32.f16 %0, l; cvt.f32.f16 %1, h; }" : "=f"(lo), "=f"(hi) : "r"(v));
+    };
 
     // the valid rows of chunk c as bits (row r of the chunk: bit r), one mask byte per lane and
     // 32 rows; rows past K are invalid
@@ -137,20 +133,42 @@
         }
     };
 
-    float mx[C / 8][2], sm[C / 8][2];
-    _Pragma("unroll") for (int j = 0; j < C / 8; ++j) { mx[j][0] = mx[j][1] = sm[j][0] = sm[j][1] = 0.f; }
+    // the running pooled features, per n-tile j of the C columns (this lane's columns 8j + 2t,
+    // 8j + 2t + 1): the max as an f16x2 pair (of the float16 features the predictor reads; f >= 0
+    // after the ReLU, so 0 is the max's neutral element), the sum as two floats
+    unsigned mxh[C / 8];
+    float sm[C / 8][2];
+    _Pragma("unroll") for (int j = 0; j < C / 8; ++j) { mxh[j] = 0u; sm[j][0] = sm[j][1] = 0.f; }
     int count = 0;
 
-    // the extractor on chunk c: f [MT][C/16][4] (A fragments), pooled into mx, sm
+    // the extractor on chunk c: f [MT][C/16][4] (A fragments; invalid rows zeroed), pooled into
+    // mxh, sm: the lane's 2 MT rows of each column pair reduced as f16x2 (their sum is of 4 or 8
+    // float16 values), then added to the float sums
     auto extract = [&](int c, unsigned long long vbits, unsigned (&f)[MT][C / 16][4], bool pool) {
         unsigned x[MT][1][4], h1[MT][H1 / 16][4], h2[MT][H2 / 16][4];
         load_x(c, vbits, x);
-        DPM_DENSE(x, h1, 16, H1, O1, DPM_B1, DPM_NOPOOL)
-        DPM_DENSE(h1, h2, H1, H2, O2, DPM_B2, DPM_NOPOOL)
-        if (pool) {
-            DPM_DENSE(h2, f, H2, C, O3, DPM_B3, DPM_POOL)
-        } else {
-            DPM_DENSE(h2, f, H2, C, O3, DPM_B3, DPM_NOPOOL)
+        DPM_DENSE(x, h1, 16, H1, O1, DPM_B1)
+        DPM_DENSE(h1, h2, H1, H2, O2, DPM_B2)
+        DPM_DENSE(h2, f, H2, C, O3, DPM_B3)
+        if (!pool) return;
+        _Pragma("unroll") for (int m = 0; m < MT; ++m) {
+            const unsigned k0 = ((vbits >> (16 * m + g)) & 1ull) ? 0xffffffffu : 0u;
+            const unsigned k1 = ((vbits >> (16 * m + g + 8)) & 1ull) ? 0xffffffffu : 0u;
+            _Pragma("unroll") for (int p = 0; p < C / 16; ++p) {
+                f[m][p][0] &= k0; f[m][p][1] &= k1; f[m][p][2] &= k0; f[m][p][3] &= k1;
+            }
+        }
+        _Pragma("unroll") for (int j = 0; j < C / 8; ++j) {   // n-tile j: regs 2 (j % 2) + {0, 1} of k-step j / 2
+            const int p = j / 2, r = 2 * (j % 2);
+            unsigned hm = hmax2(f[0][p][r], f[0][p][r + 1]), hs = hadd2(f[0][p][r], f[0][p][r + 1]);
+            _Pragma("unroll") for (int m = 1; m < MT; ++m) {
+                hm = hmax2(hm, hmax2(f[m][p][r], f[m][p][r + 1]));
+                hs = hadd2(hs, hadd2(f[m][p][r], f[m][p][r + 1]));
+            }
+            mxh[j] = hmax2(mxh[j], hm);
+            float lo, hi;
+            unpack2(hs, lo, hi);
+            sm[j][0] += lo; sm[j][1] += hi;
         }
     };
 
@@ -188,11 +206,10 @@
     // the pooled context: reduce over the 8 row groups g (lanes xor 4, 8, 16); then every lane
     // holds columns 8j + 2t, 8j + 2t + 1 of the point's max and sum
     _Pragma("unroll") for (int j = 0; j < C / 8; ++j) {
-        _Pragma("unroll") for (int i = 0; i < 2; ++i) {
-            _Pragma("unroll") for (int o = 4; o < 32; o <<= 1) {
-                mx[j][i] = fmaxf(mx[j][i], __shfl_xor_sync(0xffffffffu, mx[j][i], o));
-                sm[j][i] += __shfl_xor_sync(0xffffffffu, sm[j][i], o);
-            }
+        _Pragma("unroll") for (int o = 4; o < 32; o <<= 1) {
+            mxh[j] = hmax2(mxh[j], __shfl_xor_sync(0xffffffffu, mxh[j], o));
+            sm[j][0] += __shfl_xor_sync(0xffffffffu, sm[j][0], o);
+            sm[j][1] += __shfl_xor_sync(0xffffffffu, sm[j][1], o);
         }
     }
     const float inv = 1.f / (float)(count > 0 ? count : 1);
@@ -201,7 +218,9 @@
         if (g == 0) {
             float* o = ctx_out.data + b * (2 * C);
             _Pragma("unroll") for (int j = 0; j < C / 8; ++j) {
-                *reinterpret_cast<float2*>(o + 8 * j + 2 * t) = make_float2(mx[j][0], mx[j][1]);
+                float lo, hi;
+                unpack2(mxh[j], lo, hi);
+                *reinterpret_cast<float2*>(o + 8 * j + 2 * t) = make_float2(lo, hi);
                 *reinterpret_cast<float2*>(o + C + 8 * j + 2 * t) = make_float2(sm[j][0] * inv, sm[j][1] * inv);
             }
         }
@@ -214,18 +233,29 @@
         {
             unsigned ctx[1][2 * C / 16][4];
             _Pragma("unroll") for (int p = 0; p < C / 16; ++p) {
-                ctx[0][p][0] = ctx[0][p][1] = half2(mx[2 * p][0], mx[2 * p][1]);
-                ctx[0][p][2] = ctx[0][p][3] = half2(mx[2 * p + 1][0], mx[2 * p + 1][1]);
+                ctx[0][p][0] = ctx[0][p][1] = mxh[2 * p];
+                ctx[0][p][2] = ctx[0][p][3] = mxh[2 * p + 1];
                 ctx[0][C / 16 + p][0] = ctx[0][C / 16 + p][1] = half2(sm[2 * p][0] * inv, sm[2 * p][1] * inv);
                 ctx[0][C / 16 + p][2] = ctx[0][C / 16 + p][3] = half2(sm[2 * p + 1][0] * inv, sm[2 * p + 1][1] * inv);
             }
-            _Pragma("unroll") for (int j = 0; j < P1 / 8; ++j) {
-                const float4 b1 = bias4(BP1, j), w0 = bias4(WS, j), w1 = bias4(WS + 2 * P1, j);
-                float acc[4];
-                mma_bias(acc, ctx[0][0], ldw(OPC + j * 32), make_float4(b1.x + s0 * w0.x + s1 * w1.x,
-                         b1.y + s0 * w0.y + s1 * w1.y, b1.z + s0 * w0.z + s1 * w1.z, b1.w + s0 * w0.w + s1 * w1.w));
-                _Pragma("unroll") for (int kk = 1; kk < 2 * C / 16; ++kk) mma(acc, ctx[0][kk], ldw(OPC + (kk * (P1 / 8) + j) * 32));
-                pb[j] = make_float4(acc[0], acc[1], acc[2], acc[3]);   // rows g and g + 8 alike
+            _Pragma("unroll") for (int jp = 0; jp < P1 / 16; ++jp) {
+                float acc[2][4];
+                _Pragma("unroll") for (int kk = 0; kk < 2 * C / 16; ++kk) {
+                    const uint4 wq = ldw2(OPC, kk * (P1 / 16) + jp);
+                    _Pragma("unroll") for (int h = 0; h < 2; ++h) {
+                        const uint2 w = h ? make_uint2(wq.z, wq.w) : make_uint2(wq.x, wq.y);
+                        if (kk == 0) {
+                            const int j = 2 * jp + h;
+                            const float4 b1 = bias4(BP1, j), w0 = bias4(WS, j), w1 = bias4(WS + 2 * P1, j);
+                            mma_bias(acc[h], ctx[0][0], w, make_float4(b1.x + s0 * w0.x + s1 * w1.x, b1.y + s0 * w0.y + s1 * w1.y,
+                                                                       b1.z + s0 * w0.z + s1 * w1.z, b1.w + s0 * w0.w + s1 * w1.w));
+                        } else {
+                            mma(acc[h], ctx[0][kk], w);
+                        }
+                    }
+                }
+                _Pragma("unroll") for (int h = 0; h < 2; ++h)   // rows g and g + 8 alike
+                    pb[2 * jp + h] = make_float4(acc[h][0], acc[h][1], acc[h][2], acc[h][3]);
             }
         }
         const float bp3 = bias[BP3];
@@ -233,8 +263,8 @@
         // the kernel predictor on one chunk's features
         auto predict = [&](int c, unsigned long long vbits, const unsigned (&f)[MT][C / 16][4]) {
             unsigned h1[MT][P1 / 16][4], h2[MT][P2 / 16][4];
-            DPM_DENSE(f, h1, C, P1, OPF, DPM_PB, DPM_NOPOOL)
-            DPM_DENSE(h1, h2, P1, P2, OP2, DPM_BP2, DPM_NOPOOL)
+            DPM_DENSE(f, h1, C, P1, OPF, DPM_PB)
+            DPM_DENSE(h1, h2, P1, P2, OP2, DPM_BP2)
             // the last layer (P2 -> 1) as an n-tile whose 8 columns all hold p3: every lane gets
             // o of rows 16m + g (acc[0]) and 16m + g + 8 (acc[2])
             float o[MT][2];
@@ -292,6 +322,4 @@
 #undef DPM_B3
 #undef DPM_BP2
 #undef DPM_PB
-#undef DPM_NOPOOL
-#undef DPM_POOL
 #endif

@@ -54,7 +54,7 @@ def _pad16(n: int) -> int:
 
 
 def fragment_index(kd: int, nd: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """(k, n) [KD/16, ND/8, 32, 2, 2] of the B-fragment elements of a [kd, nd] matrix: fragment
+    """(k, n) [kd/16, nd/8, 32, 2, 2] of the B-fragment elements of a [kd, nd] matrix: fragment
     (kk, j), lane l = 4 g + t, register r (0, 1), half h (low, high) holds element
     (16 kk + 2 t + 8 r + h, 8 j + g) (PTX ISA, mma.m16n8k16 "Matrix Fragments for .f16")."""
     kk = torch.arange(kd // 16).view(-1, 1, 1, 1, 1)
@@ -62,21 +62,26 @@ def fragment_index(kd: int, nd: int) -> tuple[torch.Tensor, torch.Tensor]:
     lane = torch.arange(32).view(1, 1, -1, 1, 1)
     r = torch.arange(2).view(1, 1, 1, -1, 1)
     h = torch.arange(2).view(1, 1, 1, 1, -1)
-    k = 16 * kk + 2 * (lane % 4) + 8 * r + h
-    n = 8 * j + lane // 4
-    return torch.broadcast_to(k, (kd // 16, nd // 8, 32, 2, 2)), torch.broadcast_to(n, (kd // 16, nd // 8, 32, 2, 2))
+    shape = (kd // 16, nd // 8, 32, 2, 2)
+    return (torch.broadcast_to(16 * kk + 2 * (lane % 4) + 8 * r + h, shape),
+            torch.broadcast_to(8 * j + lane // 4, shape))
 
 
 def pack_b(w: torch.Tensor) -> torch.Tensor:
-    """A [kd, nd] weight (input rows, output columns; kd, nd multiples of 16 and 8) as the B
-    fragments of ``mma.m16n8k16``: int32 [kd/16 * nd/8 * 32 * 2], fragment (kk, j) at
-    ``(kk * nd/8 + j) * 32 + lane`` in uint2 units, each uint32 two float16 (low half first)."""
+    """A [kd, nd] weight (input rows, output columns; kd a multiple of 16, nd of 16 or nd = 8) as
+    the B fragments of ``mma.m16n8k16``, int32, each uint32 two float16 (low half first). With nd
+    a multiple of 16 the fragments of n-tiles 2p and 2p + 1 sit side by side, one uint4 a lane:
+    pair (kk, p) at ``(kk * nd/16 + p) * 32 + lane`` in uint4 units; with nd = 8 fragment kk at
+    ``kk * 32 + lane`` in uint2 units."""
     kd, nd = w.shape
-    if kd % 16 or nd % 8:
-        raise ValueError(f"pack_b: expected a [16k, 8n] matrix, got {tuple(w.shape)}")
+    if kd % 16 or not (nd % 16 == 0 or nd == 8):
+        raise ValueError(f"pack_b: expected a [16k, 16n] or [16k, 8] matrix, got {tuple(w.shape)}")
     k, n = fragment_index(kd, nd)
     bits = w.detach().float().cpu().to(torch.float16)[k, n].view(torch.int16).to(torch.int32) & 0xFFFF
-    return (bits[..., 0] | (bits[..., 1] << 16)).reshape(-1).contiguous()
+    regs = bits[..., 0] | (bits[..., 1] << 16)                      # [kk, j, lane, reg]
+    if nd > 8:   # [kk, p, h, lane, reg] -> [kk, p, lane, h, reg]
+        regs = regs.reshape(kd // 16, nd // 16, 2, 32, 2).transpose(2, 3)
+    return regs.reshape(-1).contiguous()
 
 
 def pack_bias(v: torch.Tensor, n: int) -> torch.Tensor:

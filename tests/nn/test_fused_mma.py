@@ -40,16 +40,20 @@ def test_pack_b_matches_the_ptx_fragment_table():
     """PTX ISA, mma.m16n8k16 .f16 B fragment: lane = 4 groupID + threadID_in_group holds b0, b1
     (register 0) at rows 2 tig + {0, 1} and b2, b3 (register 1) at rows 2 tig + 8 + {0, 1}, all in
     column groupID; fragment (kk, j) covers rows 16 kk.., columns 8 j.."""
-    kd, nd = 32, 16
+    kd, nd = 32, 32
     w = torch.arange(kd * nd, dtype=torch.float32).reshape(kd, nd)   # exact in float16 (< 2048)
-    p = halves(pack_b(w)).reshape(kd // 16, nd // 8, 32, 2, 2)        # [kk, j, lane, reg, half]
-    for kk, j, lane in [(0, 0, 0), (0, 0, 5), (1, 0, 31), (0, 1, 6), (1, 1, 19)]:
+    p = halves(pack_b(w)).reshape(kd // 16, nd // 16, 32, 2, 2, 2)    # [kk, pair, lane, n-tile, reg, half]
+    for kk, j, lane in [(0, 0, 0), (0, 0, 5), (1, 0, 31), (0, 1, 6), (1, 1, 19), (1, 3, 9)]:
         g, tig = divmod(lane, 4)
         row, col = 16 * kk + 2 * tig, 8 * j + g
-        assert p[kk, j, lane, 0].tolist() == [w[row, col], w[row + 1, col]]
-        assert p[kk, j, lane, 1].tolist() == [w[row + 8, col], w[row + 9, col]]
-    with pytest.raises(ValueError, match="16k, 8n"):
-        pack_b(torch.zeros(20, 8))
+        frag = p[kk, j // 2, lane, j % 2]
+        assert frag[0].tolist() == [w[row, col], w[row + 1, col]]
+        assert frag[1].tolist() == [w[row + 8, col], w[row + 9, col]]
+    single = halves(pack_b(w[:, :8])).reshape(kd // 16, 32, 2, 2)    # nd = 8: one fragment a lane
+    assert single[1, 9, 1].tolist() == [w[16 + 2 + 8, 2], w[16 + 3 + 8, 2]]
+    for bad in ((20, 16), (16, 24)):
+        with pytest.raises(ValueError, match="16k, 16n"):
+            pack_b(torch.zeros(*bad))
 
 
 def test_pack_bias_is_in_accumulator_order():
@@ -64,7 +68,10 @@ def test_pack_bias_is_in_accumulator_order():
 def unpack_b(net: MmaNetwork, name: str, kd: int, nd: int) -> torch.Tensor:
     """The [kd, nd] matrix at ``net.offsets[name]`` (uint2 units), through the PTX B table."""
     n = kd // 16 * nd // 8 * 64
-    p = halves(net.wts[2 * net.offsets[name]: 2 * net.offsets[name] + n].cpu()).reshape(kd // 16, nd // 8, 32, 2, 2)
+    p = halves(net.wts[2 * net.offsets[name]: 2 * net.offsets[name] + n].cpu())
+    # [kk, j, lane, reg, half]: nd = 8 one fragment a lane, else n-tiles 2q, 2q + 1 side by side
+    p = p.reshape(kd // 16, 1, 32, 2, 2) if nd == 8 else \
+        p.reshape(kd // 16, nd // 16, 32, 2, 2, 2).transpose(2, 3).reshape(kd // 16, nd // 8, 32, 2, 2)
     w = torch.empty(kd, nd)
     for kk in range(kd // 16):
         for j in range(nd // 8):
