@@ -23,16 +23,12 @@
 //   C/D 16x8 (4 x f32):   {row g, col 2t}, {row g, col 2t+1}, {row g+8, col 2t}, {row g+8, col 2t+1}
 // so the D tiles of output columns 16p..16p+15 (n-tiles 2p, 2p+1), packed to f16x2, are the A
 // fragment of the next layer's k-step p: no data moves between layers.
+// The primitives: PTX on the card; with DPM_MMA_EMULATE (tests/nn/mma_emulator.cpp) the same
+// names on the CPU, each lane a thread, so the body below runs unchanged in a unit test.
+// (Warp's headers define a function-like macro float(x): no "float (" anywhere below.)
 #if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 800)
-    const int lane = tid & 31, g = lane >> 2, t = lane & 3;
-    const long long b = (long long)(tid >> 5);
-    if (b >= (long long)B) return;   // the whole warp: 32 threads a point
-    const uint2* W = reinterpret_cast<const uint2*>(wts.data);
-    const float* bias = bs.data;
-    const float* X = feat.data + b * K * 9;
-    const signed char* MK = reinterpret_cast<const signed char*>(mask.data) + b * K;
-
-    // (Warp's headers define a function-like macro float(x): no "float (" below)
+#define DPM_MMA_ON 1
+#define DPM_SHARED __shared__
     typedef float acc4[4];
     typedef unsigned frag4[4];
     // d += a * b on the tensor cores
@@ -58,17 +54,88 @@
         asm("cvt.rn.f16x2.f32 %0, %1, %2;" : "=r"(r) : "f"(hi), "f"(lo));
         return r;
     };
+    // f16x2 arithmetic on packed pairs, and a pair back to two floats
+    auto hmax2 = [](unsigned a, unsigned b) { unsigned r; asm("max.f16x2 %0, %1, %2;" : "=r"(r) : "r"(a), "r"(b)); return r; };
+    auto hadd2 = [](unsigned a, unsigned b) { unsigned r; asm("add.rn.f16x2 %0, %1, %2;" : "=r"(r) : "r"(a), "r"(b)); return r; };
+    auto unpack2 = [](unsigned v, float& lo, float& hi) {
+        asm("{ .reg .f16 l, h; mov.b32 {l, h}, %2; cvt.f32.f16 %0, l; cvt.f32.f16 %1, h; }" : "=f"(lo), "=f"(hi) : "r"(v));
+    };
+    // an opaque copy of a pointer (the compiler cannot hoist loads through it out of a loop)
+    auto launder = [](const uint2*& p, const uint4*& q) { asm volatile("mov.b64 %0, %0;" : "+l"(p)); asm volatile("mov.b64 %0, %0;" : "+l"(q)); };
+    auto ld2 = [](const uint2* p) { return __ldg(p); };
+    auto ld4 = [](const uint4* p) { return __ldg(p); };
+    auto ldf4 = [](const float4* p) { return __ldg(p); };
+    auto ballot = [](bool v) { return __ballot_sync(0xffffffffu, v); };
+    auto shflf = [](float v, int o) { return __shfl_xor_sync(0xffffffffu, v, o); };
+    auto shflu = [](unsigned v, int o) { return __shfl_xor_sync(0xffffffffu, v, o); };
+    // lane-private shared memory, 16 bytes, volatile (the compiler must not forward the store)
+    auto st_shared = [](uint4* q, const frag4& f) {
+        asm volatile("st.shared.v4.u32 [%0], {%1,%2,%3,%4};" :: "r"((unsigned)__cvta_generic_to_shared(q)),
+                     "r"(f[0]), "r"(f[1]), "r"(f[2]), "r"(f[3]) : "memory");
+    };
+    auto ld_shared = [](const uint4* q, frag4& f) {
+        asm volatile("ld.shared.v4.u32 {%0,%1,%2,%3}, [%4];" : "=r"(f[0]), "=r"(f[1]), "=r"(f[2]), "=r"(f[3])
+                     : "r"((unsigned)__cvta_generic_to_shared(q)) : "memory");
+    };
+    auto popc64 = [](unsigned long long v) { return __popcll(v); };
+    auto softplus = [](float v) {   // as torch's (threshold 20), with the exponential of a non-positive argument
+        const float w = fmaxf(v, 0.f) + __logf(1.f + __expf(-fabsf(v)));
+        return v > 20.f ? v : w;
+    };
+    const unsigned warp_in_block = threadIdx.x >> 5, block_threads = blockDim.x;
+    auto fail = []() { __trap(); };
+#elif defined(DPM_MMA_EMULATE)
+#define DPM_MMA_ON 1
+#define DPM_SHARED static thread_local
+    typedef float acc4[4];
+    typedef unsigned frag4[4];
+    auto mma = [](acc4& d, const frag4& a, const uint2 w) { dpm_emu::mma(d, a, w, d); };
+    auto mma_bias = [](acc4& d, const frag4& a, const uint2 w, const float4 c) {
+        const float cc[4] = {c.x, c.y, c.z, c.w};
+        dpm_emu::mma(d, a, w, cc);
+    };
+    auto relu2 = [](float lo, float hi) { return dpm_emu::pack(lo, hi, true); };
+    auto half2 = [](float lo, float hi) { return dpm_emu::pack(lo, hi, false); };
+    auto hmax2 = [](unsigned a, unsigned b) { return dpm_emu::hmax2(a, b); };
+    auto hadd2 = [](unsigned a, unsigned b) { return dpm_emu::hadd2(a, b); };
+    auto unpack2 = [](unsigned v, float& lo, float& hi) { dpm_emu::unpack2(v, lo, hi); };
+    auto launder = [](const uint2*&, const uint4*&) {};
+    auto ld2 = [](const uint2* p) { return *p; };
+    auto ld4 = [](const uint4* p) { return *p; };
+    auto ldf4 = [](const float4* p) { return *p; };
+    auto ballot = [](bool v) { return dpm_emu::ballot(v); };
+    auto shflf = [](float v, int o) { return dpm_emu::shfl_xor(v, o); };
+    auto shflu = [](unsigned v, int o) { return dpm_emu::shfl_xor(v, o); };
+    auto st_shared = [](uint4* q, const frag4& f) { *q = uint4{f[0], f[1], f[2], f[3]}; };
+    auto ld_shared = [](const uint4* q, frag4& f) { f[0] = q->x; f[1] = q->y; f[2] = q->z; f[3] = q->w; };
+    auto popc64 = [](unsigned long long v) { return __builtin_popcountll(v); };
+    auto softplus = [](float v) {
+        const float w = fmaxf(v, 0.f) + logf(1.f + expf(-fabsf(v)));
+        return v > 20.f ? v : w;
+    };
+    const unsigned warp_in_block = 0, block_threads = 32 * WPB;
+    auto fail = []() { dpm_emu::fail("launched with another block size"); };
+#endif
+#ifdef DPM_MMA_ON
+    const int lane = tid & 31, g = lane >> 2, t = lane & 3;
+    const long long b = (long long)(tid >> 5);
+    if (b >= (long long)B) return;   // the whole warp: 32 threads a point
+    const uint2* W = reinterpret_cast<const uint2*>(wts.data);
+    const float* bias = bs.data;
+    const float* X = feat.data + b * K * 9;
+    const signed char* MK = reinterpret_cast<const signed char*>(mask.data) + b * K;
+
     // B fragments of the packed weights, lane-offset: plain loads (immediate offsets, free to be
     // scheduled) from a base that each chunk launders through an opaque move, so the compiler
     // reloads them (from L1) chunk by chunk instead of hoisting all 23 KB of them into registers
     const uint2* Wl = W + lane;
-    auto launder = [&]() { asm volatile("mov.b64 %0, %0;" : "+l"(Wl)); };
-    auto ldw = [&](int i) { return __ldg(Wl + i); };   // one fragment: uint2 offset i (+ lane)
-    // the fragments of n-tiles 2p, 2p+1 of a layer at uint2 offset off: pair i (+ lane)
-    auto ldw2 = [&](int off, int i) { return __ldg(reinterpret_cast<const uint4*>(W + off) + i * 32 + lane); };
+    const uint4* W4l = reinterpret_cast<const uint4*>(W) + lane;
+    auto ldw = [&](int i) { return ld2(Wl + i); };   // one fragment: uint2 offset i (+ lane)
+    // the fragments of n-tiles 2p, 2p+1 of a layer at uint2 offset off (even): pair i (+ lane)
+    auto ldw2 = [&](int off, int i) { return ld4(W4l + off / 2 + i * 32); };
     // n-tile j's bias in accumulator order (cols 2t, 2t+1, 2t, 2t+1; packed so by the host): one
     // 16-byte load straight into the C operand's 4 registers
-    auto bias4 = [&](int off, int j) { return __ldg(reinterpret_cast<const float4*>(bias + off) + 4 * j + t); };
+    auto bias4 = [&](int off, int j) { return ldf4(reinterpret_cast<const float4*>(bias + off) + 4 * j + t); };
 
 // out = relu(in W + bias) for CHR rows: in [MT][KI/16][4] A fragments, out [MT][NO/16][4]. The
 // output columns go 16 at a time (two n-tiles), so only 8 MT accumulators are live; BIAS(j) is
@@ -99,13 +166,6 @@
 #define DPM_B3(j) bias4(B3, j)
 #define DPM_BP2(j) bias4(BP2, j)
 #define DPM_PB(j) pb[j]
-    // f16x2 arithmetic on packed pairs, and a pair back to two floats
-    auto hmax2 = [](unsigned a, unsigned b) { unsigned r; asm("max.f16x2 %0, %1, %2;" : "=r"(r) : "r"(a), "r"(b)); return r; };
-    auto hadd2 = [](unsigned a, unsigned b) { unsigned r; asm("add.rn.f16x2 %0, %1, %2;" : "=r"(r) : "r"(a), "r"(b)); return r; };
-    auto unpack2 = [](unsigned v, float& lo, float& hi) {
-        asm("{ .reg .f16 l, h; mov.b32 {l, h}, %2; cvt.f32.f16 %0, l; cvt.f32.f16 %1, h; }" : "=f"(lo), "=f"(hi) : "r"(v));
-    };
-
     // the valid rows of chunk c as bits (row r of the chunk: bit r), one mask byte per lane and
     // 32 rows; rows past K are invalid
     auto valid_bits = [&](int c) {
@@ -113,7 +173,7 @@
         _Pragma("unroll") for (int i = 0; i < CHR / 32; ++i) {
             const int row = c * CHR + 32 * i + lane;
             const bool v = row < K && MK[row] != 0;
-            bits |= (unsigned long long)__ballot_sync(0xffffffffu, v) << (32 * i);
+            bits |= (unsigned long long)ballot(v) << (32 * i);
         }
         return bits;
     };
@@ -178,27 +238,23 @@
     // The chunk loops are not unrolled: one chunk's code, and one chunk's registers, at a time.
     const int nch = (K + CHR - 1) / CHR;
     constexpr int FQ = MT * (C / 16);   // uint4 a lane a chunk
-    __shared__ uint4 fsm[KEEP ? WPB * NCH * FQ * 32 : 1];   // WPB warps a block
-    if (KEEP && blockDim.x != 32 * WPB) __trap();          // launched as compiled (fused_mma.py)
-    uint4* fmine = fsm + (KEEP ? (threadIdx.x >> 5) * NCH * FQ * 32 + lane : 0);
+    DPM_SHARED uint4 fsm[KEEP ? WPB * NCH * FQ * 32 : 1];   // WPB warps a block
+    if (KEEP && block_threads != 32 * WPB) fail();          // launched as compiled (fused_mma.py)
+    uint4* fmine = fsm + (KEEP ? warp_in_block * NCH * FQ * 32 + lane : 0);
     auto park = [&](int c, const unsigned (&f)[MT][C / 16][4]) {
         _Pragma("unroll") for (int m = 0; m < MT; ++m) _Pragma("unroll") for (int p = 0; p < C / 16; ++p) {
-            uint4* q = fmine + (c * FQ + m * (C / 16) + p) * 32;
-            asm volatile("st.shared.v4.u32 [%0], {%1,%2,%3,%4};" :: "r"((unsigned)__cvta_generic_to_shared(q)),
-                         "r"(f[m][p][0]), "r"(f[m][p][1]), "r"(f[m][p][2]), "r"(f[m][p][3]) : "memory");
+            st_shared(fmine + (c * FQ + m * (C / 16) + p) * 32, f[m][p]);
         }
     };
     auto unpark = [&](int c, unsigned (&f)[MT][C / 16][4]) {
         _Pragma("unroll") for (int m = 0; m < MT; ++m) _Pragma("unroll") for (int p = 0; p < C / 16; ++p) {
-            const uint4* q = fmine + (c * FQ + m * (C / 16) + p) * 32;
-            asm volatile("ld.shared.v4.u32 {%0,%1,%2,%3}, [%4];" : "=r"(f[m][p][0]), "=r"(f[m][p][1]),
-                         "=r"(f[m][p][2]), "=r"(f[m][p][3]) : "r"((unsigned)__cvta_generic_to_shared(q)) : "memory");
+            ld_shared(fmine + (c * FQ + m * (C / 16) + p) * 32, f[m][p]);
         }
     };
     _Pragma("unroll 1") for (int c = 0; c < nch; ++c) {
-        launder();
+        launder(Wl, W4l);
         const unsigned long long vbits = valid_bits(c);
-        count += __popcll(vbits);
+        count += popc64(vbits);
         unsigned f[MT][C / 16][4];
         extract(c, vbits, f, true);
         if (KEEP) park(c, f);
@@ -207,9 +263,9 @@
     // holds columns 8j + 2t, 8j + 2t + 1 of the point's max and sum
     _Pragma("unroll") for (int j = 0; j < C / 8; ++j) {
         _Pragma("unroll") for (int o = 4; o < 32; o <<= 1) {
-            mxh[j] = hmax2(mxh[j], __shfl_xor_sync(0xffffffffu, mxh[j], o));
-            sm[j][0] += __shfl_xor_sync(0xffffffffu, sm[j][0], o);
-            sm[j][1] += __shfl_xor_sync(0xffffffffu, sm[j][1], o);
+            mxh[j] = hmax2(mxh[j], shflu(mxh[j], o));
+            sm[j][0] += shflf(sm[j][0], o);
+            sm[j][1] += shflf(sm[j][1], o);
         }
     }
     const float inv = 1.f / (float)(count > 0 ? count : 1);
@@ -283,10 +339,7 @@
                 const int r = 16 * (sel >> 1) + g + 8 * (sel & 1);
                 const int row = c * CHR + r;
                 const bool ok = (vbits >> r) & 1ull;
-                // softplus as torch's (threshold 20), with the exponential of a non-positive argument
-                float w = fmaxf(v, 0.f) + __logf(1.f + __expf(-fabsf(v)));
-                w = v > 20.f ? v : w;
-                w = ok ? w : 0.f;
+                const float w = ok ? softplus(v) : 0.f;
                 if (STORE_W && row < K) w_out.data[b * K + row] = w;
                 if (SUM && ok) {
                     const float* ph = flux.data + (b * K + row) * 3;
@@ -295,7 +348,7 @@
             }
         };
         _Pragma("unroll 1") for (int c = 0; c < nch; ++c) {   // pass 2: the kernel weights, chunk by chunk
-            launder();
+            launder(Wl, W4l);
             const unsigned long long vbits = valid_bits(c);
             unsigned f[MT][C / 16][4];
             if (KEEP) {
@@ -307,9 +360,9 @@
         }
         if (SUM) {
             _Pragma("unroll") for (int o = 1; o < 32; o <<= 1) {
-                e0 += __shfl_xor_sync(0xffffffffu, e0, o);
-                e1 += __shfl_xor_sync(0xffffffffu, e1, o);
-                e2 += __shfl_xor_sync(0xffffffffu, e2, o);
+                e0 += shflf(e0, o);
+                e1 += shflf(e1, o);
+                e2 += shflf(e2, o);
             }
             if (lane == 0) {
                 e_out.data[3 * b] = e0; e_out.data[3 * b + 1] = e1; e_out.data[3 * b + 2] = e2;
@@ -322,4 +375,6 @@
 #undef DPM_B3
 #undef DPM_BP2
 #undef DPM_PB
+#undef DPM_SHARED
+#undef DPM_MMA_ON
 #endif

@@ -1,7 +1,9 @@
 """The host side of the tensor-core kernel (dpm_core.nn.fused_mma), on the CPU.
 
-The kernel itself needs a CUDA card (``tools/gpu/mma.sh`` checks it there). What runs anywhere,
-and is tested here: the packing of the weights into ``mma.m16n8k16`` B fragments and of the
+The kernel's PTX needs a CUDA card (``tools/gpu/mma.sh`` checks it there). Its code runs here:
+``fused_mma.cu`` compiled for the CPU with ``mma_emulator.hpp`` (each lane a thread, mma.sync,
+shuffles and ballots emulated from the PTX ISA's definitions), against the eager model. Also
+tested: the packing of the weights into ``mma.m16n8k16`` B fragments and of the
 biases into accumulator order, checked against the PTX ISA's fragment tables entry by entry;
 and the packed network as a whole, read back through those tables at the kernel's offsets and
 evaluated step by step as the kernel does (chunks of 32 rows, the masked pooling, the context's
@@ -11,12 +13,19 @@ against the eager model.
 
 from __future__ import annotations
 
+import ctypes
+import functools
+import hashlib
 import math
+import shutil
+import subprocess
+from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
-from dpm_core.nn.fused_mma import MAX_WIDTH, MmaNetwork, pack_b, pack_bias, supported
+from dpm_core.nn.fused_mma import MAX_WIDTH, SOURCE, MmaNetwork, pack_b, pack_bias, supported
 from dpm_core.nn.models import build_model, preset
 
 
@@ -165,3 +174,109 @@ def test_launch_off_cuda_is_refused_with_a_clear_error():
         net(x, mask, torch.full((2,), 1e4), 5)
     with pytest.raises(ValueError, match="features: expected shape"):
         net(torch.zeros(2, 5, 8), mask, torch.full((2,), 1e4), 5)
+
+
+# ------------------------------------------------------------------ the kernel body on the CPU
+
+EMULATOR = Path(__file__).with_name("mma_emulator.hpp")
+
+
+@functools.lru_cache(maxsize=None)
+def emulated_kernel(constants: tuple, build_dir: str):
+    """The body of ``fused_mma.cu`` compiled for the CPU with ``mma_emulator.hpp`` (g++, C++20):
+    a ctypes function over the kernel's arguments."""
+    head = "".join(f"    constexpr int {k} = {int(v)};\n" for k, v in constants)
+    src = f"""#define DPM_MMA_EMULATE 1
+#include "{EMULATOR}"
+static void dpm_point(arr<const float> feat, arr<const int8_t> mask, arr<const float> flux, arr<const float> s,
+                      arr<const int32_t> wts, arr<const float> bs, arr<float> w_out, arr<float> e_out,
+                      arr<float> ctx_out, int B, int K, int tid) {{
+{head}
+#include "{SOURCE}"
+}}
+extern "C" void dpm_run(const float* feat, const int8_t* mask, const float* flux, const float* s, const int32_t* wts,
+                        const float* bs, float* w_out, float* e_out, float* ctx_out, int B, int K) {{
+    dpm_emu::run_warps(B, [&](int tid) {{
+        dpm_point({{feat}}, {{mask}}, {{flux}}, {{s}}, {{wts}}, {{bs}}, {{w_out}}, {{e_out}}, {{ctx_out}}, B, K, tid);
+    }});
+}}
+"""
+    name = hashlib.sha1(src.encode() + SOURCE.read_bytes() + EMULATOR.read_bytes()).hexdigest()[:16]
+    cpp, lib = Path(build_dir) / f"{name}.cpp", Path(build_dir) / f"{name}.so"
+    cpp.write_text(src)
+    subprocess.run(["g++", "-std=c++20", "-O1", "-shared", "-fPIC", "-pthread", "-Wno-unknown-pragmas",
+                    str(cpp), "-o", str(lib)], check=True, capture_output=True, text=True)
+    fn = ctypes.CDLL(str(lib)).dpm_run
+    fn.restype = None
+    return fn
+
+
+def run_emulated(net: MmaNetwork, features, mask, flux, s, predict: bool, store_w: bool, build_dir):
+    """What ``MmaNetwork._launch`` returns, from the emulated kernel: (w, e, ctx) numpy or None."""
+    B, K = mask.shape
+    const = net.constants(K, predict, store_w, flux is not None)
+    fn = emulated_kernel(tuple(sorted(const.items())), str(build_dir))
+    f32 = lambda t: np.ascontiguousarray((np.zeros(4) if t is None else t).reshape(-1), np.float32)  # noqa: E731
+    w = np.zeros(B * K, np.float32) if store_w else np.zeros(4, np.float32)
+    e = np.zeros(B * 3, np.float32) if flux is not None else np.zeros(4, np.float32)
+    ctx = np.zeros(B * 2 * net.C, np.float32) if not predict else np.zeros(4, np.float32)
+    args = [f32(features.numpy()), np.ascontiguousarray(mask.numpy().astype(np.int8).reshape(-1)),
+            f32(None if flux is None else flux.numpy()), f32(None if s is None else s.numpy()),
+            np.ascontiguousarray(net.wts.numpy()), np.ascontiguousarray(net.bs.numpy()), w, e, ctx]
+    fn(*[a.ctypes.data_as(ctypes.c_void_p) for a in args], ctypes.c_int(B), ctypes.c_int(K))
+    return (w.reshape(B, K) if store_w else None, e.reshape(B, 3) if flux is not None else None,
+            ctx.reshape(B, -1) if not predict else None)
+
+
+needs_gxx = pytest.mark.skipif(shutil.which("g++") is None, reason="needs g++ (C++20) to build the emulated kernel")
+
+
+def padded_inputs(B, K, seed):
+    g = torch.Generator().manual_seed(seed)
+    counts = torch.randint(0, K + 1, (B,), generator=g)
+    counts[0], counts[1] = 0, K
+    mask = torch.arange(K)[None] < counts[:, None]
+    mask[2] = torch.rand(K, generator=g) < 0.5          # a scattered mask, not a prefix
+    x = torch.rand(B, K, 9, generator=g) * 2 - 1
+    x[~mask] = float("nan")                             # padding may hold anything
+    flux = torch.rand(B, K, 3, generator=g) * 10.0 ** torch.randint(-3, 4, (B, K, 1), generator=g).float()
+    flux[~mask] = float("inf")
+    return x, mask, flux, torch.full((B,), 3e4)
+
+
+@needs_gxx
+@pytest.mark.parametrize("arch,K,keep", [("dpm", 50, 2), ("dpm", 37, 2), ("dpm", 50, 1), ("dpm", 130, 2),
+                                         ("dpm_any_k", 50, 2), ("dpm", 1, 2)])
+def test_emulated_kernel_matches_the_eager_model(arch, K, keep, tmp_path_factory):
+    """The kernel's own code (fused_mma.cu), each lane a thread and the PTX emulated: kernel
+    weights and Eqn. 2's sum against the float32 eager model, on padded and scattered masks
+    (features kept in shared memory for one pass, and recomputed)."""
+    cfg = preset("dpm", any_k=True) if arch == "dpm_any_k" else preset(arch)
+    m = perturbed(cfg)
+    net = MmaNetwork(m, keep=keep)
+    x, mask, flux, n = padded_inputs(10, K, seed=K)
+    s = net._scalars(n, 10, K, "cpu")
+    build = tmp_path_factory.mktemp("mma_emu")
+    w, e, _ = run_emulated(net, x, mask, flux, s, True, True, build)
+    with torch.no_grad():
+        ref = m(x, mask, n, K)
+    peak = float(ref.abs().max())
+    assert np.isfinite(w).all() and not w[~mask.numpy()].any()     # padding gets weight 0
+    assert float(np.abs(w - ref.numpy()).max()) <= 5e-3 * peak, float(np.abs(w - ref.numpy()).max()) / peak
+    ref_e = (torch.where(mask, ref, 0.0)[..., None] * torch.where(mask[..., None], flux, 0.0)).sum(1).numpy()
+    rel = np.abs(e - ref_e) / np.maximum(np.abs(ref_e), 1e-3 * np.abs(ref_e).max())
+    assert rel.max() <= 5e-3
+    w2, e2, _ = run_emulated(net, x, mask, flux, s, True, False, build)   # the sum alone
+    assert w2 is None and np.array_equal(e2, e)
+
+
+@needs_gxx
+def test_emulated_kernel_pools_the_direct_baselines_context(tmp_path_factory):
+    m = perturbed(preset("direct"))
+    net = MmaNetwork(m)
+    x, mask, _, _ = padded_inputs(8, 50, seed=3)
+    _, _, ctx = run_emulated(net, x, mask, None, None, False, False, tmp_path_factory.mktemp("mma_emu"))
+    with torch.no_grad():
+        ref = m.context(x, mask)[1]
+    assert float(np.abs(ctx - ref.numpy()).max()) <= 5e-3 * float(ref.abs().max())
+    assert not ctx[0].any()          # no photons: an all-zero context
