@@ -36,7 +36,6 @@ namespace dpm_emu {
 struct Warp {
     std::barrier<> bar{32};
     unsigned a[32][4], b[32][2], u[32];
-    float f[32];
     bool v[32];
 };
 inline thread_local Warp* warp = nullptr;
@@ -87,17 +86,12 @@ inline unsigned ballot(bool v) {
     sync();
     return r;
 }
-inline float shfl_xor(float v, int o) {
-    warp->f[lane] = v;
+template <class T> T shfl_xor(T v, int o) {   // a 4-byte value from lane ^ o
+    static_assert(sizeof(T) == 4);
+    std::memcpy(&warp->u[lane], &v, 4);
     sync();
-    const float r = warp->f[lane ^ o];
-    sync();
-    return r;
-}
-inline unsigned shfl_xor(unsigned v, int o) {
-    warp->u[lane] = v;
-    sync();
-    const unsigned r = warp->u[lane ^ o];
+    T r;
+    std::memcpy(&r, &warp->u[lane ^ o], 4);
     sync();
     return r;
 }
