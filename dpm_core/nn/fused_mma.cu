@@ -4,7 +4,8 @@
 // with Warp's NVRTC for the card: sm_80 or newer).
 //
 // Constants (compile time):  H1 H2 C P1 P2  the widths (multiples of 16; C of the extractor's
-//   last layer), MT  m-tiles (16 photon rows each) per chunk, CHR = 16 MT rows a chunk (32 or 64),
+//   last layer), MT  m-tiles (16 photon rows each) per chunk, CHR = 16 MT rows a chunk (a multiple
+//   of 32; fused_mma.py launches 32),
 //   NCH  chunks a point when KEEP (the features of all of them are kept, in shared memory),
 //   WPB warps a block, KEEP, PREDICT (0: pool only and write the context, the direct baseline), STORE_W, SUM,
 //   O1 O2 O3 OPF OPC OP2 OP3  offsets of each layer's packed B fragments in `wts` (uint2 units),

@@ -7,28 +7,35 @@ reductions (selections and shuffles over a [BQ x CH, C] tile), index arithmetic 
 epilogues, at 200 registers (2 programs an SM). This kernel is written for the fragment layouts
 instead (``fused_mma.cu``):
 
-* one warp owns one point; its photon rows go 32 (or 64) at a time through ``mma.sync`` m16n8k16
+* one warp owns one point; its photon rows go 32 at a time through ``mma.sync`` m16n8k16
   products (float16 operands, float32 accumulation, as the Triton kernel's "fp16");
 * a layer's accumulators, packed to float16 pairs with the ReLU in the same instruction
   (``cvt.rn.relu.f16x2.f32``), are the next layer's operand fragments as they stand: nothing
-  moves between layers, and the bias is the accumulator's start value;
-* the masked max and mean pool the accumulators of the extractor's last layer as they come out,
-  then 3 shuffle steps over the 8 row groups; the context's part of the predictor's first layer
-  is one product whose rows are all this point, whose output rows are the bias fragment of every
-  photon row's product (so neither the concat nor a broadcast is built);
-* the weights are packed once on the host into the B-fragment order (``pack_b``): every load is
-  one coalesced 8-byte read a lane, from L1 (the whole network is 23 KB).
+  moves between layers, and the bias (packed in accumulator order, ``pack_bias``) is the first
+  product's C operand;
+* the masked max and sum pool the extractor's packed float16 features (``max.f16x2``; a lane's
+  rows summed in float16, then in float32), then 3 shuffle steps over the 8 row groups; the
+  context's part of the predictor's first layer is one product whose rows are all this point,
+  whose output rows are the bias fragment of every photon row's product (so neither the concat
+  nor a broadcast is built);
+* the weights are packed once on the host into the B-fragment order (``pack_b``), a lane's
+  fragments of two n-tiles side by side: one coalesced 16-byte load, from L1 (the whole network
+  is 23 KB).
 
-Neighbourhoods of up to 2 chunks (K <= 64 with 32-row chunks) keep their features in registers
-and run in one pass; larger K pools in a first pass and recomputes the extractor in a second, as
-the Triton kernel does. Widths must be multiples of 16 and at most 64 (DPM, DPM-any-K, the direct
-baseline; DPM-L's 256-wide layers need a block-wide tile: it stays on the Triton kernel).
+Neighbourhoods of up to 2 chunks (K <= 64) run in one pass, their features parked lane-privately
+in shared memory for the predictor; larger K pools in a first pass and recomputes the extractor
+in a second, as the Triton kernel does. Widths up to 64 channels, padded to multiples of 16 (DPM,
+DPM-any-K, the direct baseline; DPM-L's 256-wide layers need a block-wide tile: it stays on the
+Triton kernel). Figures offline (``tools/gpu/mma_aot.py``): docs/benchmarks.md, "Tensor-core
+kernel".
 
 The kernel is a Warp native function (``wp.func_native``) compiled by Warp's NVRTC for the card
 (sm_80 or newer: Ampere and later) and launched on torch's current stream. The host side (the
-packing, the constants, the checks) runs anywhere; the kernel only on CUDA. **Status: unchecked
-on a GPU** (written and compiled offline, 2026-12-17, with no device machine lent): until
-``tools/gpu/fused_check.py --backend mma`` passes on a card, nothing uses it by default.
+packing, the constants, the checks) runs anywhere, and so does the kernel's code under the PTX
+emulator of the tests (``tests/nn/mma_emulator.hpp``), where it matches the eager model; the PTX
+only on CUDA. **Status: unchecked on a GPU** (written 2026-12-17, with no device machine lent):
+until ``tools/gpu/mma.sh`` passes on a card, nothing uses it by default
+(``evaluate.fused_kernel=mma`` opts in).
 """
 
 from __future__ import annotations
@@ -47,6 +54,7 @@ from dpm_core.nn.models import DPM, Direct
 SOURCE = Path(__file__).with_name("fused_mma.cu")
 MAX_WIDTH = 64
 WARPS_PER_BLOCK = 4   # points a block of 128 threads
+ROWS = 32             # photon rows a chunk (2 m-tiles; 64 spilled registers offline)
 
 
 def _pad16(n: int) -> int:
@@ -114,16 +122,14 @@ def supported(device) -> bool:
 
 class MmaNetwork(KernelNetwork):
     """A trained ``DPM`` or ``Direct`` packed for the tensor-core kernel; called like the model
-    (the interface of ``dpm_core.nn.fused.FusedNetwork``). ``rows`` = photon rows a chunk (32 or
-    64); ``keep`` = the most chunks whose features stay in registers (one pass)."""
+    (the interface of ``dpm_core.nn.fused.KernelNetwork``). ``keep`` = the most chunks (of 32 rows)
+    whose features are kept for the predictor (one pass; shared memory); beyond, recomputed."""
 
-    def __init__(self, model: torch.nn.Module, rows: int = 32, keep: int = 2):
+    def __init__(self, model: torch.nn.Module, keep: int = 2):
         if not isinstance(model, (DPM, Direct)):
             raise TypeError(f"MmaNetwork: expected a DPM or Direct model, got {type(model).__name__}")
-        if rows not in (32, 64):
-            raise ValueError(f"rows: expected 32 or 64 photon rows a chunk, got {rows}")
         super().__init__(model)
-        self.rows, self.keep = int(rows), max(1, int(keep))
+        self.rows, self.keep = ROWS, max(1, int(keep))
         ext = [m for m in model.context.extractor if isinstance(m, torch.nn.Linear)]
         widths = [lin.out_features for lin in ext]
         pred = [] if self.direct else [m for m in model.predictor if isinstance(m, torch.nn.Linear)]
