@@ -246,13 +246,18 @@ def padded_inputs(B, K, seed):
 
 @needs_gxx
 @pytest.mark.parametrize("arch,K,keep", [("dpm", 50, 2), ("dpm", 37, 2), ("dpm", 50, 1), ("dpm", 130, 2),
-                                         ("dpm_any_k", 50, 2), ("dpm", 1, 2)])
+                                         ("dpm_any_k", 50, 2), ("dpm", 1, 2), ("data/models/dpm_k50", 50, 2)])
 def test_emulated_kernel_matches_the_eager_model(arch, K, keep, tmp_path_factory):
     """The kernel's own code (fused_mma.cu), each lane a thread and the PTX emulated: kernel
     weights and Eqn. 2's sum against the float32 eager model, on padded and scattered masks
-    (features kept in shared memory for one pass, and recomputed)."""
-    cfg = preset("dpm", any_k=True) if arch == "dpm_any_k" else preset(arch)
-    m = perturbed(cfg)
+    (features kept in shared memory for one pass, and recomputed); O(1) random weights, and the
+    committed DPM K=50 (the network the GPU check runs first)."""
+    if arch.startswith("data/"):
+        from dpm_core.nn.checkpoint import load_model
+
+        m = load_model(Path(__file__).resolve().parents[2] / arch / "model.safetensors", device="cpu")[0].eval()
+    else:
+        m = perturbed(preset("dpm", any_k=True) if arch == "dpm_any_k" else preset(arch))
     net = MmaNetwork(m, keep=keep)
     x, mask, flux, n = padded_inputs(10, K, seed=K)
     s = net._scalars(n, 10, K, "cpu")
