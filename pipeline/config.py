@@ -337,12 +337,10 @@ def _check_photon_slots(cfg: DictConfig) -> None:
         raise UserError(f"gt.{e} (x photons.max_stored={stored})") from None
 
 
-FUSED_KERNELS = ("triton", "mma")
-
-
 def _check_evaluate(cfg: DictConfig) -> None:
     """``evaluate``'s lists (config ranges cover scalars only) and the metric names of ``evaluate``
     and ``report``. The methods and models are checked by the stage, which knows the registry."""
+    from dpm_core.eval.learned import FUSED_KERNELS
     from dpm_core.eval.metrics import METRICS
 
     e = cfg.evaluate

@@ -47,6 +47,9 @@ def _sha(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
 
+FUSED_KERNELS = ("triton", "mma")   # register_model(kernel=...), evaluate.fused_kernel
+
+
 def register_model(path: str | Path, ks: tuple[int, ...] = (50,), device: str = "cpu",
                    name: str | None = None, fused: bool = False, kernel: str = "triton") -> list[str]:
     """Register the network in ``path`` under ``name`` (default: its folder's name, e.g.
@@ -66,8 +69,8 @@ def register_model(path: str | Path, ks: tuple[int, ...] = (50,), device: str = 
 
     path = Path(path)
     eager, header = load_model(path, device=device)
-    if kernel not in ("triton", "mma"):
-        raise ValueError(f"kernel: expected triton or mma, got {kernel!r}")
+    if kernel not in FUSED_KERNELS:
+        raise ValueError(f"kernel: expected one of {list(FUSED_KERNELS)}, got {kernel!r}")
     kind = None
     if fused:
         from dpm_core.nn import fused_mma

@@ -258,7 +258,7 @@ def test_mma_kernel_off_its_cards_takes_the_triton_kernel():
             wide = "dpm_l" in n
             want = "-fused-mma" if fused_mma.supported(DEV) and not wide else "-fused"
             assert tag.endswith(want), (n, tag)
-        with pytest.raises(ValueError, match="kernel: expected triton or mma"):
+        with pytest.raises(ValueError, match="kernel: expected one of"):
             register_model(ROOT / "data/models/dpm_k50/model.safetensors", device=DEV, name="t_bad", fused=True,
                            kernel="cuda")
     finally:
