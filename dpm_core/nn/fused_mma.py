@@ -48,7 +48,7 @@ from pathlib import Path
 import torch
 import warp as wp
 
-from dpm_core.nn.fused import KernelNetwork
+from dpm_core.nn.fused import KernelNetwork, _pad, _padv
 from dpm_core.nn.models import DPM, Direct
 
 SOURCE = Path(__file__).with_name("fused_mma.cu")
@@ -99,19 +99,7 @@ def pack_bias(v: torch.Tensor, n: int) -> torch.Tensor:
     j = torch.arange(n // 8).view(-1, 1, 1)
     t = torch.arange(4).view(1, -1, 1)
     col = 8 * j + 2 * t + torch.tensor([0, 1, 0, 1]).view(1, 1, -1)
-    return _padv(v, n)[col].reshape(-1).contiguous()
-
-
-def _padded(w: torch.Tensor, rows: int, cols: int) -> torch.Tensor:
-    out = torch.zeros(rows, cols)
-    out[: w.shape[0], : w.shape[1]] = w.detach().float().cpu()
-    return out
-
-
-def _padv(b: torch.Tensor, n: int) -> torch.Tensor:
-    out = torch.zeros(n)
-    out[: b.shape[0]] = b.detach().float().cpu().reshape(-1)
-    return out
+    return _padv(v.detach(), n).cpu()[col].reshape(-1).contiguous()
 
 
 def supported(device) -> bool:
@@ -145,7 +133,7 @@ class MmaNetwork(KernelNetwork):
 
         def add_w(name, w, rows, cols):
             self.offsets[name] = sum(f.numel() for f in frags) // 2
-            frags.append(pack_b(_padded(w, rows, cols)))
+            frags.append(pack_b(_pad(w.detach(), rows, cols, torch.float32)))
 
         def add_b(name, v, n):   # sections of 16n/8 floats: read as float4 (16-byte aligned)
             self.offsets[name] = sum(f.numel() for f in floats)
@@ -168,14 +156,12 @@ class MmaNetwork(KernelNetwork):
             add_b("BP2", p2.bias, self.P2)
             ws = torch.zeros(2, self.P1)
             ws[: self.cfg.n_scalars, : p1.out_features] = W[3 * c:].float()
-            add_b("WS", ws[0], self.P1)
-            add_b("WS1", ws[1], self.P1)   # at WS + 2 P1, where the kernel reads it
+            add_b("WS", ws.reshape(-1), 2 * self.P1)   # the second scalar's at WS + 2 P1
             self.offsets["BP3"] = sum(f.numel() for f in floats)
-            floats.append(_padv(p3.bias, 4))
+            floats.append(_padv(p3.bias.detach(), 4).cpu())
         else:
             for name in ("OPF", "OPC", "OP2", "OP3", "BP1", "BP2", "BP3", "WS"):
                 self.offsets[name] = 0
-        self.offsets.pop("WS1", None)
         dev = ext[0].weight.device
         self.wts = torch.cat(frags).to(dev)
         self.bs = torch.cat(floats).to(dev)
@@ -209,11 +195,15 @@ class MmaNetwork(KernelNetwork):
         return w, e, ctx
 
 
+def constants_header(constants: tuple) -> str:
+    """The C++ lines that define the kernel's constants ((name, value) pairs) before its body."""
+    return "".join(f"    constexpr int {k} = {int(v)};\n" for k, v in constants)
+
+
 @functools.lru_cache(maxsize=None)
 def build_kernel(constants: tuple):
     """The Warp kernel for one set of constants (Warp caches its compiled module on disk)."""
-    head = "".join(f"    constexpr int {k} = {int(v)};\n" for k, v in constants)
-    snippet = head + SOURCE.read_text()
+    snippet = constants_header(constants) + SOURCE.read_text()
     tag = "_".join(f"{k}{int(v)}" for k, v in constants)
 
     @wp.func_native(snippet)

@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 import torch
 
-from dpm_core.nn.fused_mma import MAX_WIDTH, SOURCE, MmaNetwork, pack_b, pack_bias, supported
+from dpm_core.nn.fused_mma import MAX_WIDTH, SOURCE, MmaNetwork, constants_header, pack_b, pack_bias, supported
 from dpm_core.nn.models import build_model, preset
 
 
@@ -185,7 +185,7 @@ EMULATOR = Path(__file__).with_name("mma_emulator.hpp")
 def emulated_kernel(constants: tuple, build_dir: str):
     """The body of ``fused_mma.cu`` compiled for the CPU with ``mma_emulator.hpp`` (g++, C++20):
     a ctypes function over the kernel's arguments."""
-    head = "".join(f"    constexpr int {k} = {int(v)};\n" for k, v in constants)
+    head = constants_header(constants)
     src = f"""#define DPM_MMA_EMULATE 1
 #include "{EMULATOR}"
 static void dpm_point(arr<const float> feat, arr<const int8_t> mask, arr<const float> flux, arr<const float> s,
