@@ -194,6 +194,9 @@ TrainGroup = dataclasses.make_dataclass("TrainGroup", [
     # train + val take at most half its free memory.
     ("resident", str, field(default="auto")),
     ("progress", bool, field(default=True)),  # tqdm bar on a terminal
+    # TensorBoard event files in <model>/tensorboard/ beside train_log.csv, the same rows (the
+    # tensorboard package: pip install -e '.[tensorboard]'); `tensorboard --logdir <out>/models`
+    ("tensorboard", bool, field(default=False)),
     # Fine-tuning: start from these weights (a model.safetensors or checkpoint of the same
     # architecture and preprocessing; checked) instead of random ones, with a fresh optimizer.
     # E.g. DPM at K = 500 from the K = 50 network: the architecture does not depend on K.
@@ -384,6 +387,12 @@ def _check_networks(cfg: DictConfig) -> None:
     for key in AUTO_FLAGS:
         if str(cfg.train[key]).lower() not in ("auto", "true", "false"):
             raise UserError(f"train.{key}: expected true, false or auto, got {cfg.train[key]!r}")
+    if cfg.train.tensorboard:
+        try:
+            import tensorboard  # noqa: F401
+        except ImportError:
+            raise UserError("train.tensorboard: needs the tensorboard package (pip install tensorboard, "
+                            "or pip install -e '.[tensorboard]')") from None
     if cfg.train.init is not None and not Path(str(cfg.train.init)).expanduser().is_file():
         raise UserError(f"train.init: {cfg.train.init}: no such file (weights to start from)")
     kr = cfg.model.k_range

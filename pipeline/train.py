@@ -10,6 +10,7 @@ loss (``dpm_core.nn.train``), validates on the held-out scenes after every epoch
     checkpoint.state.pt        optimizer state, loader position and loss history (resume)
     train_log.csv              step, epoch, train_loss, val_loss, points_per_s, wall_s
     loss_curve.png             train and validation loss against steps
+    tensorboard/               with train.tensorboard=true: the same rows as TensorBoard events
     _manifest.json             written last
 
 A killed run restarts from ``checkpoint.state.pt`` and continues the same loss curve (the loader
@@ -53,7 +54,7 @@ LOG_COLUMNS = ("step", "epoch", "train_loss", "val_loss", "points_per_s", "wall_
 # cuda_graphs replays the same kernels; resident serves the same batches (dpm_core.nn.resident).
 # init is hashed by its file's content instead of its name.
 _UNHASHED = ("checkpoint_every", "log_every", "progress", "name", "num_workers", "epochs", "max_steps",
-             "time_budget_s", "cuda_graphs", "init", "resident")
+             "time_budget_s", "cuda_graphs", "init", "resident", "tensorboard")
 
 
 class ModelStage(Stage):
@@ -197,13 +198,24 @@ def run(cfg: DictConfig) -> None:
     if world > 1:
         trainer.model = torch.nn.parallel.DistributedDataParallel(trainer.model)  # Adam keeps the same tensors
 
+    board = _Board(stage.model_dir / "tensorboard", history) if t.tensorboard and rank == 0 else None
+
+    def record(row: list) -> None:   # a history row (LOG_COLUMNS), mirrored to TensorBoard
+        history.append(row)
+        if board:
+            board.add(row)
+
     def checkpoint(path: Path, with_state: bool = True, **extra) -> None:
         if rank == 0:
             state = {**trainer.state_dict(), "loader": loader.state_dict(), "history": history} if with_state else None
             save_checkpoint(path, trainer.model, mcfg, trainer.step, config_hash=stage.config_hash,
                             train_state=state, **extra)
 
-    _train_loop(cfg, stage, trainer, loader, val_loader, history, checkpoint, rank, name)
+    try:
+        _train_loop(cfg, stage, trainer, loader, val_loader, history, record, checkpoint, rank, name)
+    finally:
+        if board:
+            board.close()
     val = next((r[3] for r in reversed(history) if not math.isnan(r[3])), math.nan)
     checkpoint(final, with_state=False, val_loss=val, k=list(k) if isinstance(k, tuple) else k)  # weights only: small, for inference and data/models/
     if rank == 0:
@@ -215,8 +227,8 @@ def run(cfg: DictConfig) -> None:
         torch.distributed.destroy_process_group()
 
 
-def _train_loop(cfg, stage, trainer, loader, val_loader, history, checkpoint, rank, name) -> None:
-    """Epochs until train.epochs (or train.max_steps): a CSV row every train.log_every steps,
+def _train_loop(cfg, stage, trainer, loader, val_loader, history, record, checkpoint, rank, name) -> None:
+    """Epochs until train.epochs (or train.max_steps): a CSV row (``record``) every train.log_every steps,
     validation and a checkpoint at each epoch end, a checkpoint every train.checkpoint_every.
     Steps are queued without waiting for the device (``Trainer.submit``) and read back
     (``Trainer.flush``, which raises for a bad batch) only where the loop needs the exact step
@@ -248,7 +260,7 @@ def _train_loop(cfg, stage, trainer, loader, val_loader, history, checkpoint, ra
             bar.update(len(done))
             if trainer.step % log_every == 0 and losses:
                 el = time.time() - t0
-                history.append([trainer.step, epoch, sum(losses) / len(losses), math.nan, points / el, wall0 + el])
+                record([trainer.step, epoch, sum(losses) / len(losses), math.nan, points / el, wall0 + el])
                 bar.set_postfix_str(f"loss {history[-1][2]:.4g}, {points / el:.3g} points/s")
                 losses = []
             if ckpt_every and trainer.step % ckpt_every == 0:
@@ -260,11 +272,39 @@ def _train_loop(cfg, stage, trainer, loader, val_loader, history, checkpoint, ra
         bar.update(len(done))
         val = trainer.evaluate(val_loader)
         el = time.time() - t0
-        history.append([trainer.step, epoch, math.nan, val, points / max(el, 1e-9), wall0 + el])
+        record([trainer.step, epoch, math.nan, val, points / max(el, 1e-9), wall0 + el])
         if not tty and rank == 0:
             log(NAME, f"{name}: epoch {epoch} step {trainer.step} val loss {val:.5g}")
         checkpoint(stage.model_dir / "checkpoint.safetensors")
     bar.close()
+
+
+class _Board:
+    """train.tensorboard: the history rows as TensorBoard scalars (``loss/train``, ``loss/val``,
+    ``points_per_s`` of the training rows) in ``log_dir``. Each run of the stage opens a new event
+    file that hides what earlier ones logged (``purge_step=0``) and writes the rows it starts
+    from (a resumed run's history) first: TensorBoard shows exactly train_log.csv's curve,
+    whatever a killed run had logged after its last checkpoint."""
+
+    TAGS = ((2, "loss/train"), (3, "loss/val"))
+
+    def __init__(self, log_dir: Path, history: list):
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.writer = SummaryWriter(log_dir=str(log_dir), purge_step=0)
+        for row in history:
+            self.add(row)
+
+    def add(self, row: list) -> None:
+        step = int(row[0])
+        for col, tag in self.TAGS:
+            if math.isfinite(row[col]):
+                self.writer.add_scalar(tag, row[col], step)
+        if math.isfinite(row[2]):   # training rows: points per second of this run of the stage so far
+            self.writer.add_scalar("points_per_s", row[4], step)
+
+    def close(self) -> None:
+        self.writer.close()
 
 
 def _resident(t, device: str, *datasets) -> str | None:

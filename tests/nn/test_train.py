@@ -311,6 +311,68 @@ def test_stage_trains_resumes_and_refuses_another_architecture(tmp_path):
     assert redone[0]["train_loss"] == a[0]["train_loss"] and redone[1]["train_loss"] != a[1]["train_loss"]
 
 
+def _board(d):
+    """The scalars TensorBoard shows for an event directory: {tag: [(step, value)]}, read with
+    TensorBoard's own loader (which applies the purge of a restarted run)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(d), size_guidance={"scalars": 0})
+    acc.Reload()
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def _csv_curve(rows, col):
+    return [(int(r["step"]), float(r[col])) for r in rows if r[col]]
+
+
+def test_stage_mirrors_its_log_to_tensorboard_across_a_resume_and_a_restart(tmp_path, monkeypatch):
+    """train.tensorboard=true: TensorBoard shows train_log.csv's curve (train and validation loss
+    at the same steps, float32), after a resume (the killed run's events past its checkpoint are
+    hidden, so a step is never shown twice) and after force=true (the old run's are hidden);
+    without the package, the config is refused naming the key."""
+    pytest.importorskip("dpm_core.nn.data")
+    import sys
+
+    from pipeline import train as stage
+    from pipeline.errors import UserError
+
+    _write_shards(tmp_path)
+    common = ["k=16", "train.batch_size=32", "train.log_every=1", "train.checkpoint_every=2", "train.lr=1e-3",
+              "train.tensorboard=true"]
+    d = tmp_path / "models" / "dpm_k16"
+
+    def same(rows):
+        board = _board(d / "tensorboard")
+        assert set(board) == {"loss/train", "loss/val", "points_per_s"}
+        for tag, col in (("loss/train", "train_loss"), ("loss/val", "val_loss")):
+            want = _csv_curve(rows, col)
+            assert [s for s, _ in board[tag]] == [s for s, _ in want], tag
+            np.testing.assert_allclose([v for _, v in board[tag]], [v for _, v in want], rtol=1e-6)
+        assert [s for s, _ in board["points_per_s"]] == [s for s, _ in _csv_curve(rows, "train_loss")]
+
+    stage.run(_stage_cfg(tmp_path, *common, "train.epochs=1", "train.max_steps=4"))   # stops mid-epoch 2
+    # the "killed" run had logged steps past its last checkpoint (step 4): add two such events by
+    # hand, with values no run produced, as a kill between a log row and the next checkpoint leaves
+    from torch.utils.tensorboard import SummaryWriter
+
+    with SummaryWriter(str(d / "tensorboard")) as w:
+        w.add_scalar("loss/train", 123.0, 5)
+        w.add_scalar("loss/train", 456.0, 6)
+    stage.run(_stage_cfg(tmp_path, *common, "train.epochs=3"))
+    rows = _log(d)
+    assert int(rows[-1]["step"]) == 9 and [int(r["step"]) for r in rows if r["train_loss"]] == list(range(1, 10))
+    same(rows)
+
+    stage.run(_stage_cfg(tmp_path, *[c for c in common if "lr" not in c], "train.lr=2e-3", "train.epochs=1",
+                         "force=true"))
+    same(_log(d))   # 3 steps of another run: nothing of the first one shows
+    assert len(_board(d / "tensorboard")["loss/train"]) == 3
+
+    monkeypatch.setitem(sys.modules, "tensorboard", None)   # the package missing: `import tensorboard` fails
+    with pytest.raises(UserError, match=r"^train\.tensorboard: needs the tensorboard package"):
+        _stage_cfg(tmp_path, *common)
+
+
 def test_stage_fine_tunes_from_weights_of_the_same_architecture_only(tmp_path):
     """train.init: the run starts from the file's weights (with lr ~ 0 they come out unchanged,
     while a run from random weights does not), at another K than they were trained at; weights
