@@ -55,3 +55,26 @@ def test_experiment_overrides_only_what_differs():
 def test_paths_out_override():
     cfg = _compose("paths.out=/tmp/elsewhere")
     assert cfg.paths.out == "/tmp/elsewhere"
+
+
+def test_a_model_of_your_own_is_a_yaml_file_in_a_model_folder(tmp_path):
+    """The presets (model=dpm|dpm_l|direct|dpm_any_k) come from the library's own widths; a
+    variant is a YAML file in a `model/` folder of a config directory (conf/model/ of a checkout,
+    or one added with hydra.searchpath), selected by its name, merged over the schema's
+    defaults and validated like the presets."""
+    from dpm_core.nn.models import build_model
+    from pipeline import config
+    from pipeline.errors import UserError
+    from pipeline.train import model_config
+
+    (tmp_path / "model").mkdir()
+    (tmp_path / "model" / "wide.yaml").write_text("arch: dpm\nextractor: [128, 128, 32]\npredictor: [128, 64]\n")
+    (tmp_path / "model" / "five.yaml").write_text("arch: dpm\nextractor: [64, 32]\npredictor: [64, 32]\n")
+    search = f"hydra.searchpath=[file://{tmp_path}]"
+    cfg = config.validate(_compose(search, "model=wide"))
+    m = model_config(cfg, "dpm-features/test")
+    assert (m.extractor, m.predictor, m.any_k) == ((128, 128, 32), (128, 64), False)
+    net = build_model(m)
+    assert [lin.out_features for lin in net.modules() if hasattr(lin, "out_features")][:3] == [128, 128, 32]
+    with pytest.raises(UserError, match=r"extractor needs 3 and predictor 2 positive widths"):
+        config.validate(_compose(search, "model=five"))
